@@ -1,0 +1,52 @@
+"""The single `aegis` command. Each subcommand lives in its own module with a `register`.
+
+Heavy libraries (torch, mlflow, optuna) are imported inside the handlers, so `aegis --help`
+answers at once.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+
+from aegis.errors import AegisError, NonFiniteLossError
+
+# Module names under aegis.cli, in the order `aegis --help` lists them.
+COMMANDS: tuple[str, ...] = ()
+
+
+class OneLineParser(argparse.ArgumentParser):
+    """argparse, but a usage error is one line on stderr and exit code 2."""
+
+    def error(self, message: str) -> None:  # type: ignore[override]
+        self.exit(2, f"{self.prog}: error: {message}\n")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = OneLineParser(
+        prog="aegis", description="AEGIS: almost-surely-safe offline RL experiments.")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=OneLineParser)
+    sub.required = True
+    for name in COMMANDS:
+        importlib.import_module(f"aegis.cli.{name}").register(sub)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return int(args.func(args) or 0)
+    except AegisError as err:
+        print(f"aegis {args.command}: error: {err}", file=sys.stderr)
+        return err.exit_code
+    except NonFiniteLossError as err:
+        print(f"aegis {args.command}: error: {err}", file=sys.stderr)
+        return err.exit_code
+    except KeyboardInterrupt:
+        print(f"aegis {args.command}: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

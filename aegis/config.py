@@ -1,0 +1,302 @@
+"""The experiment config: one frozen dataclass, its presets and its validation.
+
+Every field has a docstring underneath it; `field_docs` reads them so the CLI help is made
+from the dataclass itself (CleanRL style).
+"""
+
+from __future__ import annotations
+
+import ast
+import dataclasses
+import hashlib
+import inspect
+import json
+import textwrap
+import typing
+from dataclasses import dataclass, fields
+from functools import cache
+from typing import Any
+
+from aegis.errors import ConfigError
+
+METHODS = ("aegis", "idql-saute")
+PRECISIONS = ("fp32", "bf16")
+REWARD_NORMALIZATIONS = ("returns", "none")
+
+
+@dataclass(frozen=True)
+class AegisConfig:
+    """One AEGIS (or IDQL-Sauté) training job.
+
+    The defaults are the paper's Table 2 (`paper` preset); fields below the Table 2 block are
+    the implementation choices the paper leaves open, each documented where it is declared.
+
+    The tau_f convention. The paper is inconsistent: Table 2 lists tau_f = 0.9, but §4.3 says
+    "tau_f < 0.5 emphasizes safe actions" and V_f is meant to track min_a Q_f (eq. 8-9). Here
+    `tau_f` is the weight on the *safe* side: eq. 17 is applied with expectile level 1 - tau_f,
+    so tau_f = 0.9 makes V_f the 0.1-expectile of Q_f over dataset actions, which leans toward
+    min_a Q_f. Reading eq. 15-17 literally with 0.9 drives V_f toward max_a Q_f, fires the
+    penalty at every budget and makes Q_r diverge (observed in a prototype).
+    """
+
+    # ---- the job -------------------------------------------------------------------------
+    task: str = "toy-random-mdp"
+    """Task: a DSRL velocity task (e.g. OfflineHalfCheetahVelocityGymnasium-v1) or a toy MDP
+    (toy-two-state, toy-random-mdp)."""
+    method: str = "aegis"
+    """Algorithm: 'aegis' (feasibility critics + eq. 10 penalty) or 'idql-saute' (baseline)."""
+    seed: int = 0
+    """Random seed for networks, batches, budgets and evaluation."""
+    dataset: str = ""
+    """Path of a DSRL-format HDF5 file; empty means the task's data lookup order."""
+
+    # ---- Table 2 ---------------------------------------------------------------------------
+    gamma: float = 0.99
+    """Discount factor gamma."""
+    steps: int = 1_000_000
+    """Training iterations (Algorithm 1's loop)."""
+    learning_rate: float = 3e-4
+    """Adam learning rate eta for every network."""
+    critic_batch_size: int = 256
+    """Transitions per critic update (Q_f, V_f, Q_r, V_r)."""
+    actor_batch_size: int = 2048
+    """Transitions per diffusion-policy update."""
+    penalty: float = 8.0
+    """Reward penalty n of eq. 10 (Sauté's penalty for idql-saute; the paper uses 100 there),
+    in units of the normalized reward."""
+    alpha: float = 0.9
+    """Expectile level alpha of the feasibility backup (eq. 9, 14); > 0.5 leans worst-case."""
+    tau_f: float = 0.9
+    """Safe-side weight of the implicit feasibility value (eq. 15-17): V_f is the
+    (1 - tau_f)-expectile of Q_f, leaning toward min_a Q_f. See the class docstring."""
+    tau_r: float = 0.9
+    """Expectile level tau_r of the implicit reward value (eq. 20-22); > 0.5 leans to max."""
+    beta: float = 3.0
+    """Inverse temperature beta of the denoising weight exp(beta * advantage) (eq. 24)."""
+    diffusion_steps: int = 5
+    """Diffusion steps T of the 'vp' schedule."""
+    num_candidates: int = 256
+    """Action candidates N sampled per decision (appendix D)."""
+    critic_hidden: int = 256
+    """Hidden width of the critics."""
+    critic_layers: int = 3
+    """Hidden layers of the critics (ReLU)."""
+
+    # ---- choices the paper leaves open ------------------------------------------------------
+    actor_hidden: int = 256
+    """Width of the LN-ResNet noise model (IDQL)."""
+    actor_blocks: int = 3
+    """Residual blocks of the noise model, each LayerNorm -> 4x expansion -> mish."""
+    actor_dropout: float = 0.1
+    """Dropout at the start of each residual block."""
+    time_dim: int = 64
+    """Size of the learnable Fourier time embedding."""
+    critic_ensemble: int = 2
+    """Members of each Q ensemble: Q_r takes the min (pessimistic reward), Q_f the max
+    (pessimistic cost)."""
+    target_tau: float = 0.005
+    """Polyak rate of the Q_f and Q_r target networks used by the V losses (IQL)."""
+    actor_ema_tau: float = 0.001
+    """Polyak rate of the EMA copy of the noise model that samples actions (FISOR)."""
+    max_weight: float = 100.0
+    """Clip on exp(beta * advantage) in eq. 24, so a few large advantages cannot dominate."""
+    reward_normalization: str = "returns"
+    """'returns': r * L / (R_max - R_min) with the dataset's episode-return range (IQL), so the
+    penalty n is in units of an average step's reward; 'none': raw rewards."""
+    train_actor: bool = True
+    """Train the diffusion policy (toy tasks need only the critics)."""
+    precision: str = "fp32"
+    """'fp32', or 'bf16' autocast for the noise model's matmuls (AMX on CPU)."""
+
+    # ---- evaluation and logging -------------------------------------------------------------
+    eval_every: int = 0
+    """Evaluate every this many steps (0: only at the end)."""
+    eval_episodes: int = 10
+    """Evaluation episodes per initial budget, run side by side."""
+    eval_budgets: tuple[float, ...] = ()
+    """Initial budgets delta_0 to evaluate; empty means 20 / (L (1 - gamma))."""
+    log_every: int = 1000
+    """Report training losses every this many steps."""
+    checkpoint_every: int = 0
+    """Write a resumable checkpoint every this many steps (0: only at the end)."""
+
+    def __post_init__(self) -> None:
+        validate(self)
+
+    @property
+    def budget_max(self) -> float:
+        """The budget cap 1/(1-gamma) of eq. 2 (costs in [0, 1])."""
+        return 1.0 / (1.0 - self.gamma)
+
+    def to_dict(self) -> dict[str, Any]:
+        d = dataclasses.asdict(self)
+        d["eval_budgets"] = list(self.eval_budgets)
+        return d
+
+    def replace(self, **overrides: Any) -> AegisConfig:
+        check_keys(overrides)
+        return dataclasses.replace(self, **{k: coerce(k, v) for k, v in overrides.items()})
+
+    def digest(self) -> str:
+        """A short hash of every field: equal digests mean the same experiment."""
+        blob = json.dumps(self.to_dict(), sort_keys=True, separators=(",", ":"))
+        return hashlib.sha256(blob.encode()).hexdigest()[:16]
+
+
+_UNIT = ("alpha", "tau_f", "tau_r", "gamma")
+_AT_LEAST_ONE = ("num_candidates", "diffusion_steps", "critic_batch_size", "actor_batch_size",
+                 "steps", "critic_hidden", "critic_layers", "actor_hidden", "actor_blocks",
+                 "time_dim", "critic_ensemble", "eval_episodes", "log_every")
+_NON_NEGATIVE = ("penalty", "beta", "eval_every", "checkpoint_every", "actor_dropout")
+_CHOICES = {"method": METHODS, "precision": PRECISIONS,
+            "reward_normalization": REWARD_NORMALIZATIONS}
+
+
+def validate(cfg: AegisConfig) -> None:
+    """Raise ConfigError naming the first bad field."""
+    for f in fields(cfg):
+        value = getattr(cfg, f.name)
+        if not _is_instance(value, _field_types()[f.name]):
+            raise ConfigError(f"config field '{f.name}' must be {_type_name(f.name)}, "
+                              f"got {value!r}")
+    for name in _UNIT:
+        if not 0.0 < getattr(cfg, name) < 1.0:
+            raise ConfigError(f"config field '{name}' must lie in (0, 1), got {getattr(cfg, name)!r}")
+    for name in _AT_LEAST_ONE:
+        if getattr(cfg, name) < 1:
+            raise ConfigError(f"config field '{name}' must be >= 1, got {getattr(cfg, name)!r}")
+    for name in _NON_NEGATIVE:
+        if getattr(cfg, name) < 0:
+            raise ConfigError(f"config field '{name}' must be >= 0, got {getattr(cfg, name)!r}")
+    for name, choices in _CHOICES.items():
+        if getattr(cfg, name) not in choices:
+            raise ConfigError(f"config field '{name}' must be one of {', '.join(choices)}, "
+                              f"got {getattr(cfg, name)!r}")
+    if not cfg.learning_rate > 0:
+        raise ConfigError(f"config field 'learning_rate' must be > 0, got {cfg.learning_rate!r}")
+    if not 0 < cfg.target_tau <= 1 or not 0 < cfg.actor_ema_tau <= 1:
+        bad = "target_tau" if not 0 < cfg.target_tau <= 1 else "actor_ema_tau"
+        raise ConfigError(f"config field '{bad}' must lie in (0, 1], got {getattr(cfg, bad)!r}")
+    if cfg.actor_dropout >= 1:
+        raise ConfigError(f"config field 'actor_dropout' must be < 1, got {cfg.actor_dropout!r}")
+    if cfg.max_weight < 1:
+        raise ConfigError(f"config field 'max_weight' must be >= 1, got {cfg.max_weight!r}")
+    if not cfg.task:
+        raise ConfigError("config field 'task' must not be empty")
+
+
+# ---- presets --------------------------------------------------------------------------------
+
+PRESETS: dict[str, dict[str, Any]] = {
+    # Exactly Table 2 (../shared/reference/hyperparameters.csv).
+    "paper": {},
+    # Sized by measurement so one HalfCheetah job takes about 15 minutes on a 2-core CPU.
+    "cpu": dict(steps=15_000, actor_batch_size=512, critic_batch_size=256, num_candidates=32,
+                precision="bf16", eval_every=5_000, eval_episodes=10, log_every=500,
+                checkpoint_every=5_000),
+    # Wiring only: runs in seconds, proves nothing about learning.
+    "smoke": dict(steps=100, critic_batch_size=64, actor_batch_size=64, num_candidates=4,
+                  critic_hidden=32, critic_layers=2, actor_hidden=32, actor_blocks=1,
+                  time_dim=8, eval_episodes=2, log_every=20, eval_every=50),
+    # The toy MDPs: critics only, short horizon so the exact fixed point is learned quickly.
+    "toy": dict(gamma=0.9, steps=4_000, critic_batch_size=256, train_actor=False,
+                log_every=500, eval_episodes=1),
+}
+
+
+def make_config(preset: str = "paper", **overrides: Any) -> AegisConfig:
+    """The preset's config with `overrides` applied; unknown names raise ConfigError."""
+    if preset not in PRESETS:
+        raise ConfigError(f"unknown preset '{preset}'; choose one of {', '.join(PRESETS)}")
+    check_keys(overrides)
+    values = {**PRESETS[preset], **overrides}
+    return AegisConfig(**{k: coerce(k, v) for k, v in values.items()})
+
+
+def config_from_dict(values: dict[str, Any]) -> AegisConfig:
+    """Inverse of `AegisConfig.to_dict` (for checkpoints and MLflow params)."""
+    check_keys(values)
+    return AegisConfig(**{k: coerce(k, v) for k, v in values.items()})
+
+
+def check_keys(values: dict[str, Any]) -> None:
+    known = _field_types()
+    for key in values:
+        if key not in known:
+            raise ConfigError(f"unknown config field '{key}'; valid fields: {', '.join(known)}")
+
+
+def coerce(name: str, value: Any) -> Any:
+    """Turn a CLI string, TOML value or JSON value into the field's type."""
+    kind = _field_types()[name]
+    try:
+        if kind is bool:
+            if isinstance(value, str):
+                low = value.strip().lower()
+                if low in ("1", "true", "yes", "on"):
+                    return True
+                if low in ("0", "false", "no", "off"):
+                    return False
+                raise ValueError(value)
+            return value
+        if kind is int:
+            if isinstance(value, bool):
+                raise ValueError(value)
+            if isinstance(value, float) and value.is_integer():
+                return int(value)
+            return int(value) if isinstance(value, str) else value
+        if kind is float:
+            if isinstance(value, bool):
+                raise ValueError(value)
+            return float(value) if isinstance(value, (str, int)) else value
+        if kind == tuple[float, ...]:
+            if isinstance(value, str):
+                value = [v for v in value.replace(",", " ").split() if v]
+            if isinstance(value, (int, float)) and not isinstance(value, bool):
+                value = [value]
+            return tuple(float(v) for v in value)
+    except (TypeError, ValueError):
+        raise ConfigError(f"config field '{name}' must be {_type_name(name)}, got {value!r}") from None
+    return value
+
+
+def field_docs() -> dict[str, str]:
+    """Each field's docstring, read from the class source (attribute docstrings)."""
+    return dict(_field_docs())
+
+
+@cache
+def _field_docs() -> tuple[tuple[str, str], ...]:
+    tree = ast.parse(textwrap.dedent(inspect.getsource(AegisConfig)))
+    body = tree.body[0].body  # type: ignore[attr-defined]
+    docs = []
+    for node, nxt in zip(body, body[1:]):
+        if (isinstance(node, ast.AnnAssign) and isinstance(node.target, ast.Name)
+                and isinstance(nxt, ast.Expr) and isinstance(nxt.value, ast.Constant)):
+            docs.append((node.target.id, " ".join(str(nxt.value.value).split())))
+    return tuple(docs)
+
+
+@cache
+def _field_types() -> dict[str, Any]:
+    hints = typing.get_type_hints(AegisConfig)
+    return {f.name: hints[f.name] for f in fields(AegisConfig)}
+
+
+def _is_instance(value: Any, kind: Any) -> bool:
+    if kind is float:
+        return isinstance(value, (int, float)) and not isinstance(value, bool)
+    if kind is int:
+        return isinstance(value, int) and not isinstance(value, bool)
+    if kind == tuple[float, ...]:
+        return isinstance(value, tuple) and all(_is_instance(v, float) for v in value)
+    return isinstance(value, kind)
+
+
+def _type_name(name: str) -> str:
+    kind = _field_types()[name]
+    return {bool: "a boolean", int: "an integer", float: "a number", str: "a string"}.get(
+        kind, "a list of numbers")
+
+
+__all__ = ["AegisConfig", "PRESETS", "make_config", "config_from_dict", "field_docs"]
