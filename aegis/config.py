@@ -199,8 +199,9 @@ PRESETS: dict[str, dict[str, Any]] = {
                   critic_hidden=32, critic_layers=2, actor_hidden=32, actor_blocks=1,
                   time_dim=8, eval_episodes=2, log_every=20, eval_every=50),
     # The toy MDPs: critics only, short horizon so the exact fixed point is learned quickly.
-    "toy": dict(gamma=0.9, steps=4_000, critic_batch_size=256, train_actor=False,
-                log_every=500, eval_episodes=1),
+    "toy": dict(gamma=0.9, steps=6_000, critic_batch_size=256, critic_hidden=64,
+                critic_layers=2, learning_rate=1e-3, train_actor=False,
+                reward_normalization="none", log_every=500, eval_episodes=1),
 }
 
 

@@ -1,0 +1,244 @@
+"""The AEGIS agent: critics, diffusion policy, and `update(batch)` = Algorithm 1's loop body.
+
+IDQL-Sauté is a switch on the same agent: it trains no feasibility critics, penalizes negative
+remaining budgets instead of V_f(s) > delta, weights every action (no feasibility mask) and picks
+the highest-Q_r candidate. The switch is resolved once, in the constructor.
+
+Documented choices beyond the paper:
+- Q ensembles of `critic_ensemble` members: Q_r takes the min (pessimistic in reward), Q_f the
+  max (pessimistic in cost). The V losses read Polyak-averaged target copies of the Q networks,
+  as IQL does; the Q losses bootstrap from the online V networks.
+- The noise model is trained online and an EMA copy (rate `actor_ema_tau`) samples actions.
+- Actions are scaled to [-1, 1]; the budget enters every network as delta / cap, clipped to
+  [-1, 1] (budgets below -cap carry no extra information: every action is infeasible there).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import copy
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+from torch import nn
+
+from aegis import losses
+from aegis.budget import budget_transition
+from aegis.config import AegisConfig
+from aegis.diffusion import ddpm_sample, noise_actions, vp_beta_schedule
+from aegis.networks import NoiseModel, StateActionValue, StateValue, polyak_update
+from aegis.selection import select_feasible_highest_reward, select_highest_reward
+
+
+@dataclass(frozen=True)
+class AgentSpec:
+    """What the agent must know about its data, fixed when training starts."""
+
+    obs_dim: int
+    act_dim: int
+    action_low: tuple[float, ...]
+    action_high: tuple[float, ...]
+    budget_cap: float
+    """Cap of eq. 2 and upper bound of Q_f: cost_bound / (1 - gamma)."""
+    reward_low: float
+    """Smallest and largest per-step (normalized) reward in the data."""
+    reward_high: float
+    reward_scale: float = 1.0
+    """Rewards were multiplied by this before training (see `reward_normalization`)."""
+
+    def to_dict(self) -> dict:
+        return {k: (list(v) if isinstance(v, tuple) else v) for k, v in self.__dict__.items()}
+
+    @classmethod
+    def from_dict(cls, d: dict) -> AgentSpec:
+        d = dict(d)
+        d["action_low"], d["action_high"] = tuple(d["action_low"]), tuple(d["action_high"])
+        return cls(**d)
+
+
+@dataclass(frozen=True)
+class Batch:
+    """Transitions with normalized actions and rewards, all float32 tensors of B rows."""
+
+    obs: torch.Tensor
+    act: torch.Tensor
+    reward: torch.Tensor
+    cost: torch.Tensor
+    next_obs: torch.Tensor
+    terminal: torch.Tensor
+
+
+class AegisAgent(nn.Module):
+    def __init__(self, cfg: AegisConfig, spec: AgentSpec, device: str | torch.device = "cpu"):
+        super().__init__()
+        self.cfg, self.spec, self.device = cfg, spec, torch.device(device)
+        self.feasibility = cfg.method == "aegis"
+        obs, act, h, layers, k = spec.obs_dim, spec.act_dim, cfg.critic_hidden, cfg.critic_layers, cfg.critic_ensemble
+        if self.feasibility:
+            self.q_f = StateActionValue(obs + act, h, layers, k)
+            self.q_f_target = copy.deepcopy(self.q_f).requires_grad_(False)
+            self.v_f = StateValue(obs, h, layers)
+        self.q_r = StateActionValue(obs + 1 + act, h, layers, k)
+        self.q_r_target = copy.deepcopy(self.q_r).requires_grad_(False)
+        self.v_r = StateValue(obs + 1, h, layers)
+        self.actor = NoiseModel(obs, act, cfg.actor_hidden, cfg.actor_blocks, cfg.actor_dropout, cfg.time_dim)
+        self.actor_ema = copy.deepcopy(self.actor).requires_grad_(False).eval()
+        self.schedule = vp_beta_schedule(cfg.diffusion_steps)
+        self.to(self.device)
+        trained = ["q_r", "v_r"] + (["q_f", "v_f"] if self.feasibility else []) + (["actor"] if cfg.train_actor else [])
+        self.optimizers = {name: torch.optim.Adam(getattr(self, name).parameters(), lr=cfg.learning_rate, foreach=True)
+                           for name in trained}
+        # Range of any discounted sum of augmented rewards: the bound of eq. 19's target.
+        horizon = 1.0 / (1.0 - cfg.gamma)
+        self.q_r_low = (spec.reward_low - cfg.penalty) * horizon
+        self.q_r_high = spec.reward_high * horizon
+        self._low = torch.tensor(spec.action_low, dtype=torch.float32, device=self.device)
+        self._high = torch.tensor(spec.action_high, dtype=torch.float32, device=self.device)
+        self._autocast = (lambda: torch.autocast(self.device.type, dtype=torch.bfloat16)) \
+            if cfg.precision == "bf16" else contextlib.nullcontext
+        self.sample_generator = torch.Generator(device=self.device).manual_seed(cfg.seed)
+
+    # ---- helpers ---------------------------------------------------------------------------
+
+    def budget_code(self, delta: torch.Tensor) -> torch.Tensor:
+        return (delta / self.spec.budget_cap).clamp(-1.0, 1.0).unsqueeze(-1)
+
+    def sample_budgets(self, rows: int) -> torch.Tensor:
+        """delta ~ U(0, 1/(1-gamma)) (Algorithm 1, line 5)."""
+        return torch.rand(rows, device=self.device) * self.spec.budget_cap
+
+    def feasibility_of(self, obs: torch.Tensor, act: torch.Tensor, delta: torch.Tensor) -> torch.Tensor:
+        """The eq. 22/24 mask; all ones for IDQL-Sauté."""
+        if not self.feasibility:
+            return torch.ones_like(delta, dtype=torch.bool)
+        return losses.feasible_action(self.q_f(obs, act).max(0).values, self.v_f(obs), delta)
+
+    def _step(self, name: str, loss: torch.Tensor) -> None:
+        opt = self.optimizers[name]
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+
+    # ---- Algorithm 1 -----------------------------------------------------------------------
+
+    def update(self, critic_batch: Batch, actor_batch: Batch | None = None) -> dict[str, torch.Tensor]:
+        """One iteration of Algorithm 1; returns detached scalar metrics."""
+        metrics: dict[str, torch.Tensor] = {}
+        if self.feasibility:
+            metrics |= self._update_feasibility(critic_batch)
+        metrics |= self._update_reward(critic_batch)
+        if self.cfg.train_actor and actor_batch is not None:
+            metrics |= self._update_actor(actor_batch)
+        self._update_targets()
+        return metrics
+
+    def _update_feasibility(self, b: Batch) -> dict[str, torch.Tensor]:
+        with torch.no_grad():
+            target = losses.feasibility_q_target(b.cost, self.v_f(b.next_obs), self.cfg.gamma,
+                                                 b.terminal, self.spec.budget_cap)
+        q_f = self.q_f(b.obs, b.act)
+        q_loss = losses.feasibility_q_loss(q_f, target, self.cfg.alpha)  # eq. 12
+        self._step("q_f", q_loss)
+        with torch.no_grad():
+            q_f_target = self.q_f_target(b.obs, b.act).max(0).values
+        v_f = self.v_f(b.obs)
+        v_loss = losses.feasibility_value_loss(q_f_target, v_f, self.cfg.tau_f)  # eq. 15
+        self._step("v_f", v_loss)
+        return {"loss/q_f": q_loss.detach(), "loss/v_f": v_loss.detach(),
+                "critic/q_f": q_f.detach().mean(), "critic/v_f": v_f.detach().mean()}
+
+    def _update_reward(self, b: Batch) -> dict[str, torch.Tensor]:
+        delta = self.sample_budgets(len(b.reward))
+        code = self.budget_code(delta)
+        with torch.no_grad():
+            if self.feasibility:
+                reward = losses.augmented_reward(b.reward, self.v_f(b.obs), delta, self.cfg.penalty)
+            else:
+                reward = losses.saute_reward(b.reward, delta, self.cfg.penalty)
+            next_delta = budget_transition(delta, b.cost, self.cfg.gamma, self.spec.budget_cap)
+            target = losses.reward_q_target(reward, self.v_r(b.next_obs, self.budget_code(next_delta)),
+                                            self.cfg.gamma, b.terminal, self.q_r_low, self.q_r_high)
+        q_r = self.q_r(b.obs, code, b.act)
+        q_loss = losses.reward_q_loss(q_r, target)  # eq. 18
+        self._step("q_r", q_loss)
+        with torch.no_grad():
+            q_r_target = self.q_r_target(b.obs, code, b.act).min(0).values
+            feasible = self.feasibility_of(b.obs, b.act, delta)
+        v_r = self.v_r(b.obs, code)
+        v_loss = losses.reward_value_loss(q_r_target, v_r, self.cfg.tau_r, feasible)  # eq. 20
+        self._step("v_r", v_loss)
+        return {"loss/q_r": q_loss.detach(), "loss/v_r": v_loss.detach(),
+                "critic/q_r": q_r.detach().mean(), "critic/v_r": v_r.detach().mean(),
+                "critic/penalty_frac": (reward < b.reward).float().mean()}
+
+    def _update_actor(self, b: Batch) -> dict[str, torch.Tensor]:
+        rows = len(b.reward)
+        delta = self.sample_budgets(rows)  # hindsight budgets (eq. 23's D~)
+        code = self.budget_code(delta)
+        with torch.no_grad():
+            advantage = self.q_r(b.obs, code, b.act).min(0).values - self.v_r(b.obs, code)
+            feasible = self.feasibility_of(b.obs, b.act, delta)
+            weight = losses.denoising_weight(advantage, feasible, self.cfg.beta, self.cfg.max_weight)
+        k = torch.randint(1, self.schedule.steps + 1, (rows,), device=self.device)
+        eps = torch.randn_like(b.act)
+        with self._autocast():
+            eps_pred = self.actor(noise_actions(b.act, k, eps, self.schedule), b.obs, code, k)
+        loss = losses.weighted_denoising_loss(eps, eps_pred.float(), weight)  # eq. 23
+        self._step("actor", loss)
+        return {"loss/actor": loss.detach(),
+                "actor/ess_frac": losses.effective_sample_fraction(weight),
+                "actor/clip_frac": (weight >= self.cfg.max_weight * (1 - 1e-6)).float().mean(),
+                "actor/feasible_frac": feasible.float().mean(),
+                "actor/advantage": advantage.mean()}
+
+    def _update_targets(self) -> None:
+        polyak_update(self.q_r_target, self.q_r, self.cfg.target_tau)
+        if self.feasibility:
+            polyak_update(self.q_f_target, self.q_f, self.cfg.target_tau)
+        if self.cfg.train_actor:
+            polyak_update(self.actor_ema, self.actor, self.cfg.actor_ema_tau)
+
+    # ---- acting (appendix D) --------------------------------------------------------------
+
+    def normalize_actions(self, actions: torch.Tensor) -> torch.Tensor:
+        return 2.0 * (actions - self._low) / (self._high - self._low) - 1.0
+
+    def unnormalize_actions(self, actions: torch.Tensor) -> torch.Tensor:
+        return self._low + (actions + 1.0) * 0.5 * (self._high - self._low)
+
+    @torch.no_grad()
+    def act(self, observations: np.ndarray, budgets: np.ndarray) -> np.ndarray:
+        """One action per row: N candidates from the EMA policy, then appendix D's choice.
+
+        Every candidate of every row goes through each denoising step in one batched pass.
+        """
+        obs = torch.as_tensor(observations, dtype=torch.float32, device=self.device)
+        delta = torch.as_tensor(budgets, dtype=torch.float32, device=self.device)
+        rows, n = obs.shape[0], self.cfg.num_candidates
+        obs_n = obs.repeat_interleave(n, 0)
+        code_n = self.budget_code(delta).repeat_interleave(n, 0)
+        with self._autocast():
+            cand = ddpm_sample(self.actor_ema, obs_n, code_n, self.spec.act_dim, self.schedule,
+                               self.sample_generator).float()
+        q_r = self.q_r(obs_n, code_n, cand).min(0).values.view(rows, n)
+        if self.feasibility:
+            q_f = self.q_f(obs_n, cand).max(0).values.view(rows, n)
+            idx = select_feasible_highest_reward(q_r, q_f, delta)
+        else:
+            idx = select_highest_reward(q_r)
+        chosen = cand.view(rows, n, -1)[torch.arange(rows, device=self.device), idx]
+        return self.unnormalize_actions(chosen).cpu().numpy()
+
+    # ---- checkpoints -----------------------------------------------------------------------
+
+    def full_state(self) -> dict:
+        return {"networks": self.state_dict(),
+                "optimizers": {k: o.state_dict() for k, o in self.optimizers.items()},
+                "sample_generator": self.sample_generator.get_state()}
+
+    def load_full_state(self, state: dict) -> None:
+        self.load_state_dict(state["networks"])
+        for k, o in self.optimizers.items():
+            o.load_state_dict(state["optimizers"][k])
+        self.sample_generator.set_state(state["sample_generator"])

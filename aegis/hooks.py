@@ -1,0 +1,74 @@
+"""Hooks: how evaluation, tracking and tuning attach to the training loop without the loop
+knowing of them.
+
+The trainer calls `after_step` after every update and `on_metrics` whenever metrics are
+published (training losses every `log_every` steps, and whatever a hook publishes, such as
+evaluation results). A hook may raise to stop training (an Optuna pruner does).
+"""
+
+from __future__ import annotations
+
+from typing import TYPE_CHECKING, Protocol
+
+if TYPE_CHECKING:
+    from aegis.trainer import Trainer
+
+
+class Hook:
+    """Base hook: every method is a no-op."""
+
+    def on_train_start(self, trainer: Trainer) -> None: ...
+
+    def after_step(self, trainer: Trainer, step: int) -> None: ...
+
+    def on_metrics(self, trainer: Trainer, step: int, metrics: dict[str, float]) -> None: ...
+
+    def on_train_end(self, trainer: Trainer) -> None: ...
+
+
+class Tracker(Protocol):
+    """What training reports to an experiment store. `aegis.tracking` has an MLflow one; the
+    trainer only ever sees this interface."""
+
+    def log_params(self, params: dict[str, object]) -> None: ...
+
+    def log_metrics(self, metrics: dict[str, float], step: int) -> None: ...
+
+    def log_artifact(self, path: str, artifact_path: str | None = None) -> None: ...
+
+
+class NullTracker:
+    """Records nothing; serves the tests and plain `aegis train`."""
+
+    def log_params(self, params: dict[str, object]) -> None:
+        pass
+
+    def log_metrics(self, metrics: dict[str, float], step: int) -> None:
+        pass
+
+    def log_artifact(self, path: str, artifact_path: str | None = None) -> None:
+        pass
+
+
+class TrackingHook(Hook):
+    """Forwards every published metric to a Tracker."""
+
+    def __init__(self, tracker: Tracker):
+        self.tracker = tracker
+
+    def on_metrics(self, trainer: Trainer, step: int, metrics: dict[str, float]) -> None:
+        self.tracker.log_metrics(metrics, step)
+
+
+class PeriodicHook(Hook):
+    """Calls `fn(trainer)` every `every` steps and at the last step, and publishes what it
+    returns (used for evaluation)."""
+
+    def __init__(self, every: int, fn):
+        self.every, self.fn = every, fn
+
+    def after_step(self, trainer: Trainer, step: int) -> None:
+        if (self.every and step % self.every == 0) or step == trainer.cfg.steps:
+            metrics = self.fn(trainer)
+            if metrics:
+                trainer.publish(step, metrics)

@@ -1,0 +1,120 @@
+"""Networks, built by composition: an ensemble of MLPs under the critic heads, and IDQL's
+LN-ResNet noise model for the diffusion policy (appendix D)."""
+
+from __future__ import annotations
+
+import math
+
+import torch
+from torch import nn
+from torch.nn import functional as F
+
+
+class EnsembleLinear(nn.Module):
+    """K independent linear layers applied in one batched matmul: (K, B, i) -> (K, B, o)."""
+
+    def __init__(self, members: int, in_features: int, out_features: int):
+        super().__init__()
+        self.weight = nn.Parameter(torch.empty(members, in_features, out_features))
+        self.bias = nn.Parameter(torch.empty(members, 1, out_features))
+        bound = 1.0 / math.sqrt(in_features)  # nn.Linear's default initialization
+        nn.init.uniform_(self.weight, -bound, bound)
+        nn.init.uniform_(self.bias, -bound, bound)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return torch.baddbmm(self.bias, x, self.weight)
+
+
+class EnsembleMLP(nn.Module):
+    """K ReLU MLPs with `layers` hidden layers of width `hidden` and a scalar output each."""
+
+    def __init__(self, members: int, in_features: int, hidden: int, layers: int):
+        super().__init__()
+        sizes = [in_features] + [hidden] * layers
+        self.hidden = nn.ModuleList(EnsembleLinear(members, a, b) for a, b in zip(sizes, sizes[1:]))
+        self.out = EnsembleLinear(members, hidden, 1)
+        self.members = members
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """x: (B, in) or (K, B, in) -> (K, B)."""
+        if x.dim() == 2:
+            x = x.unsqueeze(0).expand(self.members, -1, -1)
+        for layer in self.hidden:
+            x = F.relu(layer(x))
+        return self.out(x).squeeze(-1)
+
+
+class StateActionValue(nn.Module):
+    """An ensemble Q(s, [delta,] a) -> (K, B). Q_f takes no budget; Q_r takes the budget code."""
+
+    def __init__(self, in_features: int, hidden: int, layers: int, members: int):
+        super().__init__()
+        self.net = EnsembleMLP(members, in_features, hidden, layers)
+
+    def forward(self, *inputs: torch.Tensor) -> torch.Tensor:
+        return self.net(torch.cat(inputs, dim=-1))
+
+
+class StateValue(nn.Module):
+    """V(s [, delta]) -> (B,)."""
+
+    def __init__(self, in_features: int, hidden: int, layers: int):
+        super().__init__()
+        self.net = EnsembleMLP(1, in_features, hidden, layers)
+
+    def forward(self, *inputs: torch.Tensor) -> torch.Tensor:
+        return self.net(torch.cat(inputs, dim=-1))[0]
+
+
+class FourierFeatures(nn.Module):
+    """Learnable Fourier features of the diffusion step k: [cos(2 pi k W), sin(2 pi k W)]."""
+
+    def __init__(self, dim: int):
+        super().__init__()
+        self.kernel = nn.Parameter(torch.randn(max(dim // 2, 1), 1) * 0.2)
+
+    def forward(self, k: torch.Tensor) -> torch.Tensor:
+        f = 2.0 * math.pi * k.unsqueeze(-1) @ self.kernel.T
+        return torch.cat([torch.cos(f), torch.sin(f)], dim=-1)
+
+
+class LNResNetBlock(nn.Module):
+    """x + Dense(mish(Dense_4x(LayerNorm(dropout(x))))) (IDQL's residual block)."""
+
+    def __init__(self, hidden: int, dropout: float):
+        super().__init__()
+        self.dropout = nn.Dropout(dropout)
+        self.norm = nn.LayerNorm(hidden)
+        self.expand = nn.Linear(hidden, 4 * hidden)
+        self.contract = nn.Linear(4 * hidden, hidden)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return x + self.contract(F.mish(self.expand(self.norm(self.dropout(x)))))
+
+
+class NoiseModel(nn.Module):
+    """mu_phi(a_k, s, delta, k): predicts the noise in a noised action (eq. 23).
+
+    Inputs are concatenated: noised action, state, time encoding, budget encoding (appendix D).
+    """
+
+    def __init__(self, obs_dim: int, act_dim: int, hidden: int = 256, blocks: int = 3,
+                 dropout: float = 0.1, time_dim: int = 64):
+        super().__init__()
+        self.time = nn.Sequential(FourierFeatures(time_dim), nn.Linear(2 * max(time_dim // 2, 1), 2 * time_dim),
+                                  nn.Mish(), nn.Linear(2 * time_dim, 2 * time_dim))
+        self.inp = nn.Linear(act_dim + obs_dim + 2 * time_dim + 1, hidden)
+        self.blocks = nn.Sequential(*(LNResNetBlock(hidden, dropout) for _ in range(blocks)))
+        self.out = nn.Linear(hidden, act_dim)
+
+    def forward(self, noised_action: torch.Tensor, obs: torch.Tensor, budget_code: torch.Tensor,
+                k: torch.Tensor) -> torch.Tensor:
+        x = torch.cat([noised_action, obs, self.time(k.to(obs.dtype)), budget_code], dim=-1)
+        return self.out(F.mish(self.blocks(self.inp(x))))
+
+
+@torch.no_grad()
+def polyak_update(target: nn.Module, source: nn.Module, tau: float) -> None:
+    """target <- (1 - tau) target + tau source."""
+    for t, s in zip(target.parameters(), source.parameters()):
+        t.lerp_(s, tau)

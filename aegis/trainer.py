@@ -1,0 +1,162 @@
+"""The training loop: minibatches in, Algorithm 1's update, hooks out, checkpoints.
+
+The loop knows nothing of evaluation, tracking or tuning; those attach as hooks
+(`aegis.hooks`). A NaN or inf loss stops the run with an error naming the loss and the step.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from aegis.agent import AegisAgent, AgentSpec
+from aegis.checkpoint import load_checkpoint, save_checkpoint
+from aegis.config import AegisConfig, config_from_dict
+from aegis.data.dataset import OfflineDataset
+from aegis.errors import NonFiniteLossError
+from aegis.hooks import Hook
+from aegis.replay import TransitionTensors
+
+
+def make_spec(cfg: AegisConfig, data: OfflineDataset, action_low, action_high,
+              cost_bound: float = 1.0) -> AgentSpec:
+    """Fix the normalization and bounds training uses, from the data and the task.
+
+    Reward normalization 'returns' multiplies rewards by L / (R_max - R_min), L the longest
+    episode and R the undiscounted episode returns (IQL's choice), so the penalty n is in units
+    of an average step's reward. With an unbounded cost (the humanoid energy task) the budget
+    cap is the data's largest cost over 1 - gamma.
+    """
+    scale = 1.0
+    if cfg.reward_normalization == "returns":
+        returns = data.reward_returns()
+        ends = data.episode_ends()
+        longest = int(np.diff(np.concatenate([[0], ends])).max())
+        spread = float(returns.max() - returns.min())
+        scale = longest / spread if spread > 1e-8 else 1.0
+    bound = cost_bound if math.isfinite(cost_bound) else max(float(data.costs.max()), 1e-6)
+    rewards = data.rewards.astype(np.float64) * scale
+    return AgentSpec(obs_dim=data.obs_dim, act_dim=data.act_dim,
+                     action_low=tuple(float(x) for x in np.broadcast_to(action_low, (data.act_dim,))),
+                     action_high=tuple(float(x) for x in np.broadcast_to(action_high, (data.act_dim,))),
+                     budget_cap=bound / (1.0 - cfg.gamma), reward_low=float(rewards.min()),
+                     reward_high=float(rewards.max()), reward_scale=scale)
+
+
+@dataclass
+class TrainResult:
+    step: int
+    seconds: float
+    steps_per_second: float
+    metrics: dict[str, float] = field(default_factory=dict)
+    """The last value of every metric published during the run."""
+
+
+class Trainer:
+    def __init__(self, cfg: AegisConfig, data: OfflineDataset, spec: AgentSpec,
+                 hooks: Sequence[Hook] = (), device: str = "cpu", progress: bool = False,
+                 checkpoint_path: str | Path | None = None):
+        torch.manual_seed(cfg.seed)
+        self.cfg, self.spec, self.hooks = cfg, spec, list(hooks)
+        self.device, self.progress = torch.device(device), progress
+        self.checkpoint_path = Path(checkpoint_path) if checkpoint_path else None
+        self.data = TransitionTensors(data, spec.action_low, spec.action_high, spec.reward_scale,
+                                      self.device)
+        self.agent = AegisAgent(cfg, spec, self.device)
+        self.step = 0
+        self.latest: dict[str, float] = {}
+
+    @classmethod
+    def resume(cls, checkpoint_path: str | Path, data: OfflineDataset, hooks: Sequence[Hook] = (),
+               device: str = "cpu", progress: bool = False) -> Trainer:
+        """Continue a run from its checkpoint; the rest of the run is as if never interrupted."""
+        state = load_checkpoint(checkpoint_path, device)
+        trainer = cls(config_from_dict(state["config"]), data, AgentSpec.from_dict(state["spec"]),
+                      hooks, device, progress, checkpoint_path)
+        trainer.agent.load_full_state(state["agent"])
+        trainer.step = int(state["step"])
+        trainer.latest = dict(state.get("latest", {}))
+        torch.set_rng_state(state["rng"]["torch"])
+        return trainer
+
+    def state(self) -> dict:
+        return {"config": self.cfg.to_dict(), "spec": self.spec.to_dict(), "step": self.step,
+                "agent": self.agent.full_state(), "rng": {"torch": torch.get_rng_state()},
+                "latest": dict(self.latest)}
+
+    def save(self, path: str | Path | None = None) -> Path:
+        target = Path(path) if path else self.checkpoint_path
+        if target is None:
+            raise ValueError("no checkpoint path given")
+        return save_checkpoint(target, self.state())
+
+    def publish(self, step: int, metrics: dict[str, float]) -> None:
+        self.latest.update(metrics)
+        for hook in self.hooks:
+            hook.on_metrics(self, step, metrics)
+
+    def run(self) -> TrainResult:
+        cfg = self.cfg
+        for hook in self.hooks:
+            hook.on_train_start(self)
+        start, first = time.perf_counter(), self.step
+        with _progress(self.progress, cfg.steps, self.step, cfg.task) as advance:
+            while self.step < cfg.steps:
+                self.step += 1
+                critic = self.data.sample(cfg.critic_batch_size)
+                actor = self.data.sample(cfg.actor_batch_size) if cfg.train_actor else None
+                metrics = self.agent.update(critic, actor)
+                _check_finite(metrics, self.step)
+                if self.step % cfg.log_every == 0 or self.step == cfg.steps:
+                    rate = (self.step - first) / max(time.perf_counter() - start, 1e-9)
+                    self.publish(self.step, {**{k: float(v) for k, v in metrics.items()},
+                                             "train/steps_per_second": rate})
+                for hook in self.hooks:
+                    hook.after_step(self, self.step)
+                if self.checkpoint_path and cfg.checkpoint_every and self.step % cfg.checkpoint_every == 0:
+                    self.save()
+                advance()
+        seconds = time.perf_counter() - start
+        if self.checkpoint_path:
+            self.save()
+        for hook in self.hooks:
+            hook.on_train_end(self)
+        done = self.step - first
+        return TrainResult(self.step, seconds, done / seconds if seconds > 0 else 0.0, dict(self.latest))
+
+
+def _check_finite(metrics: dict[str, torch.Tensor], step: int) -> None:
+    names = [k for k in metrics if k.startswith("loss/")]
+    values = torch.stack([metrics[k] for k in names])
+    if not bool(torch.isfinite(values).all()):
+        bad = next(k for k, v in zip(names, values) if not torch.isfinite(v))
+        raise NonFiniteLossError(f"loss '{bad}' became {float(metrics[bad])} at step {step}")
+
+
+class _progress:
+    """A rich progress bar over training steps (a no-op when disabled)."""
+
+    def __init__(self, enabled: bool, total: int, done: int, label: str):
+        self.enabled, self.total, self.done, self.label = enabled, total, done, label
+
+    def __enter__(self):
+        if not self.enabled:
+            return lambda: None
+        from rich.progress import (BarColumn, MofNCompleteColumn, Progress, TextColumn,
+                                   TimeElapsedColumn, TimeRemainingColumn)
+
+        self._bar = Progress(TextColumn("train {task.description}"), BarColumn(), MofNCompleteColumn(),
+                             TimeElapsedColumn(), TimeRemainingColumn())
+        self._bar.start()
+        task = self._bar.add_task(self.label, total=self.total, completed=self.done)
+        return lambda: self._bar.advance(task)
+
+    def __exit__(self, *exc) -> None:
+        if self.enabled:
+            self._bar.stop()
