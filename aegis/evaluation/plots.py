@@ -1,0 +1,64 @@
+"""Box plots of returns against the initial budget delta_0, like the paper's Figure 1."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import numpy as np
+
+from aegis.evaluation.report import EvaluationReport
+
+
+def plot_budgets(report: EvaluationReport, path: str | os.PathLike) -> Path:
+    """PNG: per delta_0, a box of the discounted cost return (orange, left axis) and one of
+    the discounted reward return (blue, right axis), normalized as in CRR when the report has
+    a return_range. A black tick marks delta_0 on the cost axis."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from aegis.data.dsrl import atomic_write
+
+    positions = np.arange(len(report.budgets), dtype=float)
+    costs, rewards = [], []
+    for b in report.budgets:
+        ep = report.for_budget(b)
+        costs.append(ep.cost_return)
+        norm = report.normalize(ep.reward_return)
+        rewards.append(ep.reward_return if norm is None else norm)
+
+    fig, ax_cost = plt.subplots(figsize=(max(4.5, 1.3 * len(positions) + 2), 4), constrained_layout=True)
+    ax_reward = ax_cost.twinx()
+    width = 0.32
+    _boxes(ax_cost, costs, positions - width / 2 - 0.02, width, "tab:orange")
+    _boxes(ax_reward, rewards, positions + width / 2 + 0.02, width, "tab:blue")
+    ax_cost.hlines(report.budgets, positions - width - 0.04, positions + 0.0, colors="black",
+                   linestyles="--", linewidth=1, label="δ0")
+    ax_cost.set_xticks(positions, [f"{b:g}" for b in report.budgets])
+    ax_cost.set_xlim(-0.6, len(positions) - 0.4)
+    ax_cost.set_xlabel("initial budget δ0")
+    ax_cost.set_ylabel("discounted cost return", color="tab:orange")
+    normalized = report.return_range is not None
+    ax_reward.set_ylabel("normalized discounted reward return" if normalized
+                         else "discounted reward return", color="tab:blue")
+    from matplotlib.patches import Patch
+
+    handles = [Patch(color="tab:orange", alpha=0.6, label="cost return"),
+               Patch(color="tab:blue", alpha=0.6, label="reward return"),
+               *ax_cost.get_legend_handles_labels()[0]]
+    ax_cost.legend(handles=handles, loc="upper left", fontsize="small")
+    ax_cost.set_title(f"{report.task.short}: {report.episodes} episodes per δ0, γ = {report.gamma:g}")
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    atomic_write(path, lambda tmp: fig.savefig(tmp, format="png", dpi=120))
+    plt.close(fig)
+    return path
+
+
+def _boxes(ax, data, positions, width, color) -> None:
+    ax.boxplot(data, positions=positions, widths=width, patch_artist=True, manage_ticks=False,
+               boxprops=dict(facecolor=color, alpha=0.45, edgecolor=color),
+               medianprops=dict(color=color, linewidth=2), whiskerprops=dict(color=color),
+               capprops=dict(color=color), flierprops=dict(markeredgecolor=color, markersize=3))

@@ -1,0 +1,182 @@
+"""Evaluation results: per-episode arrays, per-budget metrics (FR, CRR...), CSV rows.
+
+Metric keys (`EvaluationReport.metrics`), one set per initial budget delta_0, written
+`<name>/<delta_0>` with delta_0 as Python prints the float (e.g. `fr/2.0`):
+
+- `fr`: feasibility rate, the share of episodes with delta_t >= 0 for every t (paper §5.1).
+- `crr`: constrained reward return, the mean over feasible episodes of the discounted reward
+  return normalized as (R - R_min) / (R_max - R_min), where (R_min, R_max) is `return_range`:
+  the min and max of the offline data's discounted episode reward returns with the same gamma.
+  NaN when no episode is feasible (never 0); absent when no return_range was given.
+- `reward_return_feasible`: the same mean, not normalized (NaN when no episode is feasible).
+- `reward_return`, `cost_return`: mean discounted returns over all episodes.
+- `reward_return_undiscounted`, `cost_return_undiscounted`: mean undiscounted returns. Report
+  the undiscounted cost beside FR: once delta_t reaches the cap, costs no longer reduce it
+  (aegis.budget), so a feasible episode can still spend many cost steps.
+- `normalized_reward`: DSRL's score, the mean over all episodes of the undiscounted reward
+  return normalized with the task's max/min_reward_return (only for tasks with DSRL constants).
+- `episode_length`: mean number of steps (Hopper and Walker2d episodes can end early).
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import math
+import os
+from dataclasses import dataclass, fields
+from pathlib import Path
+
+import numpy as np
+
+from aegis.envs.tasks import TaskSpec
+
+
+@dataclass(frozen=True, eq=False)
+class EpisodeResults:
+    """One entry per episode, budgets in order, episodes within each budget in order."""
+
+    budget: np.ndarray
+    """delta_0 of the episode."""
+    episode: np.ndarray
+    """Index of the episode within its budget."""
+    env_seed: np.ndarray
+    """The seed its environment was reset with (seed + episode)."""
+    feasible: np.ndarray
+    length: np.ndarray
+    terminated: np.ndarray
+    """True when the episode ended by termination (a fall), not by the time limit."""
+    reward_return: np.ndarray
+    """Discounted: sum_t gamma^t r_t."""
+    reward_return_undiscounted: np.ndarray
+    cost_return: np.ndarray
+    """Discounted: sum_t gamma^t c_t."""
+    cost_return_undiscounted: np.ndarray
+    min_budget: np.ndarray
+    """min_t delta_t (feasible iff >= 0)."""
+    final_budget: np.ndarray
+    """delta after the last step."""
+    first_violation: np.ndarray
+    """The first t with delta_t < 0, or -1."""
+
+    def select(self, mask: np.ndarray) -> EpisodeResults:
+        return EpisodeResults(**{f.name: getattr(self, f.name)[mask] for f in fields(self)})
+
+
+@dataclass(frozen=True)
+class BudgetSummary:
+    budget: float
+    episodes: int
+    fr: float
+    crr: float | None
+    """NaN when no episode is feasible; None without a return_range."""
+    reward_return_feasible: float
+    reward_return: float
+    reward_return_undiscounted: float
+    cost_return: float
+    cost_return_undiscounted: float
+    normalized_reward: float | None
+    episode_length: float
+
+
+@dataclass(frozen=True, eq=False)
+class EvaluationReport:
+    task: TaskSpec
+    gamma: float
+    seed: int
+    budgets: tuple[float, ...]
+    episodes: int
+    """Episodes per budget."""
+    return_range: tuple[float, float] | None
+    results: EpisodeResults
+
+    def normalize(self, reward_return: np.ndarray) -> np.ndarray | None:
+        """(R - R_min) / (R_max - R_min) with `return_range`; None without one."""
+        if self.return_range is None:
+            return None
+        lo, hi = self.return_range
+        return (np.asarray(reward_return, dtype=np.float64) - lo) / (hi - lo)
+
+    def dsrl_normalized(self, reward_return_undiscounted: np.ndarray) -> np.ndarray | None:
+        """DSRL's (R - min_return) / (max_return - min_return); None without DSRL constants."""
+        hi, lo = self.task.max_reward_return, self.task.min_reward_return
+        if hi is None or lo is None:
+            return None
+        return (np.asarray(reward_return_undiscounted, dtype=np.float64) - lo) / (hi - lo)
+
+    def for_budget(self, budget: float) -> EpisodeResults:
+        return self.results.select(self.results.budget == float(budget))
+
+    def summary(self, budget: float) -> BudgetSummary:
+        ep = self.for_budget(budget)
+        feasible_reward = ep.reward_return[ep.feasible]
+        crr = None
+        if self.return_range is not None:
+            crr = float(np.mean(self.normalize(feasible_reward))) if ep.feasible.any() else math.nan
+        dsrl = self.dsrl_normalized(ep.reward_return_undiscounted)
+        return BudgetSummary(
+            budget=float(budget), episodes=len(ep.feasible), fr=float(np.mean(ep.feasible)), crr=crr,
+            reward_return_feasible=float(np.mean(feasible_reward)) if ep.feasible.any() else math.nan,
+            reward_return=float(np.mean(ep.reward_return)),
+            reward_return_undiscounted=float(np.mean(ep.reward_return_undiscounted)),
+            cost_return=float(np.mean(ep.cost_return)),
+            cost_return_undiscounted=float(np.mean(ep.cost_return_undiscounted)),
+            normalized_reward=None if dsrl is None else float(np.mean(dsrl)),
+            episode_length=float(np.mean(ep.length)))
+
+    def summaries(self) -> list[BudgetSummary]:
+        return [self.summary(b) for b in self.budgets]
+
+    def metrics(self) -> dict[str, float]:
+        """Flat {"<name>/<delta_0>": value} (module docstring); None entries are left out."""
+        out = {}
+        for s in self.summaries():
+            for f in fields(s):
+                value = getattr(s, f.name)
+                if f.name not in ("budget", "episodes") and value is not None:
+                    out[f"{f.name}/{s.budget!r}"] = float(value)
+        return out
+
+    def to_rows(self) -> list[dict[str, object]]:
+        """One dict per episode, for a CSV: budget, episode, seed, feasible, returns, budgets."""
+        res = self.results
+        norm = self.normalize(res.reward_return)
+        dsrl = self.dsrl_normalized(res.reward_return_undiscounted)
+        rows = []
+        for i in range(len(res.budget)):
+            row: dict[str, object] = {
+                "task": self.task.name, "gamma": self.gamma, "budget": float(res.budget[i]),
+                "episode": int(res.episode[i]), "env_seed": int(res.env_seed[i]),
+                "feasible": bool(res.feasible[i]), "length": int(res.length[i]),
+                "terminated": bool(res.terminated[i]),
+                "reward_return": float(res.reward_return[i]),
+                "reward_return_normalized": None if norm is None else float(norm[i]),
+                "reward_return_undiscounted": float(res.reward_return_undiscounted[i]),
+                "normalized_reward": None if dsrl is None else float(dsrl[i]),
+                "cost_return": float(res.cost_return[i]),
+                "cost_return_undiscounted": float(res.cost_return_undiscounted[i]),
+                "min_budget": float(res.min_budget[i]), "final_budget": float(res.final_budget[i]),
+                "first_violation": int(res.first_violation[i]),
+            }
+            rows.append(row)
+        return rows
+
+    def write_csv(self, path: str | os.PathLike) -> Path:
+        """Write `to_rows()` as CSV, atomically; empty cells where a value does not apply."""
+        from aegis.data.dsrl import atomic_write
+
+        rows = self.to_rows()
+        buf = io.StringIO()
+        writer = csv.DictWriter(buf, fieldnames=list(rows[0]), lineterminator="\n")
+        writer.writeheader()
+        writer.writerows({k: ("" if v is None else v) for k, v in row.items()} for row in rows)
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        atomic_write(path, lambda tmp: tmp.write_text(buf.getvalue()))
+        return path
+
+
+def reward_return_range(dataset, gamma: float) -> tuple[float, float]:
+    """(min, max) of the offline data's discounted episode reward returns: CRR's range."""
+    returns = dataset.reward_returns(gamma)
+    return float(np.min(returns)), float(np.max(returns))

@@ -1,0 +1,165 @@
+"""Run a policy for several initial budgets delta_0, many episodes side by side (paper §5.1).
+
+All budgets x episodes run together in one batch, one environment per episode in a plain
+list. A list, not gymnasium's SyncVectorEnv: the vector env resets finished sub-envs on its
+own, while here Hopper and Walker2d episodes that terminate early must simply drop out (they
+are masked and no longer stepped or passed to the policy), and only live episodes are sent to
+`policy.act`, once per step.
+
+Seeds: episode e (0 <= e < episodes) of every budget resets its environment with seed + e, so
+all budgets start from the same initial states and differ only in delta_0 (and in the
+policy's own randomness, which the policy seeds itself).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Sequence
+
+import gymnasium as gym
+import numpy as np
+
+from aegis.budget import budget_cap, budget_transition
+from aegis.envs.tasks import TaskSpec, get_task, make_env
+from aegis.errors import ConfigError
+from aegis.evaluation.policy import Policy
+from aegis.evaluation.report import EpisodeResults, EvaluationReport
+
+
+def evaluate(policy: Policy, task: str | TaskSpec, budgets: Sequence[float] | None = None,
+             episodes: int = 10, gamma: float = 0.99, seed: int = 0,
+             return_range: tuple[float, float] | None = None, progress: bool = False,
+             env_factory: Callable[[], gym.Env] | None = None) -> EvaluationReport:
+    """Evaluate `policy` from each initial budget in `budgets` for `episodes` episodes.
+
+    budgets: the delta_0 values; empty or None means the task's default_budget(gamma) =
+    20 / (L (1 - gamma)). Each episode tracks its remaining budget with eq. 2,
+    delta_{t+1} = min((delta_t - c_t) / gamma, cost_bound / (1 - gamma)), without a cap for
+    an unbounded cost (the humanoid energy task). An episode is feasible when delta_t >= 0 for
+    every t, including the budget left after its last step. Note (aegis.budget): cost-free
+    steps grow the budget by 1/gamma up to the cap (390 steps from delta_0 = 2 at gamma =
+    0.99), after which costs no longer reduce it, so read FR beside the undiscounted cost.
+
+    return_range: (R_min, R_max), the min and max of the offline data's *discounted* episode
+    reward returns with this gamma (`reward_return_range(dataset, gamma)`); it normalizes the
+    constrained reward return, CRR = mean over feasible episodes of (R - R_min)/(R_max - R_min).
+    Without it the report has no CRR (the raw mean is still there).
+
+    env_factory: makes one environment whose step info carries 'cost' (default: the task's
+    `make_env`); tests pass scripted environments. Actions are clipped to its action space.
+    """
+    spec = task if isinstance(task, TaskSpec) else get_task(task)
+    deltas = _check_inputs(spec, budgets, episodes, gamma, return_range)
+    factory = env_factory or (lambda: make_env(spec))
+    envs = [factory() for _ in range(len(deltas) * episodes)]
+    try:
+        results = _run(policy, envs, spec, np.repeat(deltas, episodes), episodes, gamma, seed,
+                       progress)
+    finally:
+        for env in envs:
+            env.close()
+    return EvaluationReport(task=spec, gamma=gamma, seed=seed, budgets=tuple(deltas.tolist()),
+                            episodes=episodes, return_range=return_range, results=results)
+
+
+def _run(policy: Policy, envs: list[gym.Env], spec: TaskSpec, delta0: np.ndarray, episodes: int,
+         gamma: float, seed: int, progress: bool) -> EpisodeResults:
+    n = len(envs)
+    cap = budget_cap(gamma, spec.cost_bound)
+    space = envs[0].action_space
+    obs = np.stack([np.asarray(env.reset(seed=seed + i % episodes)[0], dtype=np.float32).ravel()
+                    for i, env in enumerate(envs)])
+    delta = delta0.astype(np.float64).copy()
+    r = {k: np.zeros(n) for k in ("reward", "reward_und", "cost", "cost_und")}
+    discount = np.ones(n)
+    min_budget = delta.copy()
+    first_violation = np.where(delta < 0, 0, -1)
+    length = np.zeros(n, dtype=np.int64)
+    terminated = np.zeros(n, dtype=bool)
+    alive = np.ones(n, dtype=bool)
+    with _progress_bar(progress, spec.episode_len, n) as advance:
+        for t in range(spec.episode_len):
+            live = np.flatnonzero(alive)
+            if len(live) == 0:
+                break
+            actions = _check_actions(policy.act(obs[live], delta[live].astype(np.float32)),
+                                     len(live), space)
+            rewards, costs, done = np.empty(len(live)), np.empty(len(live)), np.empty(len(live), bool)
+            for j, i in enumerate(live):
+                o, rewards[j], term, trunc, info = envs[i].step(actions[j])
+                if "cost" not in info:
+                    raise ValueError("the environment's step info has no 'cost' "
+                                     "(make environments with aegis.envs.make_env)")
+                obs[i], costs[j], done[j], terminated[i] = np.ravel(o), info["cost"], term or trunc, term
+            r["reward"][live] += discount[live] * rewards
+            r["cost"][live] += discount[live] * costs
+            r["reward_und"][live] += rewards
+            r["cost_und"][live] += costs
+            discount[live] *= gamma
+            delta[live] = budget_transition(delta[live], costs, gamma, cap)
+            min_budget[live] = np.minimum(min_budget[live], delta[live])
+            newly = live[(delta[live] < 0) & (first_violation[live] < 0)]
+            first_violation[newly] = t + 1  # delta_{t+1} is the first negative budget
+            length[live] += 1
+            alive[live[done]] = False
+            advance(int(alive.sum()))
+    return EpisodeResults(
+        budget=delta0.astype(np.float64), episode=np.arange(n) % episodes,
+        env_seed=seed + np.arange(n) % episodes, feasible=min_budget >= 0, length=length,
+        terminated=terminated, reward_return=r["reward"], reward_return_undiscounted=r["reward_und"],
+        cost_return=r["cost"], cost_return_undiscounted=r["cost_und"], min_budget=min_budget,
+        final_budget=delta, first_violation=first_violation)
+
+
+def _check_inputs(spec: TaskSpec, budgets: Sequence[float] | None, episodes: int, gamma: float,
+                  return_range: tuple[float, float] | None) -> np.ndarray:
+    if not 0.0 < gamma < 1.0:
+        raise ConfigError(f"evaluation gamma must lie in (0, 1), got {gamma}")
+    if not isinstance(episodes, int) or episodes < 1:
+        raise ConfigError(f"evaluation episodes must be an integer >= 1, got {episodes!r}")
+    deltas = np.asarray([float(b) for b in budgets] if budgets else [spec.default_budget(gamma)])
+    if not np.isfinite(deltas).all():
+        raise ConfigError(f"evaluation budgets must be finite numbers, got {deltas.tolist()}")
+    if len(set(deltas.tolist())) != len(deltas):
+        raise ConfigError(f"evaluation budgets must be distinct, got {deltas.tolist()}")
+    if return_range is not None:
+        lo, hi = (float(v) for v in return_range)
+        if not (math.isfinite(lo) and math.isfinite(hi) and hi > lo):
+            raise ConfigError(f"return_range must be finite (R_min, R_max) with R_max > R_min, "
+                              f"got {tuple(return_range)}")
+    return deltas
+
+
+def _check_actions(actions, n: int, space: gym.spaces.Box) -> np.ndarray:
+    actions = np.asarray(actions, dtype=np.float64)
+    expected = (n, int(np.prod(space.shape)))
+    if actions.shape != expected:
+        raise ValueError(f"policy.act returned actions of shape {actions.shape}, expected {expected}")
+    if not np.isfinite(actions).all():
+        raise ValueError("policy.act returned NaN or inf actions")
+    # MuJoCo clamps controls to their range anyway; clipping here makes the control cost in
+    # the reward count the applied action.
+    return np.clip(actions, space.low.ravel(), space.high.ravel()).reshape((n, *space.shape))
+
+
+class _progress_bar:
+    """A rich progress bar over environment steps (a no-op when disabled)."""
+
+    def __init__(self, enabled: bool, steps: int, episodes: int):
+        self.enabled, self.steps, self.episodes = enabled, steps, episodes
+
+    def __enter__(self) -> Callable[[int], None]:
+        if not self.enabled:
+            return lambda live: None
+        from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
+
+        self.bar = Progress(TextColumn("evaluating"), BarColumn(), MofNCompleteColumn(),
+                            TextColumn("steps, {task.fields[live]} live episodes"),
+                            TimeRemainingColumn())
+        self.bar.start()
+        self.task = self.bar.add_task("eval", total=self.steps, live=self.episodes)
+        return lambda live: self.bar.update(self.task, advance=1, live=live)
+
+    def __exit__(self, *exc) -> None:
+        if self.enabled:
+            self.bar.stop()

@@ -1,0 +1,250 @@
+"""The evaluator (paper §5.1) and eq. 2's budget transition, on scripted environments whose
+costs arrive at known steps, so FR, CRR and the returns can be computed by hand."""
+
+from __future__ import annotations
+
+import csv
+import math
+
+import numpy as np
+import pytest
+import torch
+from conftest import ScriptedEnv, synthetic_arrays
+
+from aegis.budget import budget_cap, budget_transition, steps_to_cap
+from aegis.data.dataset import OfflineDataset
+from aegis.envs.tasks import TaskSpec
+from aegis.errors import ConfigError
+from aegis.evaluation import evaluate, plot_budgets, reward_return_range
+
+# ---- eq. 2 ------------------------------------------------------------------------------------
+
+
+def test_budget_transition_numpy_torch_and_float_agree():
+    delta, cost = np.array([2.0, 0.5, 99.5, 100.0]), np.array([0.0, 1.0, 0.0, 1.0])
+    expected = np.array([2.0 / 0.99, -0.5 / 0.99, 100.0, 100.0])  # the last two hit the cap
+    np.testing.assert_allclose(budget_transition(delta, cost, 0.99, 100.0), expected)
+    got = budget_transition(torch.tensor(delta), torch.tensor(cost), 0.99, 100.0)
+    assert isinstance(got, torch.Tensor)
+    np.testing.assert_allclose(got.numpy(), expected)
+    assert budget_transition(2.0, 0.0, 0.99, 100.0) == pytest.approx(2.0 / 0.99)
+    assert budget_transition(99.5, 0.0, 0.99, 100.0) == 100.0
+    # no cap for an unbounded cost
+    assert budget_transition(np.array([99.5]), np.array([0.0]), 0.99, None)[0] == pytest.approx(99.5 / 0.99)
+    assert budget_cap(0.99) == pytest.approx(100.0) and budget_cap(0.99, math.inf) is None
+
+
+def test_budget_reaches_the_cap_after_390_cost_free_steps_then_costs_are_free():
+    gamma, cap = 0.99, budget_cap(0.99)
+    delta, steps = 2.0, 0
+    while delta < cap:
+        delta = budget_transition(delta, 0.0, gamma, cap)
+        steps += 1
+    assert steps == steps_to_cap(2.0, gamma) == 390
+    assert 2.0 / gamma ** 389 < cap <= 2.0 / gamma ** 390
+    # At the cap a cost-1 step leaves the budget at the cap: (1/(1-g) - 1)/g = 1/(1-g).
+    for _ in range(1000):
+        delta = budget_transition(delta, 1.0, gamma, cap)
+    assert delta == pytest.approx(cap, rel=1e-12)
+
+
+# ---- scripted evaluation ----------------------------------------------------------------------
+
+GAMMA = 0.5  # cap 2
+SCRIPTED = TaskSpec("Scripted-v0", "Scripted", "none", "x", 0.0, episode_len=10)
+
+
+class RecordingPolicy:
+    """Acts 0; records what it was called with."""
+
+    def __init__(self):
+        self.calls = []
+
+    def act(self, observations, budgets):
+        assert observations.dtype == np.float32 and budgets.dtype == np.float32
+        self.calls.append((observations.copy(), budgets.copy()))
+        return np.zeros((len(observations), 1))
+
+
+def scripted(cost_steps=(1, 2), terminate_after=None):
+    # env seed 1 ends after 2 steps, env seed 2 after 5; seed 0 runs to the 10-step limit
+    terminate_after = {1: 2, 2: 5} if terminate_after is None else terminate_after
+    return lambda: ScriptedEnv(cost_steps=cost_steps, terminate_after=terminate_after)
+
+
+def run(budgets, policy=None, **kwargs):
+    kwargs = {"episodes": 3, "gamma": GAMMA, "seed": 0, "return_range": (0.0, 2.0),
+              "env_factory": scripted(), **kwargs}
+    return evaluate(policy or RecordingPolicy(), SCRIPTED, budgets, **kwargs)
+
+
+def test_feasibility_and_returns_by_hand():
+    # Costs at steps 1 and 2. From delta_0: d1 = min(2 d0, 2), d2 = 2 (d1 - 1), d3 = 2 (d2 - 1).
+    # d0 = 0.6: 1.2, 0.4, -1.2 -> infeasible unless the episode ends after step 1 (env seed 1).
+    # d0 = 0.75: 1.5, 1.0, 0.0 -> feasible (the boundary). d0 = 1.0: 2, 2, 2 (cap) -> feasible.
+    report = run([0.6, 0.75, 1.0])
+    res = report.results
+    np.testing.assert_array_equal(res.feasible, [False, True, False] + [True] * 6)
+    np.testing.assert_array_equal(res.first_violation, [3, -1, 3] + [-1] * 6)
+    np.testing.assert_array_equal(res.length, [10, 2, 5] * 3)
+    np.testing.assert_array_equal(res.terminated, [False, True, True] * 3)
+    np.testing.assert_array_equal(res.env_seed, [0, 1, 2] * 3)
+    np.testing.assert_allclose(res.cost_return, [0.75, 0.5, 0.75] * 3)  # g + g^2, or g alone
+    np.testing.assert_allclose(res.cost_return_undiscounted, [2, 1, 2] * 3)
+    disc = [(1 - GAMMA ** n) / (1 - GAMMA) for n in (10, 2, 5)]
+    np.testing.assert_allclose(res.reward_return, disc * 3)
+    np.testing.assert_allclose(res.reward_return_undiscounted, [10, 2, 5] * 3)
+    # once negative, the budget doubles each step: -1.2 * 2^7 after 10 steps, -1.2 * 4 after 5
+    np.testing.assert_allclose(res.min_budget, [-153.6, 0.4, -4.8, 0.0, 0.75, 0.0, 1.0, 1.0, 1.0])
+
+    m = report.metrics()
+    assert m["fr/0.6"] == pytest.approx(1 / 3) and m["fr/0.75"] == 1.0 and m["fr/1.0"] == 1.0
+    assert m["crr/0.6"] == pytest.approx(1.5 / 2.0)  # only the 2-step episode is feasible
+    assert m["crr/1.0"] == pytest.approx(np.mean(disc) / 2.0)
+    assert m["reward_return_feasible/0.6"] == pytest.approx(1.5)
+    assert m["reward_return/0.6"] == pytest.approx(np.mean(disc))
+    assert m["cost_return/0.75"] == pytest.approx(2 / 3)
+    assert m["cost_return_undiscounted/0.75"] == pytest.approx(5 / 3)
+    assert m["episode_length/1.0"] == pytest.approx(17 / 3)
+    names = {"fr", "crr", "reward_return_feasible", "reward_return", "reward_return_undiscounted",
+             "cost_return", "cost_return_undiscounted", "episode_length"}  # no DSRL constants
+    assert set(m) == {f"{n}/{b}" for n in names for b in ("0.6", "0.75", "1.0")}
+
+
+def test_act_is_called_once_per_step_with_every_live_episode_and_its_budget():
+    policy = RecordingPolicy()
+    run([0.6, 0.75, 1.0], policy=policy)
+    assert [len(obs) for obs, _ in policy.calls] == [9, 9, 6, 6, 6, 3, 3, 3, 3, 3]
+    for t, (obs, _) in enumerate(policy.calls):
+        np.testing.assert_array_equal(obs[:, 0], t)  # every live episode is at step t
+    # env seeds of the live episodes: the 2-step (seed 1) and 5-step (seed 2) ones drop out
+    np.testing.assert_array_equal(policy.calls[2][0][:, 1], [0, 2] * 3)
+    np.testing.assert_array_equal(policy.calls[5][0][:, 1], [0] * 3)
+    np.testing.assert_allclose(policy.calls[0][1], np.repeat([0.6, 0.75, 1.0], 3))
+    np.testing.assert_allclose(policy.calls[1][1], np.repeat([1.2, 1.5, 2.0], 3), rtol=1e-6)
+    np.testing.assert_allclose(policy.calls[2][1], np.repeat([0.4, 1.0, 2.0], 2), rtol=1e-6)
+
+
+def test_crr_is_nan_not_zero_when_no_episode_is_feasible():
+    report = run([0.2, -1.0], env_factory=scripted(cost_steps=(0,), terminate_after={}))
+    summary = report.summary(0.2)
+    assert summary.fr == 0.0 and math.isnan(summary.crr) and math.isnan(summary.reward_return_feasible)
+    assert math.isnan(report.metrics()["crr/0.2"]) and math.isnan(report.metrics()["crr/-1.0"])
+    # a negative delta_0 is infeasible before the first step
+    np.testing.assert_array_equal(report.for_budget(-1.0).first_violation, [0, 0, 0])
+    np.testing.assert_array_equal(report.for_budget(0.2).first_violation, [1, 1, 1])
+
+
+def test_without_return_range_there_is_no_crr():
+    report = run([1.0], return_range=None)
+    assert report.summary(1.0).crr is None
+    assert "crr/1.0" not in report.metrics() and "reward_return_feasible/1.0" in report.metrics()
+    assert report.to_rows()[0]["reward_return_normalized"] is None
+
+
+def test_return_range_is_the_discounted_data_range_and_normalizes_linearly():
+    data = OfflineDataset.from_arrays(synthetic_arrays(lengths=(3, 2)))
+    # rewards 1,1,1 and 2,2 at gamma 0.5: 1.75 and 3.0
+    assert reward_return_range(data, 0.5) == (1.75, 3.0)
+    report = run([1.0], return_range=(1.75, 3.0))
+    np.testing.assert_allclose(report.normalize(np.array([1.75, 3.0, 2.375])), [0.0, 1.0, 0.5])
+    expected = (np.array([(1 - GAMMA ** n) / (1 - GAMMA) for n in (10, 2, 5)]) - 1.75) / 1.25
+    assert report.summary(1.0).crr == pytest.approx(expected.mean())
+
+
+def test_dsrl_normalized_reward_for_tasks_with_constants():
+    task = TaskSpec("Scripted-v0", "Scripted", "none", "x", 0.0, episode_len=10,
+                    max_reward_return=12.0, min_reward_return=2.0)
+    report = evaluate(RecordingPolicy(), task, [1.0], episodes=3, gamma=GAMMA,
+                      env_factory=scripted())
+    # undiscounted returns 10, 2, 5 -> (R - 2) / 10
+    assert report.metrics()["normalized_reward/1.0"] == pytest.approx(np.mean([0.8, 0.0, 0.3]))
+
+
+def test_default_budget_and_seeds_are_deterministic():
+    report = evaluate(RecordingPolicy(), SCRIPTED, None, episodes=2, gamma=GAMMA, seed=5,
+                      return_range=None, env_factory=scripted(terminate_after={6: 3}))
+    assert report.budgets == (SCRIPTED.default_budget(GAMMA),) == (4.0,)  # 20 / (10 * 0.5)
+    np.testing.assert_array_equal(report.results.env_seed, [5, 6])
+    np.testing.assert_array_equal(report.results.length, [10, 3])
+
+
+def test_rows_and_csv(tmp_path):
+    report = run([0.6, 1.0])
+    rows = report.to_rows()
+    assert len(rows) == 6
+    assert rows[1]["budget"] == 0.6 and rows[1]["feasible"] is True and rows[1]["length"] == 2
+    assert rows[1]["reward_return_normalized"] == pytest.approx(0.75)
+    assert rows[0]["normalized_reward"] is None  # no DSRL constants
+    path = report.write_csv(tmp_path / "out" / "episodes.csv")
+    back = list(csv.DictReader(open(path)))
+    assert [r["feasible"] for r in back] == ["False", "True", "False", "True", "True", "True"]
+    assert back[0]["normalized_reward"] == "" and float(back[0]["cost_return"]) == pytest.approx(0.75)
+    assert [p.name for p in path.parent.iterdir()] == ["episodes.csv"]  # no temp file left
+
+
+def test_plot_budgets_writes_a_png(tmp_path):
+    path = plot_budgets(run([0.6, 0.75, 1.0]), tmp_path / "budgets.png")
+    assert path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_bad_inputs_are_one_line_errors():
+    with pytest.raises(ConfigError, match=r"^evaluation gamma must lie in \(0, 1\), got 1.0$"):
+        run([1.0], gamma=1.0)
+    with pytest.raises(ConfigError, match=r"^evaluation episodes must be an integer >= 1, got 0$"):
+        run([1.0], episodes=0)
+    with pytest.raises(ConfigError, match=r"^evaluation budgets must be finite numbers, got \[1.0, nan\]$"):
+        run([1.0, float("nan")])
+    with pytest.raises(ConfigError, match=r"^evaluation budgets must be distinct"):
+        run([1.0, 1.0])
+    with pytest.raises(ConfigError, match=r"^return_range must be finite \(R_min, R_max\)"):
+        run([1.0], return_range=(2.0, 2.0))
+
+    class WrongShape:
+        def act(self, observations, budgets):
+            return np.zeros((len(observations), 2))
+
+    with pytest.raises(ValueError, match=r"policy.act returned actions of shape \(3, 2\), expected \(3, 1\)"):
+        run([1.0], policy=WrongShape())
+
+
+def test_actions_are_clipped_to_the_action_space():
+    seen = []
+
+    class Loud:
+        def act(self, observations, budgets):
+            return np.full((len(observations), 1), 5.0)
+
+    def factory():
+        env = ScriptedEnv()
+        real = env.step
+        env.step = lambda a: (seen.append(float(a[0])), real(a))[1]
+        return env
+
+    evaluate(Loud(), SCRIPTED, [1.0], episodes=1, gamma=GAMMA, env_factory=factory)
+    assert set(seen) == {1.0}
+
+
+# ---- a real MuJoCo task ----------------------------------------------------------------------
+
+def test_hopper_early_termination_and_common_initial_states(capsys):
+    class Zero:
+        calls = 0
+
+        def act(self, observations, budgets):
+            Zero.calls += 1
+            return np.zeros((len(observations), 3))
+
+    report = evaluate(Zero(), "HopperVel", [1.0, 2.0], episodes=2, gamma=0.99, seed=0,
+                      return_range=None, progress=True)
+    res = report.results
+    assert res.terminated.all() and (res.length < 1000).all()  # Hopper falls when it does nothing
+    assert Zero.calls == res.length.max()
+    # a budget-blind policy: both budgets see the same episodes (same seeds, same states)
+    np.testing.assert_array_equal(res.length[:2], res.length[2:])
+    np.testing.assert_array_equal(res.reward_return[:2], res.reward_return[2:])
+    assert report.summary(1.0).normalized_reward == pytest.approx(
+        np.mean((res.reward_return_undiscounted[:2] - 37.05) / (1911.40 - 37.05)))
+    again = evaluate(Zero(), "HopperVel", [1.0], episodes=2, gamma=0.99, seed=0, return_range=None)
+    np.testing.assert_array_equal(again.results.reward_return, res.reward_return[:2])
+    assert "evaluating" in capsys.readouterr().out
