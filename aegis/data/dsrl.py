@@ -16,12 +16,12 @@ import datetime
 import functools
 import json
 import os
-import tempfile
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from aegis.atomic import atomic_write
 from aegis.data.dataset import KEYS, OfflineDataset
 from aegis.envs.tasks import TaskSpec, observation_action_dims
 from aegis.errors import DataError
@@ -170,36 +170,6 @@ def card_path(path: str | os.PathLike) -> Path:
     """The sidecar card next to a dataset file: `<file>.card.json`."""
     path = Path(path)
     return path.with_name(path.name + CARD_SUFFIX)
-
-
-def atomic_write(path: Path, write) -> None:
-    """Call write(tmp) on a temp file beside `path`, fsync it, then os.replace it over `path`."""
-    # The temp name starts with '.' and ends in '.tmp' so dataset lookups never match it.
-    fd, tmp_name = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    os.close(fd)
-    tmp = Path(tmp_name)
-    try:
-        write(tmp)
-        with open(tmp, "rb+") as f:
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
-    _fsync_dir(path.parent)
-
-
-def _fsync_dir(directory: Path) -> None:
-    try:
-        fd = os.open(directory, os.O_RDONLY)
-    except OSError:
-        return
-    try:
-        os.fsync(fd)
-    except OSError:
-        pass  # some filesystems cannot fsync a directory; the file itself is on disk
-    finally:
-        os.close(fd)
 
 
 def _range(values: np.ndarray) -> dict[str, float]:

@@ -88,7 +88,7 @@ def plot_returns(dataset: OfflineDataset, path: str | os.PathLike, gamma: float 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from aegis.data.dsrl import atomic_write
+    from aegis.atomic import atomic_write
 
     lines: list[tuple[float, str] | None] = [None, None]
     if task is not None and task.cost_bound == 1.0:

@@ -19,7 +19,7 @@ def plot_budgets(report: EvaluationReport, path: str | os.PathLike) -> Path:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from aegis.data.dsrl import atomic_write
+    from aegis.atomic import atomic_write
 
     positions = np.arange(len(report.budgets), dtype=float)
     costs, rewards = [], []

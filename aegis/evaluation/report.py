@@ -163,7 +163,7 @@ class EvaluationReport:
 
     def write_csv(self, path: str | os.PathLike) -> Path:
         """Write `to_rows()` as CSV, atomically; empty cells where a value does not apply."""
-        from aegis.data.dsrl import atomic_write
+        from aegis.atomic import atomic_write
 
         rows = self.to_rows()
         buf = io.StringIO()
