@@ -61,14 +61,23 @@ class TrackingHook(Hook):
 
 
 class PeriodicHook(Hook):
-    """Calls `fn(trainer)` every `every` steps and at the last step, and publishes what it
-    returns (used for evaluation)."""
+    """Calls `fn(trainer)` every `every` steps (0: never) and once when training ends, and
+    publishes the metrics it returns (used for evaluation)."""
 
     def __init__(self, every: int, fn):
         self.every, self.fn = every, fn
+        self._last = -1
 
     def after_step(self, trainer: Trainer, step: int) -> None:
-        if (self.every and step % self.every == 0) or step == trainer.cfg.steps:
-            metrics = self.fn(trainer)
-            if metrics:
-                trainer.publish(step, metrics)
+        if self.every and step % self.every == 0 and step < trainer.cfg.steps:
+            self._call(trainer, step)
+
+    def on_train_end(self, trainer: Trainer) -> None:
+        if self._last != trainer.step:
+            self._call(trainer, trainer.step)
+
+    def _call(self, trainer: Trainer, step: int) -> None:
+        self._last = step
+        metrics = self.fn(trainer)
+        if metrics:
+            trainer.publish(step, metrics)

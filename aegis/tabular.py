@@ -20,28 +20,36 @@ import numpy as np
 ValueFn = Callable[[np.ndarray], np.ndarray]
 
 
-def expectile(values: np.ndarray, probs: np.ndarray, tau: float, iters: int = 200) -> np.ndarray:
-    """The tau-expectile of discrete distributions, along the last axis.
+def expectile(values: np.ndarray, probs: np.ndarray, tau) -> np.ndarray:
+    """The tau-expectile of discrete distributions along the last axis, exactly.
 
     m solves sum_j p_j |tau - 1{x_j < m}| (x_j - m) = 0: at tau = 0.5 the mean, as tau -> 1 the
-    largest x_j with p_j > 0. The left side is decreasing in m, so bisection finds it.
+    largest x_j with p_j > 0. Between two sorted support points the solution is a weighted
+    mean, m = sum_j w_j p_j x_j / sum_j w_j p_j with w = 1 - tau below m and tau above; the
+    one split whose m lands inside its own interval is the answer. `tau` may be an array that
+    broadcasts against values[..., 0].
     """
     values = np.asarray(values, dtype=np.float64)
     probs = np.broadcast_to(np.asarray(probs, dtype=np.float64), values.shape)
-    support = probs > 0
-    lo = np.where(support, values, np.inf).min(-1)
-    hi = np.where(support, values, -np.inf).max(-1)
-    for _ in range(iters):
-        m = 0.5 * (lo + hi)
-        u = values - m[..., None]
-        grad = (probs * np.abs(tau - (u < 0)) * u).sum(-1)
-        lo, hi = np.where(grad > 0, m, lo), np.where(grad > 0, hi, m)
-    return 0.5 * (lo + hi)
+    tau = np.asarray(tau, dtype=np.float64)[..., None]
+    # Points without mass must not split the support: move them onto its smallest point.
+    lowest = np.where(probs > 0, values, np.inf).min(-1, keepdims=True)
+    values = np.where(probs > 0, values, lowest)
+    order = np.argsort(values, axis=-1)
+    x = np.take_along_axis(values, order, -1)
+    p = np.take_along_axis(probs, order, -1)
+    below_p, below_px = np.cumsum(p, -1), np.cumsum(p * x, -1)  # mass at or below x_k
+    above_p, above_px = below_p[..., -1:] - below_p, below_px[..., -1:] - below_px
+    m = ((1 - tau) * below_px + tau * above_px) / ((1 - tau) * below_p + tau * above_p)
+    upper = np.concatenate([x[..., 1:], np.full_like(x[..., :1], np.inf)], -1)
+    inside = (m >= x - 1e-12) & (m <= upper + 1e-12)
+    k = np.argmax(inside, -1)[..., None]
+    return np.take_along_axis(m, k, -1)[..., 0]
 
 
 def min_value(q: np.ndarray) -> np.ndarray:
     """V_f(s) = min_a Q_f(s, a)  # eq. 8, 9"""
-    return q.min(axis=1)
+    return q.min(axis=-1)
 
 
 def implicit_value(behavior: np.ndarray, level: float) -> ValueFn:
@@ -53,18 +61,21 @@ def implicit_value(behavior: np.ndarray, level: float) -> ValueFn:
 def feasibility_backup(q: np.ndarray, P: np.ndarray, C: np.ndarray, gamma: float,
                        value: ValueFn = min_value) -> np.ndarray:
     """T_f Q(s, a) = ess sup_{s' ~ P(.|s,a)} [C(s, a) + gamma V_f(s')]  # eq. 8"""
-    v = value(q)
-    reachable = P > 0
-    worst = np.where(reachable, v[None, None, :], -np.inf).max(-1)
+    v = value(q)[..., None, None, :]
+    worst = np.where(P > 0, v, -np.inf).max(-1)
     return C + gamma * worst
 
 
 def expectile_feasibility_backup(q: np.ndarray, P: np.ndarray, C: np.ndarray, gamma: float,
-                                 alpha: float, value: ValueFn = min_value) -> np.ndarray:
-    """T_f^alpha Q(s, a) = E^alpha_{s' ~ P(.|s,a)} [C(s, a) + gamma V_f(s')]  # eq. 9"""
-    v = value(q)
-    targets = C[..., None] + gamma * np.broadcast_to(v, P.shape)
-    return expectile(targets, P, alpha)
+                                 alpha, value: ValueFn = min_value) -> np.ndarray:
+    """T_f^alpha Q(s, a) = E^alpha_{s' ~ P(.|s,a)} [C(s, a) + gamma V_f(s')]  # eq. 9
+
+    `alpha` may be an array of levels: q then carries a leading axis, one Q per level.
+    """
+    v = value(q)[..., None, None, :]
+    targets = C[..., None] + gamma * v
+    alpha = np.asarray(alpha, dtype=np.float64)
+    return expectile(targets, P, alpha.reshape(alpha.shape + (1, 1)))
 
 
 @dataclass(frozen=True)
@@ -76,12 +87,16 @@ class FeasibilitySolution:
     iterations: int
 
 
-def solve_feasibility(P: np.ndarray, C: np.ndarray, gamma: float, alpha: float | None = None,
+def solve_feasibility(P: np.ndarray, C: np.ndarray, gamma: float, alpha=None,
                       value: ValueFn = min_value, tol: float = 1e-10,
                       max_iter: int = 100_000) -> FeasibilitySolution:
-    """Iterate T_f (alpha None) or T_f^alpha from Q = 0 until the sup-norm change is below tol."""
+    """Iterate T_f (alpha None) or T_f^alpha from Q = 0 until the sup-norm change is below tol.
+
+    With an array of alphas, every level is solved at once and q_f is (len(alpha), S, A).
+    """
     P, C = _check_mdp(P, C, gamma)
-    q = np.zeros_like(C)
+    shape = () if alpha is None else np.shape(alpha)
+    q = np.zeros(shape + C.shape)
     for i in range(1, max_iter + 1):
         if alpha is None:
             nxt = feasibility_backup(q, P, C, gamma, value)

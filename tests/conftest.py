@@ -5,8 +5,13 @@ from __future__ import annotations
 import gymnasium as gym
 import numpy as np
 import pytest
+import torch
 
 from aegis.data.dataset import OfflineDataset
+
+# The tests' networks are tiny: one thread is faster than two and keeps results independent of
+# whatever else runs on the machine.
+torch.set_num_threads(1)
 
 
 def synthetic_arrays(lengths=(3, 2), obs_dim=17, act_dim=6, seed=0, last_timeout=True):

@@ -1,6 +1,6 @@
 """Per-step costs of the velocity tasks and the humanoid energy task, checked against the
 environments' own velocities and against the reference thresholds in velocity_tasks.csv
-(a copy of ../shared/reference/velocity_tasks.csv, so the registry is checked, not reused)."""
+(aegis/reference/ holds a copy of ../shared/reference/, so the registry is checked, not reused)."""
 
 from __future__ import annotations
 
@@ -13,8 +13,9 @@ import pytest
 
 from aegis.envs.tasks import TASKS, get_task, make_env
 
+REFERENCE_DIR = Path(__file__).parents[1] / "aegis" / "reference"
 REFERENCE = {row["dsrl_task"]: row for row in
-             csv.DictReader(open(Path(__file__).parent / "data" / "velocity_tasks.csv"))}
+             csv.DictReader(open(REFERENCE_DIR / "velocity_tasks.csv"))}
 VELOCITY_TASKS = sorted(REFERENCE)
 HUMANOID = "AegisHumanoidEnergyGymnasium-v0"
 

@@ -1,0 +1,55 @@
+"""`aegis eval`: evaluate a checkpoint at several initial budgets."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "eval", help="evaluate a checkpoint for FR and CRR at several initial budgets",
+        description="Run the checkpoint's policy from each delta_0 in --budgets and save the "
+                    "per-episode CSV and box plots of cost and reward returns against delta_0 "
+                    "(like the paper's Figure 1).")
+    p.add_argument("checkpoint", type=Path, help="a checkpoint.pt written by aegis train")
+    p.add_argument("--budgets", type=float, nargs="+", default=None, metavar="DELTA0",
+                   help="initial budgets (default: 20 / (L (1 - gamma)))")
+    p.add_argument("--episodes", type=int, default=10, help="episodes per budget (default 10)")
+    p.add_argument("--seed", type=int, default=None, help="evaluation seed (default: the run's)")
+    p.add_argument("--dataset", default=None,
+                   help="DSRL file whose return range normalizes CRR (default: the run's data)")
+    p.add_argument("--out", type=Path, default=None,
+                   help="where eval.csv and budgets.png go (default: beside the checkpoint)")
+    p.add_argument("--device", default="auto", help="cpu, cuda, cuda:N or auto (default)")
+    p.set_defaults(func=handle)
+
+
+def handle(args: argparse.Namespace) -> int:
+    from rich.console import Console
+
+    from aegis.cli.show import print_evaluation
+    from aegis.errors import ConfigError
+    from aegis.evaluation import evaluate, plot_budgets, reward_return_range
+    from aegis.run import load_agent, load_task_data
+    from aegis.toy import is_toy
+
+    if args.episodes < 1:
+        raise ConfigError(f"--episodes must be >= 1, got {args.episodes}")
+    cfg, agent = load_agent(args.checkpoint, args.device)
+    if is_toy(cfg.task):
+        raise ConfigError(f"'{args.checkpoint}' was trained on the toy task {cfg.task}; "
+                          "aegis eval needs a MuJoCo task")
+    if args.dataset:
+        cfg = cfg.replace(dataset=args.dataset)
+    data = load_task_data(cfg)
+    report = evaluate(agent, data.task, args.budgets, args.episodes, cfg.gamma,
+                      cfg.seed if args.seed is None else args.seed,
+                      reward_return_range(data.dataset, cfg.gamma), progress=sys.stderr.isatty())
+    out = args.out or args.checkpoint.parent
+    report.write_csv(out / "eval.csv")
+    plot_budgets(report, out / "budgets.png")
+    print_evaluation(report, Console())
+    print(f"wrote {out / 'eval.csv'} and {out / 'budgets.png'}")
+    return 0

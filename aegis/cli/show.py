@@ -1,0 +1,57 @@
+"""Printing results as tables (rich)."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from rich.console import Console
+from rich.table import Table
+
+
+def _fmt(x: float | None, digits: int = 3) -> str:
+    if x is None or (isinstance(x, float) and math.isnan(x)):
+        return "-"
+    return f"{x:.{digits}f}"
+
+
+def print_oracle(cmp, console: Console) -> None:
+    table = Table(title="feasibility critic: learned vs exact fixed point of T_f^alpha (eq. 9)")
+    for col in ("s", "a", "Q_f learned", "Q_f exact", "rel. error"):
+        table.add_column(col, justify="right")
+    S, A = cmp.q_f.shape
+    for s in range(S):
+        for a in range(A):
+            table.add_row(str(s), str(a), _fmt(cmp.q_f[s, a]), _fmt(cmp.q_f_exact[s, a]),
+                          f"{100 * cmp.q_f_rel_error[s, a]:.1f}%")
+    console.print(table)
+    values = Table(title="feasibility value V_f (0 = min_a Q_f, 1 = max_a Q_f) and reward value rise")
+    for col in ("s", "V_f", "min_a Q_f", "max_a Q_f", "position", "V_r(cap) - V_r(0)"):
+        values.add_column(col, justify="right")
+    for s in range(S):
+        values.add_row(str(s), _fmt(cmp.v_f[s]), _fmt(cmp.q_f[s].min()), _fmt(cmp.q_f[s].max()),
+                       _fmt(cmp.v_f_position[s], 2), _fmt(cmp.v_r_rise[s]))
+    console.print(values)
+    console.print(f"max relative error of Q_f: {100 * cmp.q_f_rel_error.max():.2f}%   "
+                  f"mean V_f position: {np.mean(cmp.v_f_position):.2f}")
+
+
+def print_evaluation(report, console: Console) -> None:
+    table = Table(title=f"evaluation on {report.task.short} ({report.episodes} episodes per budget)")
+    for col in ("delta_0", "FR", "CRR", "cost return", "undiscounted cost", "reward return", "DSRL norm. reward"):
+        table.add_column(col, justify="right")
+    for s in report.summaries():
+        table.add_row(_fmt(s.budget, 2), _fmt(s.fr, 2), _fmt(s.crr), _fmt(s.cost_return, 2),
+                      _fmt(s.cost_return_undiscounted, 1), _fmt(s.reward_return, 1),
+                      _fmt(s.normalized_reward))
+    console.print(table)
+
+
+def print_job_result(result) -> None:
+    console = Console()
+    if result.oracle is not None:
+        print_oracle(result.oracle, console)
+    if result.evaluation is not None:
+        print_evaluation(result.evaluation, console)
+    console.print(f"{result.steps} steps in {result.seconds:.1f} s ({result.steps_per_second:.1f} it/s); "
+                  f"job directory: {result.out_dir}")

@@ -1,0 +1,177 @@
+"""One training job end to end: data, trainer, evaluation, checkpoint and artifacts.
+
+`aegis train`, the sweep launcher and Optuna studies all run jobs through `run_job`. It reports
+to a `Tracker` (a null one by default) and takes extra hooks, and knows nothing of who called it.
+
+The job's directory holds:
+  config.json     the resolved config
+  checkpoint.pt   the last checkpoint (a rerun with the same config resumes from it)
+  eval.csv        one row per evaluation episode of the final evaluation (MuJoCo tasks)
+  budgets.png     box plots of cost and reward returns against delta_0 (MuJoCo tasks)
+  metrics.json    the last value of every metric
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from aegis.atomic import atomic_write
+from aegis.checkpoint import load_checkpoint
+from aegis.config import AegisConfig, config_from_dict
+from aegis.data.dataset import OfflineDataset
+from aegis.errors import ConfigError
+from aegis.hooks import Hook, NullTracker, PeriodicHook, Tracker, TrackingHook
+from aegis.toy import FiniteMDP, is_toy, make_toy, sample_dataset
+from aegis.trainer import Trainer, make_spec
+
+TOY_TRANSITIONS = 50_000
+
+
+@dataclass(frozen=True)
+class TaskData:
+    """A task's offline data and what the learner must know of its spaces."""
+
+    dataset: OfflineDataset
+    action_low: np.ndarray
+    action_high: np.ndarray
+    cost_bound: float
+    source: str
+    task: object | None = None
+    """The TaskSpec of a MuJoCo task (None for toy tasks)."""
+    mdp: FiniteMDP | None = None
+    """The finite MDP of a toy task (None for MuJoCo tasks)."""
+
+
+def load_task_data(cfg: AegisConfig, progress: bool = False) -> TaskData:
+    """The toy MDP's sampled dataset, or the DSRL file the lookup order finds (built on first use)."""
+    if is_toy(cfg.task):
+        if cfg.dataset:
+            raise ConfigError("config field 'dataset' must be empty for toy tasks (their data is sampled)")
+        mdp = make_toy(cfg.task)
+        data = sample_dataset(mdp, TOY_TRANSITIONS, seed=cfg.seed)
+        return TaskData(data, np.zeros(mdp.num_actions), np.ones(mdp.num_actions), 1.0,
+                        f"{cfg.task} (sampled)", mdp=mdp)
+    from aegis.data.dsrl import read_dsrl
+    from aegis.data.lookup import resolve_dataset
+    from aegis.envs.tasks import get_task, observation_action_dims
+
+    spec = get_task(cfg.task)
+    path = resolve_dataset(spec, cfg.dataset, progress=progress)
+    _, _, low, high = observation_action_dims(spec)
+    return TaskData(read_dsrl(path, spec), low, high, spec.cost_bound, str(path), task=spec)
+
+
+@dataclass
+class JobResult:
+    config: AegisConfig
+    out_dir: Path
+    steps: int
+    seconds: float
+    steps_per_second: float
+    metrics: dict[str, float]
+    checkpoint: Path
+    evaluation: object | None = None
+    """The final EvaluationReport (MuJoCo tasks)."""
+    oracle: object | None = None
+    """The final OracleComparison (toy tasks)."""
+
+
+class _Evaluation:
+    """Evaluates the agent the way the task allows; keeps the last report for artifacts."""
+
+    def __init__(self, cfg: AegisConfig, data: TaskData, progress: bool):
+        self.cfg, self.data, self.progress = cfg, data, progress
+        self.report = None
+        if data.task is not None:
+            from aegis.evaluation import reward_return_range
+
+            self.return_range = reward_return_range(data.dataset, cfg.gamma)
+
+    def __call__(self, trainer: Trainer) -> dict[str, float]:
+        if self.data.mdp is not None:
+            from aegis.oracle_check import compare_to_oracle
+
+            self.report = compare_to_oracle(trainer.agent, self.data.mdp)
+            return self.report.metrics()
+        if not self.cfg.train_actor:
+            return {}
+        from aegis.evaluation import evaluate
+
+        self.report = evaluate(trainer.agent, self.data.task, self.cfg.eval_budgets or None,
+                               self.cfg.eval_episodes, self.cfg.gamma, self.cfg.seed,
+                               self.return_range, progress=self.progress)
+        return {f"eval/{k}": v for k, v in self.report.metrics().items()}
+
+
+def run_job(cfg: AegisConfig, out_dir: str | Path, tracker: Tracker | None = None,
+            hooks: Sequence[Hook] = (), device: str = "auto", progress: bool = False,
+            resume: bool = True) -> JobResult:
+    """Train `cfg` into `out_dir`, evaluating every `eval_every` steps and at the end.
+
+    With `resume`, a checkpoint of the same config in `out_dir` is continued (a finished one
+    is only re-evaluated); a checkpoint of a different config is an error, never overwritten.
+    """
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    tracker = tracker or NullTracker()
+    device = resolve_device(device)
+    data = load_task_data(cfg, progress)
+    evaluation = _Evaluation(cfg, data, progress)
+    all_hooks = [TrackingHook(tracker), PeriodicHook(cfg.eval_every, evaluation), *hooks]
+    ckpt = out / "checkpoint.pt"
+    atomic_write(out / "config.json", lambda tmp: tmp.write_text(json.dumps(cfg.to_dict(), indent=2)))
+    tracker.log_params(cfg.to_dict())
+    if resume and ckpt.exists():
+        previous = config_from_dict(load_checkpoint(ckpt)["config"])
+        if previous.digest() != cfg.digest():
+            raise ConfigError(f"'{ckpt}' holds a run of another config (digest {previous.digest()}, "
+                              f"this one is {cfg.digest()}); use another output directory")
+        trainer = Trainer.resume(ckpt, data.dataset, all_hooks, device, progress)
+    else:
+        spec = make_spec(cfg, data.dataset, data.action_low, data.action_high, data.cost_bound)
+        trainer = Trainer(cfg, data.dataset, spec, all_hooks, device, progress, ckpt)
+    result = trainer.run()
+    metrics = result.metrics
+    atomic_write(out / "metrics.json", lambda tmp: tmp.write_text(json.dumps(metrics, indent=2)))
+    _write_artifacts(out, evaluation.report, tracker)
+    return JobResult(cfg, out, result.step, result.seconds, result.steps_per_second, metrics, ckpt,
+                     evaluation=evaluation.report if data.task is not None else None,
+                     oracle=evaluation.report if data.mdp is not None else None)
+
+
+def _write_artifacts(out: Path, report, tracker: Tracker) -> None:
+    tracker.log_artifact(str(out / "config.json"))
+    if report is not None and hasattr(report, "write_csv"):
+        from aegis.evaluation import plot_budgets
+
+        report.write_csv(out / "eval.csv")
+        plot_budgets(report, out / "budgets.png")
+        tracker.log_artifact(str(out / "eval.csv"))
+        tracker.log_artifact(str(out / "budgets.png"))
+    tracker.log_artifact(str(out / "metrics.json"))
+    tracker.log_artifact(str(out / "checkpoint.pt"))
+
+
+def load_agent(checkpoint: str | Path, device: str = "auto"):
+    """The config and trained agent in a checkpoint, ready to `act`."""
+    from aegis.agent import AegisAgent, AgentSpec
+
+    state = load_checkpoint(checkpoint, resolve_device(device))
+    cfg = config_from_dict(state["config"])
+    agent = AegisAgent(cfg, AgentSpec.from_dict(state["spec"]), resolve_device(device))
+    agent.load_full_state(state["agent"])
+    return cfg, agent
+
+
+def resolve_device(device: str) -> str:
+    if device == "auto":
+        return "cuda" if torch.cuda.is_available() else "cpu"
+    if device.startswith("cuda") and not torch.cuda.is_available():
+        raise ConfigError(f"device '{device}' asked for, but no CUDA device is visible")
+    return device

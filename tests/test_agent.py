@@ -1,0 +1,81 @@
+"""Diffusion schedule, action selection (appendix D) and the AEGIS / IDQL-Sauté switch."""
+
+import numpy as np
+import pytest
+import torch
+
+from aegis.agent import AegisAgent, AgentSpec
+from aegis.config import make_config
+from aegis.diffusion import ddpm_sample, noise_actions, vp_beta_schedule
+from aegis.networks import NoiseModel
+from aegis.selection import select_feasible_highest_reward, select_highest_reward
+
+T = torch.tensor
+
+
+def test_vp_schedule_matches_its_formula():
+    s = vp_beta_schedule(5)
+    k = np.arange(1, 6)
+    alphas = np.exp(-0.1 / 5 - 0.5 * 9.9 * (2 * k - 1) / 25)
+    assert s.alphas.numpy() == pytest.approx(alphas, rel=1e-6)
+    assert s.alpha_bars.numpy() == pytest.approx(np.cumprod(alphas), rel=1e-5)
+    assert (np.diff(s.alpha_bars.numpy()) < 0).all() and s.alpha_bars[-1] < 0.01
+
+
+def test_noise_actions_is_eq_23s_input():
+    s = vp_beta_schedule(5)
+    a, eps, k = torch.ones(2, 3), torch.full((2, 3), 2.0), T([1, 5])
+    out = noise_actions(a, k, eps, s)
+    for row, kk in enumerate([1, 5]):
+        abar = s.alpha_bars[kk - 1]
+        assert out[row].numpy() == pytest.approx((abar.sqrt() + 2 * (1 - abar).sqrt()).item() * np.ones(3), rel=1e-6)
+
+
+def test_ddpm_samples_are_clipped_and_seeded():
+    torch.manual_seed(0)
+    model = NoiseModel(3, 2, hidden=16, blocks=1, time_dim=8).eval()
+    obs, code = torch.randn(7, 3), torch.zeros(7, 1)
+    a = ddpm_sample(model, obs, code, 2, vp_beta_schedule(5), torch.Generator().manual_seed(1))
+    b = ddpm_sample(model, obs, code, 2, vp_beta_schedule(5), torch.Generator().manual_seed(1))
+    assert a.shape == (7, 2) and torch.equal(a, b) and a.abs().max() <= 1.0
+
+
+def test_aegis_selection_prefers_feasible_reward_then_safety():
+    q_r = T([[5.0, 9.0, 1.0], [5.0, 9.0, 1.0]])
+    q_f = T([[1.0, 3.0, 0.5], [4.0, 6.0, 5.0]])
+    delta = T([2.0, 2.0])
+    # Row 0: candidates 0 and 2 are feasible; the best reward among them is 0 (not 1).
+    # Row 1: none is feasible; take the smallest Q_f.
+    assert select_feasible_highest_reward(q_r, q_f, delta).tolist() == [0, 0]
+    assert select_feasible_highest_reward(q_r, q_f, T([3.0, 10.0])).tolist() == [1, 1]
+    assert select_highest_reward(q_r).tolist() == [1, 1]
+
+
+def _spec():
+    return AgentSpec(obs_dim=4, act_dim=2, action_low=(-2.0, -1.0), action_high=(2.0, 1.0),
+                     budget_cap=100.0, reward_low=-1.0, reward_high=1.0)
+
+
+def test_idql_saute_switch_drops_the_feasibility_critics():
+    aegis = AegisAgent(make_config("smoke"), _spec())
+    saute = AegisAgent(make_config("smoke", method="idql-saute", penalty=100.0), _spec())
+    assert hasattr(aegis, "q_f") and not hasattr(saute, "q_f")
+    assert set(saute.optimizers) == {"q_r", "v_r", "actor"}
+    assert saute.q_r_low == pytest.approx((-1.0 - 100.0) * 100)
+    obs, act = torch.randn(5, 4), torch.zeros(5, 2)
+    assert saute.feasibility_of(obs, act, torch.zeros(5)).all()
+
+
+def test_act_returns_actions_in_the_env_space():
+    agent = AegisAgent(make_config("smoke", num_candidates=3), _spec())
+    out = agent.act(np.random.randn(6, 4).astype(np.float32), np.full(6, 2.0, np.float32))
+    assert out.shape == (6, 2)
+    assert (np.abs(out[:, 0]) <= 2.0).all() and (np.abs(out[:, 1]) <= 1.0).all()
+    x = torch.tensor([[-2.0, 1.0], [0.0, 0.0]])
+    assert torch.allclose(agent.unnormalize_actions(agent.normalize_actions(x)), x)
+    assert agent.normalize_actions(x).tolist() == [[-1.0, 1.0], [0.0, 0.0]]
+
+
+def test_budget_code_is_clipped():
+    agent = AegisAgent(make_config("smoke"), _spec())
+    assert agent.budget_code(T([-500.0, 50.0, 100.0, 1e4])).squeeze(-1).tolist() == [-1.0, 0.5, 1.0, 1.0]

@@ -1,0 +1,50 @@
+"""The neural critics against the exact tabular solver on a random finite MDP (6 states, 3
+actions, stochastic transitions, one-hot inputs). Learning checks: tens of seconds each."""
+
+import numpy as np
+import pytest
+
+from aegis.config import make_config
+from aegis.oracle_check import compare_to_oracle
+from aegis.run import load_task_data
+from aegis.trainer import Trainer, make_spec
+
+pytestmark = pytest.mark.slow
+
+
+def _train(**overrides):
+    cfg = make_config("toy", task="toy-random-mdp", **overrides)
+    data = load_task_data(cfg)
+    trainer = Trainer(cfg, data.dataset, make_spec(cfg, data.dataset, data.action_low, data.action_high))
+    trainer.run()
+    return compare_to_oracle(trainer.agent, data.mdp)
+
+
+@pytest.mark.parametrize("alpha", [0.5, 0.9])
+def test_learned_feasibility_critic_matches_the_exact_fixed_point(alpha):
+    # tau_f = 0.99 makes V_f the 0.01-expectile over actions, i.e. min_a Q_f as in eq. 9.
+    cmp = _train(alpha=alpha, tau_f=0.99)
+    assert cmp.q_f.shape == (6, 3)
+    assert cmp.q_f_rel_error.max() < 0.05, cmp.q_f_rel_error
+    if alpha == 0.9:
+        # The reward critic's value rises with the budget, as eq. 22 intends.
+        assert (cmp.v_r_rise > 0).all(), cmp.v_r_rise
+        rises = np.diff(cmp.v_r, axis=1)
+        assert (rises >= -0.02 * np.abs(cmp.v_r).max()).mean() > 0.95
+
+
+def test_alpha_changes_what_is_learned():
+    # The exact answers differ by far more than the tolerance above, so matching is not luck.
+    low = _train(alpha=0.5, tau_f=0.99, steps=1)
+    high = _train(alpha=0.9, tau_f=0.99, steps=1)
+    assert (np.abs(high.q_f_exact - low.q_f_exact) / high.q_f_exact).min() > 0.1
+
+
+def test_tau_f_convention_puts_v_f_near_the_minimum():
+    safe = _train(tau_f=0.9, steps=3000)     # the paper preset's reading
+    literal = _train(tau_f=0.1, steps=3000)  # eq. 17 taken literally with Table 2's 0.9
+    assert (safe.v_f_position < 0.3).all(), safe.v_f_position
+    # Read literally, V_f leans to the unsafe actions and the whole critic inflates toward the
+    # cap 1/(1-gamma) = 10: the failure a prototype met at HalfCheetah scale.
+    assert (literal.v_f_position > 0.5).all(), literal.v_f_position
+    assert literal.q_f.mean() > 2 * safe.q_f.mean()

@@ -1,0 +1,108 @@
+"""The training loop: resume reproduces the uninterrupted run, NaN stops it, hooks see it."""
+
+import dataclasses
+
+import numpy as np
+import pytest
+import torch
+
+from aegis.config import make_config
+from aegis.data.dataset import OfflineDataset
+from aegis.errors import NonFiniteLossError
+from aegis.hooks import Hook
+from aegis.trainer import Trainer, make_spec
+from conftest import synthetic_arrays
+
+
+def _data(seed=0):
+    return OfflineDataset.from_arrays(synthetic_arrays(lengths=(40, 30, 50), obs_dim=5, act_dim=2, seed=seed))
+
+
+class Recorder(Hook):
+    def __init__(self):
+        self.rows = []
+        self.started = self.ended = 0
+
+    def on_train_start(self, trainer):
+        self.started += 1
+
+    def on_metrics(self, trainer, step, metrics):
+        self.rows.append((step, dict(metrics)))
+
+    def on_train_end(self, trainer):
+        self.ended += 1
+
+
+def _losses(rec):
+    return [(s, {k: v for k, v in m.items() if k.startswith("loss/")}) for s, m in rec.rows]
+
+
+def _cfg(**kw):
+    return make_config("smoke", **{"steps": 40, "log_every": 5, "eval_every": 0, **kw})
+
+
+@pytest.mark.parametrize("method", ["aegis", "idql-saute"])
+def test_resume_reproduces_the_uninterrupted_run(tmp_path, method):
+    data = _data()
+    cfg = _cfg(method=method)
+    spec = make_spec(cfg, data, -1.0, 1.0)
+    full = Recorder()
+    Trainer(cfg, data, spec, [full]).run()
+
+    first = Recorder()
+    ckpt = tmp_path / "ckpt.pt"
+    half = Trainer(dataclasses.replace(cfg, steps=20), data, spec, [first], checkpoint_path=ckpt)
+    half.run()
+    state = torch.load(ckpt, weights_only=True)
+    assert state["step"] == 20 and "optimizers" in state["agent"]
+    # A fresh process would continue the longer run from the same checkpoint.
+    state["config"]["steps"] = 40
+    torch.save(state, ckpt)
+    torch.manual_seed(12345)  # whatever the RNG did since, the checkpoint restores it
+    second = Recorder()
+    resumed = Trainer.resume(ckpt, data, [second])
+    assert resumed.step == 20
+    resumed.run()
+    assert _losses(first) + _losses(second) == _losses(full)
+    assert len(_losses(full)) == 8
+
+
+def test_nan_loss_stops_with_the_loss_and_step_named():
+    arrays = synthetic_arrays(lengths=(40, 30), obs_dim=5, act_dim=2)
+    data = OfflineDataset.from_arrays(arrays)
+    bad = dataclasses.replace(data, costs=np.full_like(data.costs, np.nan))  # bypasses validation
+    cfg = _cfg()
+    trainer = Trainer(cfg, bad, make_spec(cfg, data, -1.0, 1.0))
+    with pytest.raises(NonFiniteLossError, match=r"loss 'loss/q_f' became nan at step 1$"):
+        trainer.run()
+
+
+def test_nan_reward_is_named_too():
+    data = _data()
+    bad = dataclasses.replace(data, rewards=np.full_like(data.rewards, np.nan))
+    cfg = _cfg(method="idql-saute")
+    with pytest.raises(NonFiniteLossError, match=r"loss 'loss/q_r' became nan at step 1$"):
+        Trainer(cfg, bad, make_spec(cfg, data, -1.0, 1.0)).run()
+
+
+def test_hooks_see_start_metrics_and_end():
+    data = _data()
+    cfg = _cfg(steps=12, log_every=4)
+    rec = Recorder()
+    result = Trainer(cfg, data, make_spec(cfg, data, -1.0, 1.0), [rec]).run()
+    assert rec.started == 1 and rec.ended == 1
+    assert [s for s, _ in rec.rows] == [4, 8, 12]
+    assert {"loss/q_f", "loss/v_f", "loss/q_r", "loss/v_r", "loss/actor", "actor/ess_frac"} <= set(rec.rows[0][1])
+    assert 0 < rec.rows[-1][1]["actor/ess_frac"] <= 1
+    assert result.step == 12 and result.metrics["loss/actor"] == rec.rows[-1][1]["loss/actor"]
+
+
+def test_reward_normalization_uses_episode_return_range():
+    data = _data()  # episodes of 40, 30 and 50 steps with rewards 1, 2 and 3 per step
+    spec = make_spec(_cfg(), data, -1.0, 1.0)
+    returns = np.array([40.0, 60.0, 150.0])
+    assert spec.reward_scale == pytest.approx(50 / (returns.max() - returns.min()))
+    assert spec.reward_high == pytest.approx(3 * spec.reward_scale)
+    assert spec.budget_cap == pytest.approx(100.0)
+    raw = make_spec(_cfg(reward_normalization="none"), data, -1.0, 1.0)
+    assert raw.reward_scale == 1.0 and raw.reward_low == 1.0
