@@ -22,7 +22,7 @@ system-deps:
 	  apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium >/dev/null; }
 
 demo: setup
-	$(BIN)/aegis demo
+	$(BIN)/aegis train --preset toy --threads 1
 
 test: setup system-deps
 	$(BIN)/python -m pytest -q

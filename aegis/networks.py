@@ -4,6 +4,7 @@ LN-ResNet noise model for the diffusion policy (appendix D)."""
 from __future__ import annotations
 
 import math
+import warnings
 
 import torch
 from torch import nn
@@ -66,6 +67,66 @@ class StateValue(nn.Module):
         return self.net(torch.cat(inputs, dim=-1))[0]
 
 
+def _mish_forward(x: torch.Tensor) -> torch.Tensor:
+    n = torch.exp(x.clamp(max=20.0))  # mish(x) = x to bf16 precision beyond 20
+    a = n * (n + 2.0)
+    return x * a / (a + 2.0)
+
+
+def _mish_backward(x: torch.Tensor, grad: torch.Tensor) -> torch.Tensor:
+    n = torch.exp(x.clamp(max=20.0))
+    a = n * (n + 2.0)
+    t = a / (a + 2.0)  # tanh(softplus(x))
+    return grad * (t + x * (1.0 - t * t) * n / (1.0 + n))
+
+
+class _Kernels:
+    """The two pointwise kernels, compiled by inductor on first use (one fused loop each),
+    or eager where compiling is impossible (no C++ compiler): same numbers, slower."""
+
+    def __init__(self):
+        self.forward, self.backward = _mish_forward, _mish_backward
+        self._compiled = False
+
+    def compile(self) -> None:
+        if self._compiled:
+            return
+        self._compiled = True
+        try:
+            fwd = torch.compile(_mish_forward, dynamic=True)
+            bwd = torch.compile(_mish_backward, dynamic=True)
+            probe = torch.zeros(4, dtype=torch.bfloat16)
+            fwd(probe), bwd(probe, probe)
+            self.forward, self.backward = fwd, bwd
+        except Exception as err:  # inductor needs a C++ toolchain; fall back, never fail
+            warnings.warn(f"bf16 mish runs eager ({type(err).__name__}: {err})", RuntimeWarning)
+
+
+_KERNELS = _Kernels()
+
+
+class _ExpMish(torch.autograd.Function):
+    """mish(x) = x tanh(softplus(x)) = x a / (a + 2) with a = e^x (e^x + 2): one exp, no log
+    or tanh. For bf16 on CPU, where torch's own mish kernel is several times slower."""
+
+    @staticmethod
+    def forward(ctx, x):
+        ctx.save_for_backward(x)
+        return _KERNELS.forward(x)
+
+    @staticmethod
+    def backward(ctx, grad):
+        (x,) = ctx.saved_tensors
+        return _KERNELS.backward(x, grad)
+
+
+def mish(x: torch.Tensor) -> torch.Tensor:
+    if x.dtype == torch.bfloat16 and x.device.type == "cpu":
+        _KERNELS.compile()
+        return _ExpMish.apply(x)
+    return F.mish(x)
+
+
 class FourierFeatures(nn.Module):
     """Learnable Fourier features of the diffusion step k: [cos(2 pi k W), sin(2 pi k W)]."""
 
@@ -89,7 +150,7 @@ class LNResNetBlock(nn.Module):
         self.contract = nn.Linear(4 * hidden, hidden)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return x + self.contract(F.mish(self.expand(self.norm(self.dropout(x)))))
+        return x + self.contract(mish(self.expand(self.norm(self.dropout(x)))))
 
 
 class NoiseModel(nn.Module):
@@ -110,7 +171,7 @@ class NoiseModel(nn.Module):
     def forward(self, noised_action: torch.Tensor, obs: torch.Tensor, budget_code: torch.Tensor,
                 k: torch.Tensor) -> torch.Tensor:
         x = torch.cat([noised_action, obs, self.time(k.to(obs.dtype)), budget_code], dim=-1)
-        return self.out(F.mish(self.blocks(self.inp(x))))
+        return self.out(mish(self.blocks(self.inp(x))))
 
 
 @torch.no_grad()

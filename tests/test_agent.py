@@ -79,3 +79,18 @@ def test_act_returns_actions_in_the_env_space():
 def test_budget_code_is_clipped():
     agent = AegisAgent(make_config("smoke"), _spec())
     assert agent.budget_code(T([-500.0, 50.0, 100.0, 1e4])).squeeze(-1).tolist() == [-1.0, 0.5, 1.0, 1.0]
+
+
+def test_bf16_mish_matches_torch_mish_and_its_gradient():
+    from aegis.networks import mish
+
+    x = torch.linspace(-30, 30, 2001)
+    xb = x.to(torch.bfloat16).requires_grad_(True)
+    y = mish(xb)
+    assert y.dtype == torch.bfloat16
+    ref = torch.nn.functional.mish(xb.detach().float())
+    assert torch.allclose(y.float(), ref, atol=0.02, rtol=0.01)
+    y.float().sum().backward()
+    xf = xb.detach().float().requires_grad_(True)
+    torch.nn.functional.mish(xf).sum().backward()
+    assert torch.allclose(xb.grad.float(), xf.grad, atol=0.03)
