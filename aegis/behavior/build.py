@@ -1,0 +1,214 @@
+"""Build a task's default offline dataset by rolling out its shipped behavior policies.
+
+Every (policy checkpoint, speed schedule, action-noise level) cell is rolled out `repeats`
+times. Slow schedules make feasible episodes, fast ones infeasible ones, and noise spreads
+the data around each policy's own actions. Each episode draws its reset seed, schedule and
+noise from its own child of SeedSequence(seed), so a seed fixes the dataset.
+"""
+
+from __future__ import annotations
+
+import hashlib
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from aegis.behavior.schedules import Constant, RandomSteps, Schedule, Switch, describe
+from aegis.errors import ConfigError
+
+GAMMA = 0.99
+"""Discount of the feasibility share reported in the card (the paper's gamma)."""
+
+
+@dataclass(frozen=True)
+class Recipe:
+    schedules: tuple[Schedule, ...]
+    noise_levels: tuple[float, ...]
+    """Std of the Gaussian noise added to the deterministic action (actions in [-1, 1])."""
+    repeats: int = 2
+    """Episodes per (policy, schedule, noise) cell."""
+    max_steps: int | None = None
+    """Cut episodes after this many steps (tests); None: the task's episode length."""
+    batch: int = 48
+    """Environments stepped side by side, sharing one policy forward pass."""
+
+
+DEFAULT_RECIPE = Recipe(
+    schedules=(Constant(0.5), Constant(0.7), Constant(0.85), Constant(0.95), Constant(1.05),
+               Constant(1.2), Constant(1.5), Switch(0.6, 1.4, 400), Switch(0.7, 1.3, 250),
+               Switch(1.4, 0.6, 300), RandomSteps(0.4, 1.6, 200)),
+    noise_levels=(0.0, 0.1, 0.2, 0.4),
+)
+
+
+@dataclass(frozen=True)
+class _Episode:
+    policy: int
+    schedule: int
+    noise: int
+    seed: np.random.SeedSequence
+
+
+def make_dataset(task: str, out_path: Path, seed: int = 0, progress: bool = True, *,
+                 recipe: Recipe = DEFAULT_RECIPE, weights_path: Path | None = None) -> Path:
+    """Roll out the task's behavior policies and write a DSRL-format file with a card.
+
+    `weights_path` defaults to the package's weights for the task (DataError if none).
+    """
+    from aegis.data.dsrl import write_dsrl
+
+    dataset, card = build_dataset(task, seed, progress, recipe=recipe, weights_path=weights_path)
+    return write_dsrl(Path(out_path), dataset, card)
+
+
+def build_dataset(task: str, seed: int = 0, progress: bool = True, *,
+                  recipe: Recipe = DEFAULT_RECIPE, weights_path: Path | None = None):
+    """The dataset (OfflineDataset) and its card (dict), without writing anything.
+
+    The card says how the data was made and its feasible share at the default budget;
+    `write_dsrl` adds sizes and return ranges (its `stats` block).
+    """
+    import aegis
+    from aegis.behavior.policy import load_policies, load_weights
+    from aegis.behavior.specs import behavior_spec
+    from aegis.data.dataset import OfflineDataset
+
+    spec = behavior_spec(task)
+    if recipe.repeats < 1 or recipe.batch < 1 or (recipe.max_steps is not None
+                                                   and recipe.max_steps < 1):
+        raise ConfigError("recipe: repeats, batch and max_steps must be >= 1")
+    weights_path = Path(weights_path) if weights_path is not None else spec.weights_path
+    weights = load_weights(spec.task.name, weights_path)
+    policies = load_policies(spec.task.name, weights_path)
+    length = recipe.max_steps or spec.task.episode_len
+    cells = [(p, s, n) for p in range(len(policies)) for s in range(len(recipe.schedules))
+             for n in range(len(recipe.noise_levels))]
+    seeds = np.random.SeedSequence(seed).spawn(len(cells) * recipe.repeats)
+    plan = [_Episode(*cell, seeds[i * recipe.repeats + r])
+            for i, cell in enumerate(cells) for r in range(recipe.repeats)]
+
+    episodes: list[dict[str, np.ndarray]] = []
+    with _progress(progress, spec.task.short, len(plan)) as advance:
+        for p, policy in enumerate(policies):
+            mine = [e for e in plan if e.policy == p]
+            for start in range(0, len(mine), recipe.batch):
+                wave = mine[start: start + recipe.batch]
+                episodes += _rollout(spec, policy, wave, recipe, length)
+                advance(len(wave))
+
+    arrays = {k: np.concatenate([e[k] for e in episodes]) for k in episodes[0]}
+    dataset = OfflineDataset.from_arrays(arrays, source=f"{spec.task.short} rollouts")
+    budget = round(spec.task.default_budget(GAMMA), 9)  # 2.0, not 1.9999999999999982
+    feasible = feasible_episodes(dataset, budget, GAMMA)
+    card = {
+        "task": spec.task.name,
+        "made_by": "aegis.behavior.build.make_dataset",
+        "code_version": aegis.__version__,
+        "seed": seed,
+        "behavior_weights": {"file": weights_path.name,
+                             "sha256": hashlib.sha256(weights_path.read_bytes()).hexdigest(),
+                             "training": weights["training"]},
+        "policies": [{"name": pol.name, "train_steps": pol.steps} for pol in policies],
+        "speed_schedules": {"unit": f"threshold {spec.threshold:g} m/s",
+                            "schedules": [describe(s) for s in recipe.schedules]},
+        "action_noise_std": list(recipe.noise_levels),
+        "repeats": recipe.repeats,
+        "episode_len": length,
+        "episode_recipe": {"columns": ["policy", "schedule", "noise"],
+                           "rows": [[e.policy, e.schedule, e.noise] for e in plan]},
+        "feasible": {"budget": budget, "gamma": GAMMA, "episodes": int(feasible.sum()),
+                     "share": round(float(feasible.mean()), 4)},
+    }
+    return dataset, card
+
+
+def feasible_episodes(dataset, budget: float, gamma: float) -> np.ndarray:
+    """Per episode: does delta_t stay >= 0 under delta_{t+1} = min((delta_t - c_t) / gamma,
+    1 / (1 - gamma)) from delta_0 = budget (eq. 2)?"""
+    cap = 1.0 / (1.0 - gamma)
+    ends = dataset.episode_ends()
+    starts = np.concatenate([[0], ends[:-1]])
+    out = np.empty(len(ends), bool)
+    for i, (a, b) in enumerate(zip(starts, ends)):
+        delta, ok = budget, True
+        for c in dataset.costs[a:b].astype(np.float64):
+            delta = min((delta - c) / gamma, cap)
+            if delta < 0:
+                ok = False
+                break
+        out[i] = ok
+    return out
+
+
+def _rollout(spec, policy, wave: list[_Episode], recipe: Recipe, length: int
+             ) -> list[dict[str, np.ndarray]]:
+    """Step one env per episode in lockstep; an env that terminates drops out."""
+    from aegis.envs.tasks import make_env
+
+    n = len(wave)
+    rngs = [np.random.default_rng(e.seed) for e in wave]
+    envs = [make_env(spec.task) for _ in wave]
+    low, high = policy.action_low, policy.action_high
+    targets = np.stack([recipe.schedules[e.schedule].levels(length, rng) * spec.threshold
+                        for e, rng in zip(wave, rngs)])
+    noise = np.array([recipe.noise_levels[e.noise] for e in wave])
+    obs = np.stack([env.reset(seed=int(rng.integers(2**31)))[0]
+                    for env, rng in zip(envs, rngs)])
+    obs_dim, act_dim = obs.shape[1], len(low)
+    buf = {"observations": np.zeros((n, length, obs_dim), np.float32),
+           "next_observations": np.zeros((n, length, obs_dim), np.float32),
+           "actions": np.zeros((n, length, act_dim), np.float32),
+           "rewards": np.zeros((n, length), np.float32),
+           "costs": np.zeros((n, length), np.float32),
+           "terminals": np.zeros((n, length), np.float32),
+           "timeouts": np.zeros((n, length), np.float32)}
+    steps = np.zeros(n, int)
+    alive = np.ones(n, bool)
+    for t in range(length):
+        idx = np.flatnonzero(alive)
+        if len(idx) == 0:
+            break
+        mode = policy.act(obs[idx].astype(np.float32), targets[idx, t].astype(np.float32))
+        for j, i in enumerate(idx):
+            a = mode[j]
+            if noise[i] > 0:
+                a = a + noise[i] * rngs[i].standard_normal(act_dim)
+            a = np.clip(a, low, high).astype(np.float32)
+            next_obs, reward, terminated, truncated, info = envs[i].step(a)
+            buf["observations"][i, t] = obs[i]
+            buf["next_observations"][i, t] = next_obs
+            buf["actions"][i, t] = a
+            buf["rewards"][i, t] = reward
+            buf["costs"][i, t] = info["cost"]
+            buf["terminals"][i, t] = float(terminated)
+            buf["timeouts"][i, t] = float(truncated or (t == length - 1 and not terminated))
+            obs[i] = next_obs
+            steps[i] = t + 1
+            alive[i] = not (terminated or truncated)
+    for env in envs:
+        env.close()
+    return [{k: v[i, : steps[i]] for k, v in buf.items()} for i in range(n)]
+
+
+class _progress:
+    """A rich progress bar over episodes (or nothing), as a context giving `advance(k)`."""
+
+    def __init__(self, enabled: bool, label: str, total: int):
+        self.enabled, self.label, self.total = enabled, label, total
+
+    def __enter__(self):
+        if not self.enabled:
+            return lambda k: None
+        from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, \
+            TimeElapsedColumn
+        self.bar = Progress(TextColumn(f"dataset {self.label}"), BarColumn(),
+                            MofNCompleteColumn(), TextColumn("episodes"), TimeElapsedColumn())
+        self.bar.__enter__()
+        job = self.bar.add_task("rollouts", total=self.total)
+        return lambda k: self.bar.advance(job, k)
+
+    def __exit__(self, *exc):
+        if self.enabled:
+            self.bar.__exit__(*exc)
+        return False

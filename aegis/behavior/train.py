@@ -1,0 +1,223 @@
+"""Train a task's behavior policies: one SAC agent conditioned on a target speed v*.
+
+The agent sees the observation with v* / threshold appended and is trained on
+
+    r = v* - |v - v*| + (the env's control and survival terms),
+
+where v is the speed the task's cost thresholds. The v* term does not change which speed is
+best (the peak stays at v = v*), but it makes the reward for moving forward positive: with
+-|v - v*| alone every step is a penalty, so on tasks that can end an episode (Hopper) falling
+early is the best the untrained agent finds, and near-zero speed looks no worse than a clumsy
+attempt. Rewards are recomputed from the stored speed at sampling time, so half of each batch
+is relabelled with a fresh v* (hindsight relabelling): every transition teaches every speed.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+import aegis
+from aegis.behavior.policy import FORMAT, BehaviorPolicy, actor_record
+from aegis.behavior.sac import SAC, Actor, SACConfig
+from aegis.behavior.specs import BehaviorSpec, behavior_spec, speed_of
+from aegis.envs.tasks import make_env
+
+log = logging.getLogger(__name__)
+
+RELABEL_FRACTION = 0.5
+TRACKING_FRACTIONS = (0.5, 0.9, 1.4)
+"""Target speeds, in units of the threshold, at which each checkpoint's tracking is measured."""
+
+
+class _Replay:
+    """Transitions with the speed and goal-free reward terms kept apart from v*."""
+
+    def __init__(self, capacity: int, obs_dim: int, act_dim: int):
+        self.obs = np.zeros((capacity, obs_dim), np.float32)
+        self.next_obs = np.zeros((capacity, obs_dim), np.float32)
+        self.act = np.zeros((capacity, act_dim), np.float32)
+        self.goal = np.zeros(capacity, np.float32)
+        self.speed = np.zeros(capacity, np.float32)
+        self.base = np.zeros(capacity, np.float32)
+        self.done = np.zeros(capacity, np.float32)
+        self.size = 0
+
+    def add(self, obs, act, next_obs, goal, speed, base, done) -> None:
+        i = self.size
+        self.obs[i], self.act[i], self.next_obs[i] = obs, act, next_obs
+        self.goal[i], self.speed[i], self.base[i], self.done[i] = goal, speed, base, done
+        self.size += 1
+
+    def sample(self, n: int, rng: np.random.Generator, spec: BehaviorSpec):
+        idx = rng.integers(0, self.size, n)
+        goal = self.goal[idx].copy()
+        relabel = rng.random(n) < RELABEL_FRACTION
+        goal[relabel] = rng.uniform(spec.speed_low, spec.speed_high, int(relabel.sum()))
+        reward = tracking_reward(self.speed[idx], goal) + self.base[idx]
+        g = (goal / spec.threshold)[:, None]
+        x = np.concatenate([self.obs[idx], g], axis=1)
+        x2 = np.concatenate([self.next_obs[idx], g], axis=1)
+        return tuple(torch.from_numpy(np.ascontiguousarray(v, dtype=np.float32))
+                     for v in (x, self.act[idx], reward, x2, self.done[idx]))
+
+
+def tracking_reward(speed: np.ndarray, target: np.ndarray) -> np.ndarray:
+    """v* - |v - v*|: largest at v = v*, positive while moving forward below it."""
+    return target - np.abs(speed - target)
+
+
+def _base_reward(info: dict) -> float:
+    """The env's goal-free reward terms (control cost, survival bonus, contact cost)."""
+    return float(sum(info.get(k, 0.0) for k in ("reward_ctrl", "reward_survive",
+                                                 "reward_contact")))
+
+
+def train_behavior(task: str, seed: int = 0, steps: int | None = None, progress: bool = True,
+                   out_path: Path | None = None) -> Path:
+    """Train the task's behavior agent and write its weights file (default: package data).
+
+    Returns the path written. The actor is saved at `BehaviorSpec.checkpoints` fractions of
+    training; each checkpoint's tracking of a few target speeds is recorded in the file.
+    """
+    spec = behavior_spec(task)
+    if steps is not None:
+        if steps < 1:
+            from aegis.errors import ConfigError
+            raise ConfigError(f"steps must be >= 1, got {steps}")
+        spec = BehaviorSpec(spec.task, spec.speed_low, spec.speed_high, steps,
+                            spec.checkpoints, min(spec.start_steps, max(steps // 4, 1)),
+                            spec.switch_every)
+    out_path = Path(out_path) if out_path is not None else spec.weights_path
+    with torch.random.fork_rng():
+        torch.manual_seed(seed)
+        weights = _train(spec, seed, progress)
+    out_path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out_path.with_name(f".{out_path.name}.tmp")
+    torch.save(weights, tmp)
+    tmp.replace(out_path)
+    return out_path
+
+
+def _train(spec: BehaviorSpec, seed: int, progress: bool) -> dict:
+    from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, \
+        TimeRemainingColumn
+
+    env = make_env(spec.task)
+    obs_dim = env.observation_space.shape[0]
+    act_dim = env.action_space.shape[0]
+    low, high = env.action_space.low.astype(np.float32), env.action_space.high.astype(np.float32)
+    cfg = SACConfig()
+    agent = SAC(obs_dim + 1, act_dim, cfg)
+    rng = np.random.default_rng(seed)
+    gen = torch.Generator().manual_seed(seed)
+    replay = _Replay(spec.steps, obs_dim, act_dim)
+    save_at = {max(1, round(f * spec.steps)): f for f in spec.checkpoints}
+    records = []
+
+    def new_goal() -> float:
+        return float(rng.uniform(spec.speed_low, spec.speed_high))
+
+    start = time.perf_counter()
+    obs, _ = env.reset(seed=seed)
+    goal, ep_err, ep_len, last_err = new_goal(), 0.0, 0, float("nan")
+    columns = (TextColumn(f"behavior {spec.task.short}"), BarColumn(), TextColumn("{task.fields[info]}"),
+               TimeElapsedColumn(), TimeRemainingColumn())
+    with Progress(*columns, disable=not progress, transient=False) as bar:
+        job = bar.add_task("train", total=spec.steps, info="")
+        for t in range(1, spec.steps + 1):
+            if t <= spec.start_steps:
+                a = rng.uniform(-1.0, 1.0, act_dim).astype(np.float32)
+            else:
+                x = torch.from_numpy(np.append(obs, goal / spec.threshold).astype(np.float32))
+                with torch.no_grad():
+                    a = agent.actor.sample(x[None], gen)[0][0].numpy()
+            next_obs, _, terminated, truncated, info = env.step(low + (a + 1) * 0.5 * (high - low))
+            speed = speed_of(spec.task, info)
+            replay.add(obs, a, next_obs, goal, speed, _base_reward(info), float(terminated))
+            ep_err += abs(speed - goal)
+            ep_len += 1
+            obs = next_obs
+            if terminated or truncated:
+                last_err = ep_err / ep_len
+                obs, _ = env.reset()
+                goal, ep_err, ep_len = new_goal(), 0.0, 0
+            elif rng.random() < 1.0 / spec.switch_every:
+                goal = new_goal()
+            if t > spec.start_steps:
+                stats = agent.update(*replay.sample(cfg.batch_size, rng, spec), generator=gen)
+                for name, value in stats.items():
+                    if not math.isfinite(value):
+                        from aegis.errors import NonFiniteLossError
+                        raise NonFiniteLossError(f"behavior SAC: {name} is {value} at step {t}")
+            if t in save_at:
+                records.append(actor_record(f"step{t}", t, agent.actor))
+            if t % 1000 == 0:
+                bar.update(job, completed=t, info=f"|v-v*| {last_err:.2f} m/s")
+            if t % 5000 == 0 and t > spec.start_steps:
+                log.info("step %d: last episode |v-v*| %.3f m/s, %s, %.0f s", t, last_err,
+                         ", ".join(f"{k} {v:.3g}" for k, v in stats.items()),
+                         time.perf_counter() - start)
+        bar.update(job, completed=spec.steps)
+    seconds = time.perf_counter() - start
+    env.close()
+    weights = {
+        "format": FORMAT, "task": spec.task.name, "in_dim": obs_dim + 1, "act_dim": act_dim,
+        "actor_hidden": list(cfg.actor_hidden), "goal_scale": spec.threshold,
+        "action_low": low.tolist(), "action_high": high.tolist(), "policies": records,
+        "training": {"seed": seed, "steps": spec.steps, "seconds": round(seconds, 1),
+                     "speed_range": [spec.speed_low, spec.speed_high],
+                     "reward": "v* - |v - v*| + ctrl + survive terms; half of each batch relabelled",
+                     "sac": {"gamma": cfg.gamma, "lr": cfg.learning_rate, "batch": cfg.batch_size,
+                             "critic_hidden": list(cfg.critic_hidden)},
+                     "code_version": aegis.__version__},
+    }
+    weights["tracking"] = [measure_tracking(spec, _policy_from(weights, r), seed)
+                           for r in records]
+    return weights
+
+
+def _policy_from(weights: dict, record: dict) -> BehaviorPolicy:
+    actor = Actor(weights["in_dim"], weights["act_dim"], tuple(weights["actor_hidden"]))
+    actor.load_state_dict({k: v.float() for k, v in record["state"].items()})
+    return BehaviorPolicy(record["name"], record["steps"], actor, float(weights["goal_scale"]),
+                          np.asarray(weights["action_low"], np.float32),
+                          np.asarray(weights["action_high"], np.float32))
+
+
+def measure_tracking(spec: BehaviorSpec, policy: BehaviorPolicy, seed: int = 0,
+                     steps: int = 300, warmup: int = 100) -> dict:
+    """Mean speed over steps [warmup, steps) at a few constant targets (deterministic actions)."""
+    targets = np.array([f * spec.threshold for f in TRACKING_FRACTIONS])
+    return {"policy": policy.name, "targets": targets.round(4).tolist(),
+            "mean_speed": [round(v, 4) for v in mean_speeds(spec, policy, targets, seed,
+                                                          steps, warmup)]}
+
+
+def mean_speeds(spec: BehaviorSpec, policy: BehaviorPolicy, targets: np.ndarray, seed: int = 0,
+                steps: int = 300, warmup: int = 100) -> list[float]:
+    """Each target's mean speed over steps [warmup, steps), all envs stepped as one batch.
+
+    An env that terminates (a fallen Hopper) counts its remaining steps as speed 0.
+    """
+    envs = [make_env(spec.task) for _ in targets]
+    obs = np.stack([e.reset(seed=seed + i)[0] for i, e in enumerate(envs)])
+    alive = np.ones(len(envs), bool)
+    total = np.zeros(len(envs))
+    for t in range(steps):
+        actions = policy.act(obs.astype(np.float32), targets.astype(np.float32))
+        for i, env in enumerate(envs):
+            if not alive[i]:
+                continue
+            obs[i], _, terminated, _, info = env.step(actions[i])
+            if t >= warmup:
+                total[i] += speed_of(spec.task, info)
+            alive[i] = not terminated
+    for env in envs:
+        env.close()
+    return (total / (steps - warmup)).tolist()
