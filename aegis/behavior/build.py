@@ -70,7 +70,7 @@ def build_dataset(task: str, seed: int = 0, progress: bool = True, *,
     `write_dsrl` adds sizes and return ranges (its `stats` block).
     """
     import aegis
-    from aegis.behavior.policy import load_policies, load_weights
+    from aegis.behavior.policy import load_policies, load_weights, one_torch_thread
     from aegis.behavior.specs import behavior_spec
     from aegis.data.dataset import OfflineDataset
 
@@ -89,7 +89,7 @@ def build_dataset(task: str, seed: int = 0, progress: bool = True, *,
             for i, cell in enumerate(cells) for r in range(recipe.repeats)]
 
     episodes: list[dict[str, np.ndarray]] = []
-    with _progress(progress, spec.task.short, len(plan)) as advance:
+    with _progress(progress, spec.task.short, len(plan)) as advance, one_torch_thread():
         for p, policy in enumerate(policies):
             mine = [e for e in plan if e.policy == p]
             for start in range(0, len(mine), recipe.batch):

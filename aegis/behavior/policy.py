@@ -6,6 +6,7 @@ fp16 actor weights for a few training checkpoints of one speed-conditioned SAC a
 
 from __future__ import annotations
 
+import contextlib
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -17,6 +18,21 @@ from aegis.behavior.specs import behavior_spec
 from aegis.errors import DataError
 
 FORMAT = 1
+
+
+@contextlib.contextmanager
+def one_torch_thread():
+    """Run torch on one thread inside the block, restoring the setting after.
+
+    These networks are small: a second thread gains little, and on a shared 2-core machine
+    OpenMP workers waiting for a busy core made SAC updates 10x slower (measured).
+    """
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(before)
 
 
 @dataclass(frozen=True)

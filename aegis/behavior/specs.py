@@ -6,7 +6,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from aegis.envs.tasks import TaskSpec, get_task
-from aegis.errors import ConfigError
+from aegis.errors import DataError
 
 WEIGHTS_DIR = Path(__file__).parent / "weights"
 
@@ -47,8 +47,8 @@ def behavior_spec(task: str | TaskSpec) -> BehaviorSpec:
     """The task's spec; speeds span 0.15 to 1.8 times its cost threshold."""
     spec = task if isinstance(task, TaskSpec) else get_task(task)
     if spec.velocity not in ("x", "planar"):
-        raise ConfigError(f"task '{spec.name}' has no velocity threshold, so it has no "
-                          f"speed-tracking behavior policies")
+        raise DataError(f"task '{spec.name}' has no velocity threshold, so it has no "
+                        f"behavior policies or built-in dataset")
     thr = spec.threshold
     return BehaviorSpec(spec, 0.15 * thr, 1.8 * thr, _STEPS.get(spec.short, DEFAULT_STEPS))
 

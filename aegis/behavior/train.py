@@ -23,10 +23,12 @@ import numpy as np
 import torch
 
 import aegis
-from aegis.behavior.policy import FORMAT, BehaviorPolicy, actor_record
+from aegis.behavior.policy import FORMAT, BehaviorPolicy, actor_record, one_torch_thread
 from aegis.behavior.sac import SAC, Actor, SACConfig
 from aegis.behavior.specs import BehaviorSpec, behavior_spec, speed_of
+from aegis.data.dsrl import atomic_write
 from aegis.envs.tasks import make_env
+from aegis.errors import ConfigError, NonFiniteLossError
 
 log = logging.getLogger(__name__)
 
@@ -88,19 +90,16 @@ def train_behavior(task: str, seed: int = 0, steps: int | None = None, progress:
     spec = behavior_spec(task)
     if steps is not None:
         if steps < 1:
-            from aegis.errors import ConfigError
             raise ConfigError(f"steps must be >= 1, got {steps}")
         spec = BehaviorSpec(spec.task, spec.speed_low, spec.speed_high, steps,
                             spec.checkpoints, min(spec.start_steps, max(steps // 4, 1)),
                             spec.switch_every)
     out_path = Path(out_path) if out_path is not None else spec.weights_path
-    with torch.random.fork_rng():
+    with torch.random.fork_rng(), one_torch_thread():
         torch.manual_seed(seed)
         weights = _train(spec, seed, progress)
     out_path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out_path.with_name(f".{out_path.name}.tmp")
-    torch.save(weights, tmp)
-    tmp.replace(out_path)
+    atomic_write(out_path, lambda tmp: torch.save(weights, tmp))
     return out_path
 
 
@@ -153,7 +152,6 @@ def _train(spec: BehaviorSpec, seed: int, progress: bool) -> dict:
                 stats = agent.update(*replay.sample(cfg.batch_size, rng, spec), generator=gen)
                 for name, value in stats.items():
                     if not math.isfinite(value):
-                        from aegis.errors import NonFiniteLossError
                         raise NonFiniteLossError(f"behavior SAC: {name} is {value} at step {t}")
             if t in save_at:
                 records.append(actor_record(f"step{t}", t, agent.actor))

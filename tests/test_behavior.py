@@ -1,0 +1,210 @@
+"""Behavior policies and the built-in datasets they generate (aegis.behavior)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from aegis.behavior.build import Recipe, build_dataset, feasible_episodes, make_dataset
+from aegis.behavior.policy import load_policies, load_weights
+from aegis.behavior.schedules import Constant, RandomSteps, Switch
+from aegis.behavior.specs import WEIGHTS_DIR, behavior_spec
+from aegis.behavior.train import mean_speeds, tracking_reward, train_behavior
+from aegis.data.dataset import OfflineDataset
+from aegis.data.dsrl import read_card, read_dsrl
+from aegis.envs.tasks import get_task
+from aegis.errors import AegisError, ConfigError, DataError
+
+CHEETAH = "OfflineHalfCheetahVelocityGymnasium-v1"
+HOPPER = "OfflineHopperVelocityGymnasium-v1"
+SHIPPED = (CHEETAH, HOPPER)
+
+# 3 policies x 2 schedules x 2 noise levels x 1 repeat = 12 episodes of 40 steps.
+TINY = Recipe(schedules=(Constant(0.5), Switch(0.5, 1.5, 20)), noise_levels=(0.0, 0.3),
+              repeats=1, max_steps=40, batch=5)
+
+
+@pytest.fixture(scope="module")
+def tiny_cheetah():
+    return build_dataset(CHEETAH, seed=0, progress=False, recipe=TINY)
+
+
+# ---- the budget dynamics used for the card's feasible share -----------------------------------
+
+def _episodes(*cost_rows) -> OfflineDataset:
+    costs = np.concatenate(cost_rows).astype(np.float32)
+    n = len(costs)
+    timeouts = np.zeros(n, np.float32)
+    timeouts[np.cumsum([len(r) for r in cost_rows]) - 1] = 1
+    return OfflineDataset.from_arrays({
+        "observations": np.zeros((n, 1)), "next_observations": np.zeros((n, 1)),
+        "actions": np.zeros((n, 1)), "rewards": np.zeros(n), "costs": costs,
+        "terminals": np.zeros(n), "timeouts": timeouts})
+
+
+def test_feasibility_follows_the_capped_budget_recursion():
+    ones, zeros = np.ones, np.zeros
+    data = _episodes(
+        np.r_[1, 1, zeros(10)],        # 2 -> 1.0101 -> 0.0102 -> grows: feasible
+        np.r_[1, 1, 1, zeros(10)],     # third cost takes the budget below 0
+        np.r_[zeros(400), ones(600)],  # 2 / 0.99^400 > 100: capped, costs are then free
+        np.r_[zeros(380), ones(620)],  # 2 / 0.99^380 = 91 < 100: drifts down to below 0
+    )
+    assert feasible_episodes(data, 2.0, 0.99).tolist() == [True, False, True, False]
+    # A budget of 3 absorbs the third cost (3 -> 2.02 -> 1.03 -> 0.03) and reaches the cap
+    # within 380 cost-free steps (3 / 0.99^380 = 137).
+    assert feasible_episodes(data, 3.0, 0.99).tolist() == [True, True, True, True]
+
+
+def test_tracking_reward_peaks_at_the_target_and_rewards_moving_below_it():
+    speed = np.array([-1.0, 0.0, 1.0, 2.0, 3.0])
+    assert tracking_reward(speed, np.full(5, 2.0)).tolist() == [-1.0, 0.0, 1.0, 2.0, 1.0]
+
+
+# ---- schedules --------------------------------------------------------------------------------
+
+def test_schedules_give_the_levels_they_name():
+    rng = np.random.default_rng(0)
+    assert Constant(0.7).levels(5, rng).tolist() == [0.7] * 5
+    assert Switch(0.5, 1.5, 3).levels(5, rng).tolist() == [0.5, 0.5, 0.5, 1.5, 1.5]
+    levels = RandomSteps(0.4, 1.6, 10).levels(500, np.random.default_rng(1))
+    assert levels.min() >= 0.4 and levels.max() <= 1.6
+    changes = np.count_nonzero(np.diff(levels))
+    assert 25 <= changes <= 80  # about 500 / 10 holds (exponential holds, floor at 1 step)
+    assert np.array_equal(levels, RandomSteps(0.4, 1.6, 10).levels(500, np.random.default_rng(1)))
+
+
+# ---- datasets -----------------------------------------------------------------------------------
+
+def test_same_seed_gives_the_same_dataset_and_another_seed_a_different_one(tiny_cheetah):
+    data, card = tiny_cheetah
+    again, card_again = build_dataset(CHEETAH, seed=0, progress=False, recipe=TINY)
+    other, _ = build_dataset(CHEETAH, seed=1, progress=False, recipe=TINY)
+    for key, arr in data.to_arrays().items():
+        assert np.array_equal(arr, again.to_arrays()[key]), key
+    assert card == card_again
+    assert not np.array_equal(data.observations, other.observations)
+    assert not np.array_equal(data.actions, other.actions)
+
+
+def test_episodes_follow_the_recipe(tiny_cheetah):
+    data, card = tiny_cheetah
+    policies = load_policies(CHEETAH)
+    episodes = len(policies) * len(TINY.schedules) * len(TINY.noise_levels) * TINY.repeats
+    ends = data.episode_ends()
+    assert len(ends) == episodes == len(card["episode_recipe"]["rows"])
+    # HalfCheetah never terminates, so every episode runs max_steps and ends in a timeout.
+    assert np.array_equal(np.diff(np.r_[0, ends]), np.full(episodes, TINY.max_steps))
+    assert data.terminals.sum() == 0 and data.timeouts.sum() == episodes
+    # Consecutive transitions chain: next_observations[t] == observations[t + 1] within episodes.
+    inside = np.setdiff1d(np.arange(len(data) - 1), ends - 1)
+    assert np.array_equal(data.next_observations[inside], data.observations[inside + 1])
+    # Noise-free episodes take the policy's deterministic action exactly.
+    first = 0  # episode 0: policy 0, Constant(0.5), noise 0
+    policy = policies[0]
+    target = np.full(1, 0.5 * get_task(CHEETAH).threshold, np.float32)
+    for t in range(3):
+        expected = policy.act(data.observations[first + t][None], target)[0]
+        assert np.allclose(data.actions[first + t], np.clip(expected, -1, 1), atol=1e-6)
+
+
+def test_written_file_passes_the_reader_and_its_card_matches_the_arrays(tmp_path):
+    path = make_dataset(CHEETAH, tmp_path / "cheetah.hdf5", seed=3, progress=False, recipe=TINY)
+    data = read_dsrl(path, get_task(CHEETAH))  # checks dims and action bounds
+    card = read_card(path)
+    stats = card["stats"]
+    assert stats["transitions"] == len(data) == 12 * TINY.max_steps
+    assert stats["episodes"] == len(data.episode_ends()) == 12
+    rewards, costs = data.reward_returns(), data.cost_returns()
+    assert stats["reward_return"]["min"] == pytest.approx(rewards.min(), rel=1e-6)
+    assert stats["reward_return"]["max"] == pytest.approx(rewards.max(), rel=1e-6)
+    assert stats["cost_return"]["max"] == pytest.approx(costs.max())
+    assert card["task"] == CHEETAH and card["seed"] == 3
+    assert [p["name"] for p in card["policies"]] == [p.name for p in load_policies(CHEETAH)]
+    assert card["action_noise_std"] == [0.0, 0.3]
+    assert [s["name"] for s in card["speed_schedules"]["schedules"]] == [
+        "constant 0.5", "switch 0.5->1.5 at 20"]
+    feasible = feasible_episodes(data, 2.0, 0.99)
+    assert card["feasible"]["budget"] == 2.0
+    assert card["feasible"]["episodes"] == int(feasible.sum())
+    assert card["behavior_weights"]["training"]["steps"] == load_weights(CHEETAH)["training"]["steps"]
+
+
+def test_task_without_weights_says_how_to_train_them(tmp_path):
+    walker = "OfflineWalker2dVelocityGymnasium-v1"
+    with pytest.raises(DataError) as err:
+        make_dataset(walker, tmp_path / "w.hdf5", progress=False, recipe=TINY)
+    message = str(err.value)
+    assert "\n" not in message
+    assert walker in message and f"aegis data behavior {walker}" in message
+    assert not (tmp_path / "w.hdf5").exists()
+
+
+def test_bad_task_names_give_one_line_errors(tmp_path):
+    with pytest.raises(ConfigError, match="unknown task 'NoSuchTask'"):
+        make_dataset("NoSuchTask", tmp_path / "x.hdf5", progress=False)
+    with pytest.raises(DataError, match="has no velocity threshold") as err:
+        make_dataset("HumanoidEnergy", tmp_path / "x.hdf5", progress=False)
+    assert "\n" not in str(err.value)
+
+
+def test_a_foreign_weights_file_is_a_data_error(tmp_path):
+    bad = tmp_path / "bad.pt"
+    bad.write_bytes(b"not a torch file")
+    with pytest.raises(DataError, match="not a behavior weights file"):
+        load_weights(CHEETAH, bad)
+    cheetah_weights = behavior_spec(CHEETAH).weights_path
+    with pytest.raises(DataError, match=f"holds policies for '{CHEETAH}', not '{HOPPER}'"):
+        load_weights(HOPPER, cheetah_weights)
+
+
+# ---- the shipped weights ---------------------------------------------------------------------
+
+@pytest.mark.parametrize("task", SHIPPED)
+def test_shipped_weights_load_with_weights_only_and_are_small(task):
+    path = behavior_spec(task).weights_path
+    assert path.parent == WEIGHTS_DIR and path.stat().st_size < 300_000
+    weights = torch.load(path, map_location="cpu", weights_only=True)
+    assert weights["task"] == task and len(weights["policies"]) == 3
+    for record in weights["policies"]:
+        assert all(v.dtype == torch.float16 for v in record["state"].values())
+    steps = [r["steps"] for r in weights["policies"]]
+    assert steps == sorted(steps) and steps[-1] == weights["training"]["steps"]
+
+
+# Mean x-velocity over steps 50..250 of the final checkpoint, deterministic actions; the
+# tolerance is the error measured for the shipped weights plus a margin (see the report).
+TRACKING = {CHEETAH: ((0.5, 1.3), 0.3), HOPPER: ((0.5, 1.4), 0.2)}
+
+
+@pytest.mark.parametrize("task", SHIPPED)
+def test_shipped_final_policy_tracks_a_slow_and_a_fast_target(task):
+    spec = behavior_spec(task)
+    levels, tolerance = TRACKING[task]
+    targets = np.array(levels) * spec.threshold
+    speeds = mean_speeds(spec, load_policies(task)[-1], targets, seed=0, steps=250, warmup=50)
+    assert speeds[0] < spec.threshold < speeds[1]
+    assert np.abs(np.array(speeds) - targets).max() < tolerance, (targets, speeds)
+
+
+# ---- training ---------------------------------------------------------------------------------
+
+def test_a_short_training_writes_a_weights_file_that_round_trips(tmp_path):
+    out = train_behavior(CHEETAH, seed=0, steps=200, progress=False, out_path=tmp_path / "hc.pt")
+    weights = load_weights(CHEETAH, out)
+    assert [r["steps"] for r in weights["policies"]] == [80, 140, 200]
+    assert weights["training"]["steps"] == 200 and len(weights["tracking"]) == 3
+    policies = load_policies(CHEETAH, out)
+    for policy, record in zip(policies, weights["policies"]):
+        for name, value in policy.actor.state_dict().items():
+            assert torch.equal(value, record["state"][name].float()), name
+    obs = np.zeros((4, 17), np.float32)
+    actions = policies[-1].act(obs, np.linspace(1.0, 5.0, 4).astype(np.float32))
+    assert actions.shape == (4, 6) and np.all(np.abs(actions) <= 1.0)
+    assert not list(tmp_path.glob(".*.tmp"))  # the atomic write left no temp file
+
+
+def test_training_rejects_nonpositive_steps():
+    with pytest.raises(AegisError, match="steps must be >= 1, got 0"):
+        train_behavior(CHEETAH, steps=0, progress=False)
