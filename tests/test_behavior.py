@@ -93,20 +93,28 @@ def test_episodes_follow_the_recipe(tiny_cheetah):
     policies = load_policies(CHEETAH)
     episodes = len(policies) * len(TINY.schedules) * len(TINY.noise_levels) * TINY.repeats
     ends = data.episode_ends()
-    assert len(ends) == episodes == len(card["episode_recipe"]["rows"])
+    assert len(ends) == episodes
+    assert card["episode_order"] == ["policy", "schedule", "noise", "repeat"]
     # HalfCheetah never terminates, so every episode runs max_steps and ends in a timeout.
     assert np.array_equal(np.diff(np.r_[0, ends]), np.full(episodes, TINY.max_steps))
     assert data.terminals.sum() == 0 and data.timeouts.sum() == episodes
     # Consecutive transitions chain: next_observations[t] == observations[t + 1] within episodes.
     inside = np.setdiff1d(np.arange(len(data) - 1), ends - 1)
     assert np.array_equal(data.next_observations[inside], data.observations[inside + 1])
-    # Noise-free episodes take the policy's deterministic action exactly.
-    first = 0  # episode 0: policy 0, Constant(0.5), noise 0
-    policy = policies[0]
-    target = np.full(1, 0.5 * get_task(CHEETAH).threshold, np.float32)
-    for t in range(3):
-        expected = policy.act(data.observations[first + t][None], target)[0]
-        assert np.allclose(data.actions[first + t], np.clip(expected, -1, 1), atol=1e-6)
+    # Episode k is (policy k // 4, schedule k // 2 % 2, noise k % 2). Noise-free episodes take
+    # the policy's deterministic action exactly, at the schedule's level for that step.
+    thr = get_task(CHEETAH).threshold
+    n = TINY.max_steps
+    start = 6 * n  # policy 1, Switch(0.5, 1.5, 20), noise 0
+    levels = np.where(np.arange(n) < 20, 0.5, 1.5) * thr
+    expected = policies[1].act(data.observations[start: start + n], levels.astype(np.float32))
+    assert np.allclose(data.actions[start: start + n], expected, atol=1e-6)
+    assert not np.allclose(expected[20:], policies[1].act(
+        data.observations[start + 20: start + n], np.full(n - 20, 0.5 * thr, np.float32)))
+    # Episode 7 adds N(0, 0.3^2) noise: mean |noise| = 0.3 sqrt(2 / pi) = 0.24 before clipping.
+    start = 7 * n
+    mode = policies[1].act(data.observations[start: start + n], levels.astype(np.float32))
+    assert 0.15 < np.abs(data.actions[start: start + n] - mode).mean() < 0.3
 
 
 def test_written_file_passes_the_reader_and_its_card_matches_the_arrays(tmp_path):

@@ -115,8 +115,8 @@ def build_dataset(task: str, seed: int = 0, progress: bool = True, *,
         "action_noise_std": list(recipe.noise_levels),
         "repeats": recipe.repeats,
         "episode_len": length,
-        "episode_recipe": {"columns": ["policy", "schedule", "noise"],
-                           "rows": [[e.policy, e.schedule, e.noise] for e in plan]},
+        # Episodes are stored in nested-loop order of these, outermost first.
+        "episode_order": ["policy", "schedule", "noise", "repeat"],
         "feasible": {"budget": budget, "gamma": GAMMA, "episodes": int(feasible.sum()),
                      "share": round(float(feasible.mean()), 4)},
     }
