@@ -157,6 +157,13 @@ def test_bad_task_names_give_one_line_errors(tmp_path):
     assert "\n" not in str(err.value)
 
 
+def test_bad_recipe_fields_are_named():
+    with pytest.raises(ConfigError, match="recipe field 'max_steps' must be >= 1, got 0"):
+        Recipe(schedules=(Constant(0.5),), noise_levels=(0.0,), max_steps=0)
+    with pytest.raises(ConfigError, match="recipe field 'noise_levels'"):
+        Recipe(schedules=(Constant(0.5),), noise_levels=(-0.1,))
+
+
 def test_a_foreign_weights_file_is_a_data_error(tmp_path):
     bad = tmp_path / "bad.pt"
     bad.write_bytes(b"not a torch file")

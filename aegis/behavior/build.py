@@ -33,6 +33,17 @@ class Recipe:
     batch: int = 48
     """Environments stepped side by side, sharing one policy forward pass."""
 
+    def __post_init__(self) -> None:
+        if not self.schedules:
+            raise ConfigError("recipe field 'schedules' must not be empty")
+        if not self.noise_levels or min(self.noise_levels) < 0:
+            raise ConfigError(f"recipe field 'noise_levels' must be non-empty and >= 0, "
+                              f"got {self.noise_levels!r}")
+        for name in ("repeats", "batch", "max_steps"):
+            value = getattr(self, name)
+            if value is not None and value < 1:
+                raise ConfigError(f"recipe field '{name}' must be >= 1, got {value!r}")
+
 
 DEFAULT_RECIPE = Recipe(
     schedules=(Constant(0.5), Constant(0.7), Constant(0.85), Constant(0.95), Constant(1.05),
@@ -70,17 +81,14 @@ def build_dataset(task: str, seed: int = 0, progress: bool = True, *,
     `write_dsrl` adds sizes and return ranges (its `stats` block).
     """
     import aegis
-    from aegis.behavior.policy import load_policies, load_weights, one_torch_thread
+    from aegis.behavior.policy import load_weights, one_torch_thread, policies_from
     from aegis.behavior.specs import behavior_spec
     from aegis.data.dataset import OfflineDataset
 
     spec = behavior_spec(task)
-    if recipe.repeats < 1 or recipe.batch < 1 or (recipe.max_steps is not None
-                                                   and recipe.max_steps < 1):
-        raise ConfigError("recipe: repeats, batch and max_steps must be >= 1")
     weights_path = Path(weights_path) if weights_path is not None else spec.weights_path
     weights = load_weights(spec.task.name, weights_path)
-    policies = load_policies(spec.task.name, weights_path)
+    policies = policies_from(weights)
     length = recipe.max_steps or spec.task.episode_len
     cells = [(p, s, n) for p in range(len(policies)) for s in range(len(recipe.schedules))
              for n in range(len(recipe.noise_levels))]

@@ -81,7 +81,11 @@ def load_weights(task: str, path: Path | None = None) -> dict:
 
 
 def load_policies(task: str, path: Path | None = None) -> list[BehaviorPolicy]:
-    weights = load_weights(task, path)
+    return policies_from(load_weights(task, path))
+
+
+def policies_from(weights: dict) -> list[BehaviorPolicy]:
+    """The checkpoints of a weights dict, in training order, as float32 policies."""
     policies = []
     for record in weights["policies"]:
         actor = Actor(weights["in_dim"], weights["act_dim"], tuple(weights["actor_hidden"]))

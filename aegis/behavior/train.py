@@ -23,8 +23,9 @@ import numpy as np
 import torch
 
 import aegis
-from aegis.behavior.policy import FORMAT, BehaviorPolicy, actor_record, one_torch_thread
-from aegis.behavior.sac import SAC, Actor, SACConfig
+from aegis.behavior.policy import (FORMAT, BehaviorPolicy, actor_record, one_torch_thread,
+                                   policies_from)
+from aegis.behavior.sac import SAC, SACConfig
 from aegis.behavior.specs import BehaviorSpec, behavior_spec, speed_of
 from aegis.data.dsrl import atomic_write
 from aegis.envs.tasks import make_env
@@ -175,17 +176,9 @@ def _train(spec: BehaviorSpec, seed: int, progress: bool) -> dict:
                              "critic_hidden": list(cfg.critic_hidden)},
                      "code_version": aegis.__version__},
     }
-    weights["tracking"] = [measure_tracking(spec, _policy_from(weights, r), seed)
-                           for r in records]
+    weights["tracking"] = [measure_tracking(spec, policy, seed)
+                           for policy in policies_from(weights)]
     return weights
-
-
-def _policy_from(weights: dict, record: dict) -> BehaviorPolicy:
-    actor = Actor(weights["in_dim"], weights["act_dim"], tuple(weights["actor_hidden"]))
-    actor.load_state_dict({k: v.float() for k, v in record["state"].items()})
-    return BehaviorPolicy(record["name"], record["steps"], actor, float(weights["goal_scale"]),
-                          np.asarray(weights["action_low"], np.float32),
-                          np.asarray(weights["action_high"], np.float32))
 
 
 def measure_tracking(spec: BehaviorSpec, policy: BehaviorPolicy, seed: int = 0,
