@@ -87,7 +87,7 @@ class AegisAgent(nn.Module):
         self.schedule = vp_beta_schedule(cfg.diffusion_steps)
         self.to(self.device)
         trained = ["q_r", "v_r"] + (["q_f", "v_f"] if self.feasibility else []) + (["actor"] if cfg.train_actor else [])
-        self.optimizers = {name: torch.optim.Adam(getattr(self, name).parameters(), lr=cfg.learning_rate, foreach=True)
+        self.optimizers = {name: torch.optim.Adam(getattr(self, name).parameters(), lr=cfg.learning_rate, fused=True)
                            for name in trained}
         # Range of any discounted sum of augmented rewards: the bound of eq. 19's target.
         horizon = 1.0 / (1.0 - cfg.gamma)
@@ -180,6 +180,8 @@ class AegisAgent(nn.Module):
             advantage = self.q_r(b.obs, code, b.act).min(0).values - self.v_r(b.obs, code)
             feasible = self.feasibility_of(b.obs, b.act, delta)
             weight = losses.denoising_weight(advantage, feasible, self.cfg.beta, self.cfg.max_weight)
+            if self.cfg.uniform_weights:
+                weight = torch.ones_like(weight)
         k = torch.randint(1, self.schedule.steps + 1, (rows,), device=self.device)
         eps = torch.randn_like(b.act)
         with self._autocast():

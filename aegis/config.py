@@ -80,7 +80,8 @@ class AegisConfig:
     critic_hidden: int = 256
     """Hidden width of the critics."""
     critic_layers: int = 3
-    """Hidden layers of the critics (ReLU)."""
+    """Linear layers of each critic MLP (ReLU): Table 2's "3 x 256" read as appendix D's
+    "three layer MLPs with a hidden dimension of 256", i.e. two hidden layers (FISOR's critic)."""
 
     # ---- choices the paper leaves open ------------------------------------------------------
     actor_hidden: int = 256
@@ -103,6 +104,9 @@ class AegisConfig:
     reward_normalization: str = "returns"
     """'returns': r * L / (R_max - R_min) with the dataset's episode-return range (IQL), so the
     penalty n is in units of an average step's reward; 'none': raw rewards."""
+    uniform_weights: bool = False
+    """Control experiment: weight every sample 1 in eq. 23 (behavior cloning of the data, no
+    advantage and no feasibility mask), keeping the critics and the candidate selection."""
     train_actor: bool = True
     """Train the diffusion policy (toy tasks need only the critics)."""
     precision: str = "fp32"
@@ -145,7 +149,7 @@ class AegisConfig:
 
 _UNIT = ("alpha", "tau_f", "tau_r", "gamma")
 _AT_LEAST_ONE = ("num_candidates", "diffusion_steps", "critic_batch_size", "actor_batch_size",
-                 "steps", "critic_hidden", "critic_layers", "actor_hidden", "actor_blocks",
+                 "steps", "critic_hidden", "actor_hidden", "actor_blocks",
                  "time_dim", "critic_ensemble", "eval_episodes", "log_every")
 _NON_NEGATIVE = ("penalty", "beta", "eval_every", "checkpoint_every", "actor_dropout")
 _CHOICES = {"method": METHODS, "precision": PRECISIONS,
@@ -172,6 +176,8 @@ def validate(cfg: AegisConfig) -> None:
         if getattr(cfg, name) not in choices:
             raise ConfigError(f"config field '{name}' must be one of {', '.join(choices)}, "
                               f"got {getattr(cfg, name)!r}")
+    if cfg.critic_layers < 2:
+        raise ConfigError(f"config field 'critic_layers' must be >= 2, got {cfg.critic_layers!r}")
     if not cfg.learning_rate > 0:
         raise ConfigError(f"config field 'learning_rate' must be > 0, got {cfg.learning_rate!r}")
     if not 0 < cfg.target_tau <= 1 or not 0 < cfg.actor_ema_tau <= 1:
@@ -200,7 +206,7 @@ PRESETS: dict[str, dict[str, Any]] = {
                   time_dim=8, eval_episodes=2, log_every=20, eval_every=50),
     # The toy MDPs: critics only, short horizon so the exact fixed point is learned quickly.
     "toy": dict(gamma=0.9, steps=6_000, critic_batch_size=256, critic_hidden=64,
-                critic_layers=2, learning_rate=1e-3, train_actor=False,
+                critic_layers=3, learning_rate=1e-3, train_actor=False,
                 reward_normalization="none", log_every=500, eval_episodes=1),
 }
 

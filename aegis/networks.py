@@ -27,11 +27,12 @@ class EnsembleLinear(nn.Module):
 
 
 class EnsembleMLP(nn.Module):
-    """K ReLU MLPs with `layers` hidden layers of width `hidden` and a scalar output each."""
+    """K ReLU MLPs of `layers` linear layers (layers - 1 hidden ones of width `hidden`) and a
+    scalar output each; three layers is FISOR's (256, 256) critic."""
 
     def __init__(self, members: int, in_features: int, hidden: int, layers: int):
         super().__init__()
-        sizes = [in_features] + [hidden] * layers
+        sizes = [in_features] + [hidden] * (layers - 1)
         self.hidden = nn.ModuleList(EnsembleLinear(members, a, b) for a, b in zip(sizes, sizes[1:]))
         self.out = EnsembleLinear(members, hidden, 1)
         self.members = members
@@ -176,6 +177,5 @@ class NoiseModel(nn.Module):
 
 @torch.no_grad()
 def polyak_update(target: nn.Module, source: nn.Module, tau: float) -> None:
-    """target <- (1 - tau) target + tau source."""
-    for t, s in zip(target.parameters(), source.parameters()):
-        t.lerp_(s, tau)
+    """target <- (1 - tau) target + tau source (one fused call over all parameters)."""
+    torch._foreach_lerp_(list(target.parameters()), list(source.parameters()), tau)
