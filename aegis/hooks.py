@@ -81,3 +81,21 @@ class PeriodicHook(Hook):
         metrics = self.fn(trainer)
         if metrics:
             trainer.publish(step, metrics)
+
+
+class PrintHook(Hook):
+    """One line per published set of metrics, for logs where no progress bar is drawn."""
+
+    KEYS = ("loss/q_f", "loss/v_f", "loss/q_r", "loss/v_r", "loss/actor", "actor/ess_frac",
+            "train/steps_per_second")
+
+    def __init__(self, stream=None):
+        import sys
+
+        self.stream = stream or sys.stdout
+
+    def on_metrics(self, trainer: Trainer, step: int, metrics: dict[str, float]) -> None:
+        shown = {k: v for k, v in metrics.items()
+                 if k in self.KEYS or k.startswith(("eval/fr/", "eval/crr/", "eval/cost_return_undiscounted/", "oracle/"))}
+        text = "  ".join(f"{k}={v:.4g}" for k, v in shown.items())
+        print(f"step {step}/{trainer.cfg.steps}  {text}", file=self.stream, flush=True)

@@ -42,7 +42,11 @@ def handle(args: argparse.Namespace) -> int:
     from aegis.cli.show import print_job_result
     from aegis.run import run_job
 
+    from aegis.hooks import PrintHook
+
     out = args.out or default_out(cfg)
-    result = run_job(cfg, out, device=args.device, progress=not args.no_progress and sys.stderr.isatty())
+    progress = not args.no_progress and sys.stderr.isatty()
+    result = run_job(cfg, out, hooks=() if progress else (PrintHook(),), device=args.device,
+                     progress=progress)
     print_job_result(result)
     return 0
