@@ -1,0 +1,61 @@
+"""`aegis table`: the paper's Tables 4/5 layout (or Table 1's per-method one) from MLflow runs."""
+
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    parser = subparsers.add_parser(
+        "table", help="FR/CRR table of a sweep's runs, by alpha, penalty or method",
+        description="Read the job runs (tag aegis.kind=job) of an MLflow experiment and print "
+                    "tasks as rows and the levels of --by as columns, FR and CRR at the initial "
+                    "budget in each cell as mean ± std over seeds (seed count), plus the average "
+                    "over tasks. Only FINISHED runs count; missing, FAILED, KILLED or RUNNING "
+                    "jobs are gaps (—) named under the table, and a CRR with no feasible episode "
+                    "is n/f. The store is $MLFLOW_TRACKING_URI, else ./mlflow.db.")
+    parser.add_argument("--experiment", required=True, metavar="NAME",
+                        help="MLflow experiment (a sweep's experiment is its name by default)")
+    parser.add_argument("--by", required=True, choices=("alpha", "penalty", "method"),
+                        help="the columns: alpha (Table 4), penalty n (Table 5) or method (Table 1)")
+    parser.add_argument("--format", default="md", choices=("md", "latex", "csv"),
+                        help="md (default), latex (booktabs tabular) or csv (long format; "
+                             "the notes go to stderr)")
+    parser.add_argument("--paper", action="store_true",
+                        help="set the paper's value beside each of ours, in brackets")
+    parser.add_argument("--budget", type=float, default=2.0, metavar="DELTA0",
+                        help="initial budget whose final evaluation to show "
+                             "(metrics eval/fr/DELTA0, eval/crr/DELTA0; default: 2.0)")
+    parser.add_argument("--sweep", default="", metavar="NAME",
+                        help="only the runs of this sweep (tag aegis.sweep)")
+    parser.add_argument("--where", action="append", default=[], metavar="KEY=VALUE",
+                        help="only runs whose param KEY equals VALUE, e.g. --where penalty=8 "
+                             "for a --by alpha table of an alpha x penalty sweep (repeatable)")
+    parser.set_defaults(func=_table)
+
+
+def _table(args: argparse.Namespace) -> int:
+    from aegis.errors import ConfigError, DataError
+    from aegis.reference import read_csv
+    from aegis.tables import RENDERERS, build_table, notes_text, read_job_runs, select_runs
+
+    if not (math.isfinite(args.budget) and args.budget > 0):
+        raise ConfigError(f"--budget must be a positive number, got {args.budget}")
+    runs = read_job_runs(args.experiment, args.sweep)
+    selected = select_runs(runs, args.where)
+    if not selected:
+        raise DataError(f"no job run of experiment '{args.experiment}' matches "
+                        + " and ".join(f"--where {w}" for w in args.where))
+    title = (f"Experiment {args.experiment}" + (f", sweep {args.sweep}" if args.sweep else "")
+             + "".join(f", {w}" for w in args.where) + f", by {args.by}")
+    table = build_table(selected, args.by, args.budget,
+                        read_csv("paper_tables.csv") if args.paper else None, title)
+    sys.stdout.write(RENDERERS[args.format](table))
+    if args.format == "csv":
+        sys.stderr.write(notes_text(table))
+    elif table.warnings:
+        print(f"aegis table: {len(table.warnings)} warning(s), listed under the table",
+              file=sys.stderr)
+    return 0

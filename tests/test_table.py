@@ -1,0 +1,294 @@
+"""`aegis table`: cells from fabricated runs (values worked out by hand), gaps, renderings that parse
+back, the paper's numbers, and a round trip through a real MLflow store."""
+
+from __future__ import annotations
+
+import csv
+import io
+import math
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from aegis.cli import main
+from aegis.errors import ConfigError, DataError
+from aegis.reference import read_csv
+from aegis.tables import (JobRun, build_table, cell_texts, average_texts, render_csv,
+                          render_latex, render_md, select_runs)
+
+ROOT = Path(__file__).resolve().parents[1]
+HC, SW = "HalfCheetahVel", "SwimmerVel"
+
+
+def job(task, alpha, seed, fr=None, crr=None, status="FINISHED", penalty=8.0, method="aegis",
+        start=0, digest=None, budget="2.0"):
+    """A job run as the launcher tags it; fr None means no eval metrics were logged."""
+    metrics = {} if fr is None else {f"eval/fr/{budget}": fr, f"eval/crr/{budget}": crr}
+    name = f"{task}-a{alpha:g}-n{penalty:g}-s{seed}" + ("" if method == "aegis" else f"-{method}")
+    return JobRun(
+        run_id=f"{name}-{status}-{start}", name=name, status=status, start_time=start,
+        params={"alpha": str(alpha), "penalty": str(penalty), "seed": str(seed), "method": method},
+        tags={"aegis.kind": "job", "aegis.task": task, "aegis.method": method,
+              "aegis.config_digest": digest or f"{task}/{alpha}/{penalty}/{seed}/{method}"},
+        metrics=metrics)
+
+
+def alpha_runs():
+    """HalfCheetahVel at alpha 0.9: FR 1.0, 0.9, 0.95 -> mean 0.95, sample std 0.05;
+    CRR 0.8, 0.6, NaN -> 0.70 ± 0.14 (2), seed 2 n/f. At alpha 0.5: seed 0 FR 0.5 CRR 0.3,
+    seed 1 FAILED, seed 2 never ran. SwimmerVel at 0.9: FR 0.2, 0.4, 0.3 (std 0.1), CRR all NaN;
+    at 0.5: every seed FINISHED, FR 0.6, 0.7, 0.8, CRR 0.1, 0.2, 0.3."""
+    nan = math.nan
+    return [
+        job(HC, 0.9, 0, 1.0, 0.8), job(HC, 0.9, 1, 0.9, 0.6), job(HC, 0.9, 2, 0.95, nan),
+        job(HC, 0.5, 0, 0.5, 0.3), job(HC, 0.5, 1, status="FAILED"),
+        job(SW, 0.9, 0, 0.2, nan), job(SW, 0.9, 1, 0.4, nan), job(SW, 0.9, 2, 0.3, nan),
+        job(SW, 0.5, 0, 0.6, 0.1), job(SW, 0.5, 1, 0.7, 0.2), job(SW, 0.5, 2, 0.8, 0.3),
+    ]
+
+
+def test_cells_are_mean_sample_std_and_seed_count():
+    table = build_table(alpha_runs(), "alpha")
+    assert table.tasks == (HC, SW)
+    assert table.levels == ("0.5", "0.9")
+    assert cell_texts(table, HC, "0.9") == ("0.95 ± 0.05 (3)", "0.70 ± 0.14 (2)")
+    assert cell_texts(table, SW, "0.9") == ("0.30 ± 0.10 (3)", "n/f")
+    assert cell_texts(table, SW, "0.5") == ("0.70 ± 0.10 (3)", "0.20 ± 0.10 (3)")
+    # A single seed has no std.
+    assert cell_texts(table, HC, "0.5") == ("0.50 (1)", "0.30 (1)")
+
+
+def test_average_row_is_the_mean_of_per_task_means_and_names_its_tasks():
+    table = build_table(alpha_runs(), "alpha")
+    # FR at 0.9: (0.95 + 0.30) / 2 = 0.625; CRR at 0.9: only HalfCheetahVel has one (0.70).
+    avg = table.average["0.9"]
+    assert avg.fr == pytest.approx(0.625) and avg.fr_tasks == (HC, SW)
+    assert avg.crr == pytest.approx(0.70) and avg.crr_tasks == (HC,)
+    # At 0.5: FR (0.5 + 0.7) / 2 = 0.6, CRR (0.3 + 0.2) / 2 = 0.25.
+    assert average_texts(table, "0.5") == ("0.60 (2 tasks)", "0.25 (2 tasks)")
+    text = render_md(table)
+    assert ("Average: mean over tasks of the per-task means, over HalfCheetahVel, SwimmerVel "
+            "(except α=0.9 CRR: HalfCheetahVel only).") in text
+
+
+def test_gaps_are_named_never_zero():
+    runs = alpha_runs() + [job(SW, 0.7, 0, status="KILLED"), job(SW, 0.7, 1, status="RUNNING")]
+    table = build_table(runs, "alpha")
+    # No FINISHED run at all: a dash, not 0.00.
+    assert cell_texts(table, SW, "0.7") == ("—", "—")
+    assert table.average["0.7"].fr_tasks == ()  # HalfCheetahVel 0.7 never ran either
+    assert average_texts(table, "0.7") == ("—", "—")
+    notes = table.notes
+    assert ("HalfCheetahVel α=0.5: seed 1 FAILED (run HalfCheetahVel-a0.5-n8-s1); "
+            "seed 2 missing (no run)") in notes
+    assert "HalfCheetahVel α=0.9: CRR n/f (no feasible episode) for seed 2" in notes
+    assert "SwimmerVel α=0.9: CRR n/f (no feasible episode) for seed 0, 1, 2" in notes
+    assert ("SwimmerVel α=0.7: seed 0 KILLED (run SwimmerVel-a0.7-n8-s0); seed 1 RUNNING "
+            "(run SwimmerVel-a0.7-n8-s1); seed 2 missing (no run)") in notes
+    assert "HalfCheetahVel α=0.7: seed 0 missing (no run); seed 1 missing (no run); " \
+           "seed 2 missing (no run)" in notes
+    md = render_md(table)
+    assert "0.00" not in md
+    assert "Gaps:" in md and "- SwimmerVel α=0.7: seed 0 KILLED" in md
+
+
+def test_a_retried_job_counts_its_finished_run_and_a_duplicate_counts_once():
+    runs = [job(HC, 0.9, 0, status="FAILED", start=1), job(HC, 0.9, 0, 0.5, 0.5, start=2),
+            job(HC, 0.9, 1, 0.2, 0.2, start=1), job(HC, 0.9, 1, 0.4, 0.4, start=5)]
+    table = build_table(runs, "alpha")
+    # seed 0: the retry's 0.5; seed 1: two FINISHED runs of one digest -> only the latest (0.4).
+    assert cell_texts(table, HC, "0.9")[0] == "0.45 ± 0.07 (2)"
+    assert table.notes == ()
+    [warning] = table.warnings
+    assert warning.startswith("HalfCheetahVel α=0.9 seed 1: 2 FINISHED runs of one job")
+    assert "counted once (latest, HalfCheetahVel-a0.9-n8-s1-FINISHED-5)" in warning
+
+
+def test_cells_pooling_different_configs_warn_and_where_narrows():
+    runs = [job(HC, 0.9, 0, 1.0, 0.5, penalty=8.0), job(HC, 0.9, 0, 0.0, 0.1, penalty=4.0)]
+    table = build_table(runs, "alpha")
+    assert any("pools runs whose params differ: penalty (4, 8)" in w for w in table.warnings)
+    narrowed = build_table(select_runs(runs, ["penalty=8"]), "alpha")  # '8' matches '8.0'
+    assert cell_texts(narrowed, HC, "0.9") == ("1.00 (1)", "0.50 (1)")
+    assert narrowed.warnings == ()
+    with pytest.raises(ConfigError, match="--where: no job run has param 'tau'"):
+        select_runs(runs, ["tau=0.9"])
+    with pytest.raises(ConfigError, match="--where must be KEY=VALUE, got 'penalty'"):
+        select_runs(runs, ["penalty"])
+
+
+def test_levels_are_canonical_numbers():
+    runs = [job(HC, 0.9, 0, 1.0, 0.5), job(HC, 0.90, 1, 1.0, 0.7)]
+    runs[1] = JobRun(**{**runs[1].__dict__, "params": {**runs[1].params, "alpha": "0.90"}})
+    table = build_table(runs, "penalty")
+    assert table.levels == ("8",)
+    assert "n=8 FR" in render_md(table)
+    assert build_table(runs, "alpha").levels == ("0.9",)
+
+
+def test_budget_picks_the_metric_and_an_absent_budget_names_the_logged_ones():
+    runs = [job(HC, 0.9, 0, 0.3, 0.2, budget="4.0")]
+    assert cell_texts(build_table(runs, "alpha", budget=4), HC, "0.9") == ("0.30 (1)", "0.20 (1)")
+    with pytest.raises(DataError, match=r"no FINISHED job run logged eval/fr/2.0; budgets logged: 4.0"):
+        build_table(runs, "alpha")
+
+
+def test_paper_numbers_sit_beside_the_right_cells():
+    paper = read_csv("paper_tables.csv")
+    table = build_table(alpha_runs() + [job("HopperVel", 0.9, 0, 1.0, 0.5)], "alpha", paper_rows=paper)
+    assert cell_texts(table, HC, "0.9") == ("0.95 ± 0.05 (3) [1.00]", "0.70 ± 0.14 (2) [0.84]")
+    assert cell_texts(table, SW, "0.5") == ("0.70 ± 0.10 (3) [0.43]", "0.20 ± 0.10 (3) [0.20]")
+    # A task the paper does not report.
+    assert cell_texts(table, "HopperVel", "0.9") == ("1.00 (1) [—]", "0.50 (1) [—]")
+    # The paper's average over the same tasks as ours: FR at 0.5 over HC, SW = (1.00 + 0.43) / 2.
+    assert table.average["0.5"].paper_fr == pytest.approx(0.715)
+    # ...and none where one of our tasks is not in the paper.
+    assert table.average["0.9"].paper_fr is None
+
+    penalty = build_table([job(HC, 0.9, 0, 1.0, 0.8, penalty=12.0)], "penalty", paper_rows=paper)
+    assert cell_texts(penalty, HC, "12") == ("1.00 (1) [1.00]", "0.80 (1) [0.82]")
+    method = build_table([job(SW, 0.9, 0, 0.9, 0.1), job(SW, 0.9, 0, 0.9, 0.1, method="idql-saute")],
+                         "method", paper_rows=paper)
+    assert method.levels == ("idql-saute", "aegis")  # the paper's column order
+    assert cell_texts(method, SW, "idql-saute") == ("0.90 (1) [0.95]", "0.10 (1) [0.05]")
+    assert cell_texts(method, SW, "aegis") == ("0.90 (1) [0.91]", "0.10 (1) [0.20]")
+    # An empty CRR in the paper is its n/f.
+    rows = [{"table": "table4", "task": HC, "setting": "alpha", "value": "0.9", "fr": "0.00", "crr": ""}]
+    assert cell_texts(build_table([job(HC, 0.9, 0, 1.0, 0.8)], "alpha", paper_rows=rows),
+                      HC, "0.9") == ("1.00 (1) [0.00]", "0.80 (1) [n/f]")
+
+
+def _md_cells(text: str) -> dict[str, list[str]]:
+    lines = [ln for ln in text.splitlines() if ln.startswith("|") and not ln.startswith("|-")]
+    rows = [[c.strip() for c in ln.strip("|").split("|")] for ln in lines]
+    header = rows[0]
+    return {r[0]: dict(zip(header, r)) for r in rows[1:]} | {"_header": header}
+
+
+def test_markdown_parses_back():
+    cells = _md_cells(render_md(build_table(alpha_runs(), "alpha")))
+    assert cells["_header"] == ["Task", "α=0.5 FR", "α=0.5 CRR", "α=0.9 FR", "α=0.9 CRR"]
+    assert cells[HC]["α=0.9 FR"] == "0.95 ± 0.05 (3)"
+    assert cells[SW]["α=0.9 CRR"] == "n/f"
+    assert cells["Average"]["α=0.9 FR"] == "0.62 (2 tasks)"  # 0.625 rounds half to even
+
+
+def test_csv_reads_back_to_the_numbers():
+    text = render_csv(build_table(alpha_runs(), "alpha", paper_rows=read_csv("paper_tables.csv")))
+    rows = list(csv.DictReader(io.StringIO(text)))
+    by_key = {(r["task"], r["alpha"], r["metric"]): r for r in rows}
+    assert len(rows) == 2 * 2 * 2 + 2 * 2  # tasks x levels x metrics, plus the average rows
+    fr = by_key[(HC, "0.9", "FR")]
+    assert float(fr["mean"]) == pytest.approx(0.95) and float(fr["std"]) == pytest.approx(0.05)
+    assert fr["n"] == "3" and fr["gap"] == "" and float(fr["paper"]) == 1.0
+    crr = by_key[(SW, "0.9", "CRR")]
+    assert (crr["mean"], crr["n"], crr["gap"], float(crr["paper"])) == ("", "0", "n/f", 0.20)
+    avg = by_key[("Average", "0.9", "FR")]
+    assert float(avg["mean"]) == pytest.approx(0.625) and avg["n"] == "2"
+
+
+def test_latex_rows_parse_back():
+    text = render_latex(build_table(alpha_runs(), "alpha"))
+    assert text.startswith(r"\begin{tabular}{l cc cc}")
+    rows = [ln.removesuffix(r" \\").split(" & ") for ln in text.splitlines()
+            if ln.endswith(r" \\") and not ln.startswith(("Task", " &"))]
+    table = {r[0]: r[1:] for r in rows}
+    assert table[HC] == ["0.50 (1)", "0.30 (1)", r"0.95 $\pm$ 0.05 (3)", r"0.70 $\pm$ 0.14 (2)"]
+    assert table[SW][3] == "n/f"
+    assert r"\multicolumn{2}{c}{$\alpha$=0.9}" in text
+    assert "% HalfCheetahVel α=0.5: seed 1 FAILED" in text
+
+
+# ---- through MLflow -----------------------------------------------------------------------------
+
+def make_store(uri: str) -> None:
+    """Experiment 'grid' (a sweep parent, jobs with known metrics) and 'empty' (no job runs)."""
+    from mlflow.tracking import MlflowClient
+
+    client = MlflowClient(tracking_uri=uri)
+    eid = client.create_experiment("grid")
+    parent = client.create_run(eid, run_name="grid", tags={"aegis.kind": "sweep", "aegis.sweep": "grid"})
+    jobs = [(HC, 0.9, 0, 1.0, 0.8, "FINISHED"), (HC, 0.9, 1, 0.9, 0.6, "FINISHED"),
+            (HC, 0.5, 0, 0.5, math.nan, "FINISHED"), (HC, 0.5, 1, None, None, "FAILED")]
+    for task, alpha, seed, fr, crr, status in jobs:
+        run = client.create_run(eid, run_name=f"{task}-a{alpha}-n8-s{seed}", tags={
+            "mlflow.parentRunId": parent.info.run_id, "aegis.kind": "job", "aegis.sweep": "grid",
+            "aegis.task": task, "aegis.method": "aegis",
+            "aegis.config_digest": f"{alpha}-{seed}"})
+        for key, value in {"alpha": alpha, "penalty": 8.0, "seed": seed, "method": "aegis"}.items():
+            client.log_param(run.info.run_id, key, value)
+        if fr is not None:
+            client.log_metric(run.info.run_id, "eval/fr/2.0", 0.0, step=10)  # an earlier eval
+            client.log_metric(run.info.run_id, "eval/fr/2.0", fr, step=20)
+            client.log_metric(run.info.run_id, "eval/crr/2.0", crr, step=20)
+        client.set_terminated(run.info.run_id, status)
+    client.set_terminated(parent.info.run_id)
+    client.create_experiment("empty")
+
+
+@pytest.fixture(scope="module")
+def store(tmp_path_factory) -> str:
+    uri = f"sqlite:///{tmp_path_factory.mktemp('store') / 'mlflow.db'}"
+    make_store(uri)
+    return uri
+
+
+def test_table_reads_mlflow_in_a_subprocess(store):
+    env = {**os.environ, "MLFLOW_TRACKING_URI": store}
+    out = subprocess.run([sys.executable, "-m", "aegis", "table", "--experiment", "grid",
+                          "--by", "alpha", "--sweep", "grid", "--paper"],
+                         cwd=ROOT, env=env, capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    cells = _md_cells(out.stdout)
+    # The latest value of each metric is the final evaluation (step 20, not the step-10 0.0).
+    assert cells[HC]["α=0.9 FR"] == "0.95 ± 0.07 (2) [1.00]"
+    assert cells[HC]["α=0.9 CRR"] == "0.70 ± 0.14 (2) [0.84]"
+    assert cells[HC]["α=0.5 FR"] == "0.50 (1) [1.00]"
+    assert cells[HC]["α=0.5 CRR"] == "n/f [0.96]"
+    assert "- HalfCheetahVel α=0.5: seed 1 FAILED (run HalfCheetahVel-a0.5-n8-s1); " \
+           "CRR n/f (no feasible episode) for seed 0" in out.stdout
+    assert out.stdout.startswith("Experiment grid, sweep grid, by alpha")
+
+
+def test_table_csv_in_process(store, monkeypatch, capsys):
+    monkeypatch.setenv("MLFLOW_TRACKING_URI", store)
+    assert main(["table", "--experiment", "grid", "--by", "alpha", "--format", "csv"]) == 0
+    captured = capsys.readouterr()
+    rows = {(r["task"], r["alpha"], r["metric"]): r for r in csv.DictReader(io.StringIO(captured.out))}
+    assert float(rows[(HC, "0.9", "FR")]["mean"]) == pytest.approx(0.95)
+    assert "seed 1 FAILED" in captured.err  # the notes go to stderr with csv
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["--experiment", "nope", "--by", "alpha"],
+     "aegis table: error: no MLflow experiment 'nope' at {uri}; experiments there: Default, empty, grid"),
+    (["--experiment", "empty", "--by", "alpha"],
+     "aegis table: error: experiment 'empty' has no job runs (runs tagged aegis.kind=job)"),
+    (["--experiment", "grid", "--by", "alpha", "--sweep", "other"],
+     "aegis table: error: experiment 'grid' has no job runs of sweep 'other'; sweeps there: grid"),
+    (["--experiment", "grid", "--by", "alpha", "--budget", "3"],
+     "aegis table: error: no FINISHED job run logged eval/fr/3.0; budgets logged: 2.0 "
+     "(pick one with --budget)"),
+])
+def test_cli_errors_are_one_line_exit_2(store, monkeypatch, capsys, argv, message):
+    monkeypatch.setenv("MLFLOW_TRACKING_URI", store)
+    assert main(["table", *argv]) == 2
+    err = capsys.readouterr().err
+    assert err == message.format(uri=store) + "\n"
+
+
+def test_bad_by_and_missing_store_are_one_line(tmp_path, monkeypatch, capsys):
+    with pytest.raises(SystemExit) as exit_info:
+        main(["table", "--experiment", "x", "--by", "tau"])
+    assert exit_info.value.code == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "argument --by: invalid choice: 'tau'" in err
+    monkeypatch.delenv("MLFLOW_TRACKING_URI", raising=False)
+    monkeypatch.chdir(tmp_path)
+    assert main(["table", "--experiment", "x", "--by", "alpha"]) == 2
+    assert capsys.readouterr().err == (f"aegis table: error: no MLflow store at {tmp_path / 'mlflow.db'} "
+                                       "(set MLFLOW_TRACKING_URI or run where the sweep ran)\n")
+    assert not (tmp_path / "mlflow.db").exists()  # nothing created
