@@ -16,10 +16,11 @@ $(BIN)/.installed: pyproject.toml
 
 setup: $(BIN)/.installed
 
-# System packages the tests need (Chromium for the MLflow UI test). Needs root.
+# System packages the tests need (Chromium and its driver for the MLflow UI test). Needs root;
+# does nothing when both are there.
 system-deps:
-	@command -v chromium >/dev/null 2>&1 || { \
-	  apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium >/dev/null; }
+	@if ! command -v chromium >/dev/null 2>&1 || ! command -v chromedriver >/dev/null 2>&1; then \
+	  apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium chromium-driver >/dev/null; fi
 
 demo: setup
 	$(BIN)/aegis demo
