@@ -1,0 +1,18 @@
+# The tracking services of compose.yaml: MLflow's server and optuna-dashboard, with the
+# PostgreSQL driver. Versions match the project's environment (client and server alike).
+FROM python:3.11-slim
+
+ARG MLFLOW_VERSION=3.18.0
+ARG OPTUNA_VERSION=5.1.0
+ARG OPTUNA_DASHBOARD_VERSION=0.21.0
+
+RUN pip install --no-cache-dir \
+        "mlflow==${MLFLOW_VERSION}" \
+        "optuna==${OPTUNA_VERSION}" \
+        "optuna-dashboard==${OPTUNA_DASHBOARD_VERSION}" \
+        "psycopg2-binary>=2.9,<3"
+
+RUN useradd --create-home --uid 1000 aegis \
+    && mkdir /mlartifacts && chown aegis /mlartifacts
+USER aegis
+WORKDIR /home/aegis

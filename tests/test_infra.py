@@ -1,0 +1,96 @@
+"""infra/: the compose stack and the Dockerfiles, checked for structure (no container engine here:
+none of this is built or started by the tests)."""
+
+from __future__ import annotations
+
+import re
+import tomllib
+from pathlib import Path
+
+import yaml
+
+ROOT = Path(__file__).resolve().parents[1]
+INFRA = ROOT / "infra"
+
+
+def _compose() -> dict:
+    return yaml.safe_load((INFRA / "compose.yaml").read_text())
+
+
+def _flag(command: list[str], name: str) -> str:
+    return command[command.index(name) + 1]
+
+
+def test_compose_has_postgres_mlflow_and_the_dashboard_on_loopback_ports():
+    services = _compose()["services"]
+    assert set(services) == {"postgres", "mlflow", "optuna-dashboard", "aegis"}
+    assert services["postgres"]["image"].startswith("postgres:")
+    assert services["postgres"]["ports"] == ["127.0.0.1:5432:5432"]
+    assert services["mlflow"]["ports"] == ["127.0.0.1:5000:5000"]
+    assert services["optuna-dashboard"]["ports"] == ["127.0.0.1:8080:8080"]
+    assert services["aegis"]["profiles"] == ["jobs"]  # not started by a plain `up`
+
+
+def test_both_servers_use_the_databases_postgres_creates():
+    compose = _compose()
+    pg = compose["services"]["postgres"]
+    env = pg["environment"]
+    user, db = env["POSTGRES_USER"], env["POSTGRES_DB"]
+    assert env["POSTGRES_PASSWORD"] == "${POSTGRES_PASSWORD:-aegis}"
+    init = pg["volumes"][1].split(":")
+    assert init[1] == "/docker-entrypoint-initdb.d/init.sql"
+    created = re.findall(r"CREATE DATABASE (\w+)", (INFRA / init[0]).read_text())
+    uri = re.compile(r"postgresql(\+psycopg2)?://(\w+):\$\{POSTGRES_PASSWORD:-aegis\}@postgres:5432/(\w+)$")
+
+    mlflow = compose["services"]["mlflow"]["command"]
+    assert mlflow[:2] == ["mlflow", "server"]
+    m = uri.match(_flag(mlflow, "--backend-store-uri"))
+    assert m and m.group(2) == user and m.group(3) == db
+    assert "--serve-artifacts" in mlflow
+    assert _flag(mlflow, "--artifacts-destination") == "/mlartifacts"
+    assert "mlartifacts:/mlartifacts" in compose["services"]["mlflow"]["volumes"]
+    assert (_flag(mlflow, "--host"), _flag(mlflow, "--port")) == ("0.0.0.0", "5000")
+    assert "mlflow:*" in _flag(mlflow, "--allowed-hosts").split(",")  # the aegis container's Host
+
+    dashboard = compose["services"]["optuna-dashboard"]["command"]
+    assert dashboard[0] == "optuna-dashboard"
+    m = uri.match(dashboard[1])
+    assert m and m.group(2) == user and m.group(3) in created
+    for name in ("mlflow", "optuna-dashboard"):
+        assert compose["services"][name]["depends_on"]["postgres"]["condition"] == "service_healthy"
+    assert set(compose["volumes"]) >= {"pgdata", "mlartifacts"}
+    assert compose["services"]["aegis"]["environment"]["MLFLOW_TRACKING_URI"] == "http://mlflow:5000"
+
+
+def test_the_images_compose_builds_exist_and_install_what_the_commands_run():
+    compose = _compose()
+    for name, service in compose["services"].items():
+        if "build" in service:
+            dockerfile = INFRA / service["build"]["context"] / service["build"]["dockerfile"]
+            assert dockerfile.is_file(), (name, dockerfile)
+    services = (INFRA / "services.Dockerfile").read_text()
+    assert services.startswith("#") and "FROM python:3.11-slim" in services
+    for package in ("mlflow==", "optuna==", "optuna-dashboard==", "psycopg2-binary"):
+        assert package in services
+
+
+def test_root_dockerfile_is_cpu_torch_then_the_project_with_postgres():
+    text = (ROOT / "Dockerfile").read_text()
+    lines = [ln.strip() for ln in text.splitlines() if ln.strip() and not ln.startswith("#")]
+    assert lines[0] == "FROM python:3.11-slim"
+    torch = next(i for i, ln in enumerate(lines) if "torch==" in ln)
+    project = next(i for i, ln in enumerate(lines) if '".[postgres]"' in ln)
+    assert torch < project  # CPU torch first, so nothing resolves a CUDA build
+    assert "torch==2.13.0 --index-url https://download.pytorch.org/whl/cpu" in lines[torch]
+    assert 'ENTRYPOINT ["aegis"]' in lines
+    extras = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]["optional-dependencies"]
+    assert "postgres" in extras
+
+
+def test_slurm_example_sweep_has_the_documented_slurm_table():
+    data = tomllib.loads((INFRA / "slurm" / "table4-alpha.toml").read_text())
+    assert set(data["slurm"]) == {"partition", "time", "gpus", "cpus"}
+    assert data["slurm"]["cpus"] >= data["run"]["threads"]
+    script = (INFRA / "slurm" / "launch-sweep.sbatch").read_text()
+    assert script.startswith("#!/bin/bash")
+    assert "aegis sweep \"$SWEEP_FILE\" --backend slurm" in script
