@@ -471,7 +471,8 @@ def notes_text(table: ResultTable) -> str:
 def _notes_block(table: ResultTable, prefix: str) -> list[str]:
     out = []
     if table.notes:
-        out += ["", "Gaps:"] + [prefix + n for n in table.notes]
+        out += ["", "Gaps (the jobs expected are every task x level x seed seen in the runs):"]
+        out += [prefix + n for n in table.notes]
     if table.warnings:
         out += ["", "Warnings:"] + [prefix + w for w in table.warnings]
     return out
@@ -518,11 +519,33 @@ def check_store(uri: str) -> None:
 
 
 def open_client(uri: str | None = None):
+    """An MlflowClient on `uri` (default: the tracking URI) that has answered once."""
+    from mlflow.exceptions import MlflowException
     from mlflow.tracking import MlflowClient
+    from sqlalchemy.exc import SQLAlchemyError
 
     uri = uri or _tracking_uri()
     check_store(uri)
-    return MlflowClient(tracking_uri=uri), uri
+    if uri.startswith(("http://", "https://")):
+        check_server(uri)
+    try:
+        client = MlflowClient(tracking_uri=uri)
+        client.search_experiments(max_results=1)
+    except (MlflowException, SQLAlchemyError) as err:
+        first = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
+        raise DataError(f"cannot read the MLflow store {uri}: {first}") from None
+    return client, uri
+
+
+def check_server(uri: str) -> None:
+    """Fail at once on a server that does not answer (MLflow's client would retry for minutes)."""
+    import urllib.error
+    import urllib.request
+
+    try:
+        urllib.request.urlopen(f"{uri.rstrip('/')}/health", timeout=10).close()
+    except (urllib.error.URLError, OSError) as err:
+        raise DataError(f"cannot reach the MLflow server {uri}: {err}") from None
 
 
 def find_experiment(client, name: str, uri: str):

@@ -92,7 +92,8 @@ def test_gaps_are_named_never_zero():
            "seed 2 missing (no run)" in notes
     md = render_md(table)
     assert "0.00" not in md
-    assert "Gaps:" in md and "- SwimmerVel α=0.7: seed 0 KILLED" in md
+    assert "\nGaps (the jobs expected are every task x level x seed seen in the runs):\n" in md
+    assert "\n- SwimmerVel α=0.7: seed 0 KILLED" in md
 
 
 def test_a_retried_job_counts_its_finished_run_and_a_duplicate_counts_once():
@@ -292,3 +293,8 @@ def test_bad_by_and_missing_store_are_one_line(tmp_path, monkeypatch, capsys):
     assert capsys.readouterr().err == (f"aegis table: error: no MLflow store at {tmp_path / 'mlflow.db'} "
                                        "(set MLFLOW_TRACKING_URI or run where the sweep ran)\n")
     assert not (tmp_path / "mlflow.db").exists()  # nothing created
+    (tmp_path / "mlflow.db").write_text("not a database")
+    assert main(["table", "--experiment", "x", "--by", "alpha"]) == 2
+    assert capsys.readouterr().err == (
+        f"aegis table: error: cannot read the MLflow store sqlite:///{tmp_path / 'mlflow.db'}: "
+        "(sqlite3.DatabaseError) file is not a database\n")

@@ -77,6 +77,46 @@ def test_ui_refuses_a_port_in_use(tmp_path, monkeypatch, capsys):
     assert err.endswith("pass another --port\n")
 
 
+def test_a_server_that_dies_while_starting_is_named_with_its_last_log_line(tmp_path):
+    from aegis.cli.ui import ServerError, _wait_until_up
+
+    log = tmp_path / "server.log"
+    with open(log, "wb") as f:
+        child = subprocess.Popen([sys.executable, "-c", "print('Address in use'); raise SystemExit(3)"],
+                                 stdout=f)
+    with pytest.raises(ServerError, match=r"^the MLflow server exited with code 3 before answering: "
+                                          r"Address in use \(log: "):
+        _wait_until_up(child, f"http://127.0.0.1:{_free_port()}", 30, log)
+
+
+def test_stop_ends_the_whole_process_group():
+    from aegis.cli.ui import _stop
+
+    # A parent that ignores SIGTERM and a grandchild: both must be gone afterwards.
+    script = ("import signal, subprocess, sys, time; signal.signal(signal.SIGTERM, signal.SIG_IGN); "
+              "p = subprocess.Popen([sys.executable, '-c', 'import time; time.sleep(60)']); "
+              "print(p.pid, flush=True); time.sleep(60)")
+    child = subprocess.Popen([sys.executable, "-c", script], stdout=subprocess.PIPE, text=True,
+                             start_new_session=True)
+    grandchild = int(child.stdout.readline())
+    started = time.monotonic()
+    _stop(child, term_wait=1.0)
+    assert child.poll() is not None and time.monotonic() - started < 10
+    deadline = time.monotonic() + 5
+    while time.monotonic() < deadline and _alive(grandchild):
+        time.sleep(0.1)
+    assert not _alive(grandchild)
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    with open(f"/proc/{pid}/stat") as f:  # a zombie is dead; its parent (here: init) reaps it
+        return f.read().split(") ")[1][0] != "Z"
+
+
 # ---- a real browser on a real server ------------------------------------------------------------
 
 def make_smoke_runs(uri: str) -> tuple[str, list[dict[str, str]]]:
@@ -133,7 +173,8 @@ class UiProcess:
 
     def __init__(self, uri: str, port: int):
         self.proc = subprocess.Popen(
-            [sys.executable, "-m", "aegis", "ui", "--port", str(port), "--no-browser"],
+            [sys.executable, "-m", "aegis", "ui", "--port", str(port), "--no-browser",
+             "--timeout", "170"],
             cwd=ROOT, env={**os.environ, "MLFLOW_TRACKING_URI": uri},
             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, start_new_session=True)
         self.lines: queue.Queue[str] = queue.Queue()
@@ -225,7 +266,7 @@ def _rows_by_run(driver) -> dict[str, list[str]]:
 
 
 @pytest.mark.slow
-@pytest.mark.timeout(300)
+@pytest.mark.timeout(420)
 def test_chromium_shows_the_runs_table_with_names_alpha_penalty_seed(tmp_path):
     _require_browser()
     from selenium.webdriver.common.by import By
@@ -238,7 +279,8 @@ def test_chromium_shows_the_runs_table_with_names_alpha_penalty_seed(tmp_path):
     ui = UiProcess(uri, port)
     driver = None
     try:
-        ui.wait_for("serving", timeout=90)  # mlflow 3.18 needs about 20-30 s to answer
+        # mlflow 3.18 answers after 20-30 s here, 50 s when the machine is busy: be generous.
+        ui.wait_for("serving", timeout=180)
         link = next(ln for ln in ui.output if ln.strip().startswith("experiment smoke: jobs:"))
         url = link.split(": ", 2)[2]
         assert url.startswith(f"http://127.0.0.1:{port}/#/experiments/{experiment_id}/runs?")

@@ -98,7 +98,7 @@ def server_command(backend_uri: str, host: str, port: int) -> list[str]:
 
 def _ui(args: argparse.Namespace) -> int:
     from aegis.errors import ConfigError
-    from aegis.tables import _tracking_uri, check_store
+    from aegis.tables import _tracking_uri, check_store, open_client
 
     if not 0 < args.port < 65536:
         raise ConfigError(f"--port must be in 1..65535, got {args.port}")
@@ -108,11 +108,13 @@ def _ui(args: argparse.Namespace) -> int:
     if not uri.startswith(("sqlite:", "postgresql:", "postgresql+", "mysql")):
         raise ConfigError(f"aegis ui serves a database store (sqlite, postgresql, mysql) or links "
                           f"to an http server; MLFLOW_TRACKING_URI is '{uri}'")
-    check_store(uri)
     _check_port_free(args.host, args.port)
+    check_store(uri)  # before the server, which would create a missing SQLite file
 
     base = f"http://{_url_host(args.host)}:{args.port}"
-    log = Path(tempfile.mkstemp(prefix="aegis-ui-", suffix=".log")[1])
+    fd, log_name = tempfile.mkstemp(prefix="aegis-ui-", suffix=".log")
+    os.close(fd)
+    log = Path(log_name)
     print(f"starting the MLflow UI on {base} (store: {uri}; server log: {log})", flush=True)
     with open(log, "wb") as log_file:
         # Its own session, so that Ctrl-C reaches this process only and the shutdown below
@@ -121,8 +123,12 @@ def _ui(args: argparse.Namespace) -> int:
                                  stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
                                  start_new_session=True)
     previous = signal.signal(signal.SIGTERM, _raise_interrupt)
+    keep_log = False  # only a server that failed leaves its log behind
     try:
-        links = _links_from_store(uri, base)
+        # Read the links while the server boots (it takes 20 s or more); a store that cannot be
+        # read is a one-line error, and the server is stopped on the way out.
+        client, uri = open_client(uri)
+        links = collect_links(client, base)
         _wait_until_up(child, base, args.timeout, log)
         _print_links(base, links)
         if links and not args.no_browser and _has_display():
@@ -131,9 +137,12 @@ def _ui(args: argparse.Namespace) -> int:
             webbrowser.open(links[0][1])
         print("serving; Ctrl-C stops it", flush=True)
         code = child.wait()
-        print(f"the MLflow server exited with code {code}; its log: {log}", file=sys.stderr)
+        keep_log = True
+        print(f"aegis ui: error: the MLflow server exited with code {code}; its log: {log}",
+              file=sys.stderr)
         return 1
     except ServerError as err:
+        keep_log = True
         print(f"aegis ui: error: {err}", file=sys.stderr)
         return 1
     except KeyboardInterrupt:
@@ -142,25 +151,16 @@ def _ui(args: argparse.Namespace) -> int:
     finally:
         _stop(child)
         signal.signal(signal.SIGTERM, previous)
+        if not keep_log:
+            log.unlink(missing_ok=True)
 
 
 def _links_only(uri: str) -> int:
-    from mlflow.tracking import MlflowClient
+    from aegis.tables import open_client
 
-    from aegis.errors import DataError
-
-    try:
-        urllib.request.urlopen(f"{uri.rstrip('/')}/health", timeout=10).close()
-    except (urllib.error.URLError, OSError) as err:
-        raise DataError(f"cannot reach the MLflow server {uri}: {err}") from None
-    _print_links(uri, collect_links(MlflowClient(tracking_uri=uri), uri))
+    client, uri = open_client(uri)
+    _print_links(uri, collect_links(client, uri))
     return 0
-
-
-def _links_from_store(uri: str, base: str) -> list[tuple[str, str]]:
-    from mlflow.tracking import MlflowClient
-
-    return collect_links(MlflowClient(tracking_uri=uri), base)
 
 
 def _print_links(base: str, links: list[tuple[str, str]]) -> None:
@@ -190,11 +190,11 @@ def _wait_until_up(child: subprocess.Popen, base: str, timeout: float, log: Path
                      f"(log: {log})")
 
 
-def _stop(child: subprocess.Popen) -> None:
+def _stop(child: subprocess.Popen, term_wait: float = STOP_TIMEOUT) -> None:
     """SIGTERM to the server's process group, then SIGKILL if it lingers."""
-    if child.poll() is not None:
-        return
-    for sig, wait in ((signal.SIGTERM, STOP_TIMEOUT), (signal.SIGKILL, 5.0)):
+    for sig, wait in ((signal.SIGTERM, term_wait), (signal.SIGKILL, 5.0)):
+        if child.poll() is not None:
+            break
         try:
             os.killpg(child.pid, sig)
         except ProcessLookupError:
@@ -204,7 +204,7 @@ def _stop(child: subprocess.Popen) -> None:
             break
         except subprocess.TimeoutExpired:
             continue
-    # uvicorn's workers may outlive the parent for a moment; reap the group.
+    # Workers that outlived the server's main process (uvicorn's, the job runner) go too.
     try:
         os.killpg(child.pid, signal.SIGKILL)
     except ProcessLookupError:
