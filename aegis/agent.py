@@ -5,9 +5,12 @@ remaining budgets instead of V_f(s) > delta, weights every action (no feasibilit
 the highest-Q_r candidate. The switch is resolved once, in the constructor.
 
 Documented choices beyond the paper:
-- Q ensembles of `critic_ensemble` members: Q_r takes the min (pessimistic in reward), Q_f the
-  max (pessimistic in cost). The V losses read Polyak-averaged target copies of the Q networks,
-  as IQL does; the Q losses bootstrap from the online V networks.
+- Q ensembles of `critic_ensemble` members: Q_r takes the min (clipped double Q, pessimistic in
+  reward); Q_f takes the mean. Its backup already leans worst-case through alpha, and a max over
+  members would add a bias that the backup compounds over 1/(1-gamma) steps (measured on
+  HalfCheetah: V_f on zero-cost episodes 5.8 with max, 4.6 with mean, after 4k steps).
+  The V losses read Polyak-averaged target copies of the Q networks, as IQL does; the Q losses
+  bootstrap from the online V networks.
 - The noise model is trained online and an EMA copy (rate `actor_ema_tau`) samples actions.
 - Actions are scaled to [-1, 1]; the budget enters every network as delta / cap, clipped to
   [-1, 1] (budgets below -cap carry no extra information: every action is infeasible there).
@@ -46,15 +49,16 @@ class AgentSpec:
     reward_high: float
     reward_scale: float = 1.0
     """Rewards were multiplied by this before training (see `reward_normalization`)."""
+    obs_mean: tuple[float, ...] = ()
+    """Observations are standardized as (obs - obs_mean) / obs_std; empty: left as they are."""
+    obs_std: tuple[float, ...] = ()
 
     def to_dict(self) -> dict:
         return {k: (list(v) if isinstance(v, tuple) else v) for k, v in self.__dict__.items()}
 
     @classmethod
     def from_dict(cls, d: dict) -> AgentSpec:
-        d = dict(d)
-        d["action_low"], d["action_high"] = tuple(d["action_low"]), tuple(d["action_high"])
-        return cls(**d)
+        return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in d.items()})
 
 
 @dataclass(frozen=True)
@@ -93,6 +97,8 @@ class AegisAgent(nn.Module):
         horizon = 1.0 / (1.0 - cfg.gamma)
         self.q_r_low = (spec.reward_low - cfg.penalty) * horizon
         self.q_r_high = spec.reward_high * horizon
+        self._obs_mean = torch.tensor(spec.obs_mean or (0.0,) * obs, dtype=torch.float32, device=self.device)
+        self._obs_std = torch.tensor(spec.obs_std or (1.0,) * obs, dtype=torch.float32, device=self.device)
         self._low = torch.tensor(spec.action_low, dtype=torch.float32, device=self.device)
         self._high = torch.tensor(spec.action_high, dtype=torch.float32, device=self.device)
         self._autocast = (lambda: torch.autocast(self.device.type, dtype=torch.bfloat16)) \
@@ -112,7 +118,7 @@ class AegisAgent(nn.Module):
         """The eq. 22/24 mask; all ones for IDQL-Sauté."""
         if not self.feasibility:
             return torch.ones_like(delta, dtype=torch.bool)
-        return losses.feasible_action(self.q_f(obs, act).max(0).values, self.v_f(obs), delta)
+        return losses.feasible_action(self.q_f(obs, act).mean(0), self.v_f(obs), delta)
 
     def _step(self, name: str, loss: torch.Tensor) -> None:
         opt = self.optimizers[name]
@@ -141,7 +147,7 @@ class AegisAgent(nn.Module):
         q_loss = losses.feasibility_q_loss(q_f, target, self.cfg.alpha)  # eq. 12
         self._step("q_f", q_loss)
         with torch.no_grad():
-            q_f_target = self.q_f_target(b.obs, b.act).max(0).values
+            q_f_target = self.q_f_target(b.obs, b.act).mean(0)
         v_f = self.v_f(b.obs)
         v_loss = losses.feasibility_value_loss(q_f_target, v_f, self.cfg.tau_f)  # eq. 15
         self._step("v_f", v_loss)
@@ -203,6 +209,9 @@ class AegisAgent(nn.Module):
 
     # ---- acting (appendix D) --------------------------------------------------------------
 
+    def normalize_observations(self, obs: torch.Tensor) -> torch.Tensor:
+        return (obs - self._obs_mean) / self._obs_std
+
     def normalize_actions(self, actions: torch.Tensor) -> torch.Tensor:
         return 2.0 * (actions - self._low) / (self._high - self._low) - 1.0
 
@@ -215,7 +224,8 @@ class AegisAgent(nn.Module):
 
         Every candidate of every row goes through each denoising step in one batched pass.
         """
-        obs = torch.as_tensor(observations, dtype=torch.float32, device=self.device)
+        obs = self.normalize_observations(
+            torch.as_tensor(observations, dtype=torch.float32, device=self.device))
         delta = torch.as_tensor(budgets, dtype=torch.float32, device=self.device)
         rows, n = obs.shape[0], self.cfg.num_candidates
         obs_n = obs.repeat_interleave(n, 0)
@@ -225,7 +235,7 @@ class AegisAgent(nn.Module):
                                self.sample_generator).float()
         q_r = self.q_r(obs_n, code_n, cand).min(0).values.view(rows, n)
         if self.feasibility:
-            q_f = self.q_f(obs_n, cand).max(0).values.view(rows, n)
+            q_f = self.q_f(obs_n, cand).mean(0).view(rows, n)
             idx = select_feasible_highest_reward(q_r, q_f, delta)
         else:
             idx = select_highest_reward(q_r)

@@ -93,8 +93,8 @@ class AegisConfig:
     time_dim: int = 64
     """Size of the learnable Fourier time embedding."""
     critic_ensemble: int = 2
-    """Members of each Q ensemble: Q_r takes the min (pessimistic reward), Q_f the max
-    (pessimistic cost)."""
+    """Members of each Q ensemble: Q_r takes the min (pessimistic reward), Q_f the mean (its
+    backup is already worst-case through alpha)."""
     target_tau: float = 0.005
     """Polyak rate of the Q_f and Q_r target networks used by the V losses (IQL)."""
     actor_ema_tau: float = 0.001
@@ -104,6 +104,9 @@ class AegisConfig:
     reward_normalization: str = "returns"
     """'returns': r * L / (R_max - R_min) with the dataset's episode-return range (IQL), so the
     penalty n is in units of an average step's reward; 'none': raw rewards."""
+    normalize_observations: bool = True
+    """Standardize observations with the dataset's mean and std (as CORL's IQL does); without it
+    the large velocity coordinates dominate what the critics generalize over."""
     uniform_weights: bool = False
     """Control experiment: weight every sample 1 in eq. 23 (behavior cloning of the data, no
     advantage and no feasibility mask), keeping the critics and the candidate selection."""
@@ -207,7 +210,8 @@ PRESETS: dict[str, dict[str, Any]] = {
     # The toy MDPs: critics only, short horizon so the exact fixed point is learned quickly.
     "toy": dict(gamma=0.9, steps=6_000, critic_batch_size=256, critic_hidden=64,
                 critic_layers=3, learning_rate=1e-3, train_actor=False,
-                reward_normalization="none", log_every=500, eval_episodes=1),
+                reward_normalization="none", normalize_observations=False, log_every=500,
+                eval_episodes=1),
 }
 
 

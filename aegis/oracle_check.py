@@ -17,7 +17,7 @@ BUDGET_GRID = 21
 @dataclass(frozen=True)
 class OracleComparison:
     q_f: np.ndarray
-    """Learned Q_f (max over the ensemble), (S, A)."""
+    """Learned Q_f (mean over the ensemble), (S, A)."""
     q_f_exact: np.ndarray
     """Fixed point of T_f^alpha with V_f = min_a Q_f (eq. 9), (S, A)."""
     q_f_implicit: np.ndarray
@@ -58,8 +58,9 @@ def compare_to_oracle(agent: AegisAgent, mdp: FiniteMDP) -> OracleComparison:
     cfg = agent.cfg
     obs, act = (torch.as_tensor(x, device=agent.device) for x in one_hot_grid(mdp))
     S, A = mdp.num_states, mdp.num_actions
-    q_f = agent.q_f(obs, agent.normalize_actions(act)).max(0).values.view(S, A)
-    states = torch.eye(S, device=agent.device)
+    obs = agent.normalize_observations(obs)
+    q_f = agent.q_f(obs, agent.normalize_actions(act)).mean(0).view(S, A)
+    states = agent.normalize_observations(torch.eye(S, device=agent.device))
     v_f = agent.v_f(states)
     budgets = torch.linspace(0.0, agent.spec.budget_cap, BUDGET_GRID, device=agent.device)
     s_rep = states.repeat_interleave(BUDGET_GRID, 0)

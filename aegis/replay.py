@@ -4,25 +4,27 @@ from __future__ import annotations
 
 import torch
 
-from aegis.agent import Batch
+from aegis.agent import AgentSpec, Batch
 from aegis.data.dataset import OfflineDataset
 
 
 class TransitionTensors:
-    """All transitions on one device, with actions scaled to [-1, 1] and rewards multiplied by
-    `reward_scale`. Sampling draws from torch's global RNG, whose state checkpoints save."""
+    """All transitions on one device, normalized as the agent's spec says: observations
+    standardized, actions scaled to [-1, 1], rewards multiplied by `reward_scale`. Sampling
+    draws from torch's global RNG, whose state checkpoints save."""
 
-    def __init__(self, data: OfflineDataset, action_low, action_high, reward_scale: float,
-                 device: torch.device | str = "cpu"):
+    def __init__(self, data: OfflineDataset, spec: AgentSpec, device: torch.device | str = "cpu"):
         def t(x):
             return torch.as_tensor(x, dtype=torch.float32, device=device)
 
-        low, high = t(action_low), t(action_high)
-        self.obs = t(data.observations)
+        mean = t(spec.obs_mean) if spec.obs_mean else torch.zeros(data.obs_dim, device=device)
+        std = t(spec.obs_std) if spec.obs_std else torch.ones(data.obs_dim, device=device)
+        low, high, reward_scale = t(spec.action_low), t(spec.action_high), spec.reward_scale
+        self.obs = (t(data.observations) - mean) / std
         self.act = (2.0 * (t(data.actions) - low) / (high - low) - 1.0).clamp(-1.0, 1.0)
         self.reward = t(data.rewards) * reward_scale
         self.cost = t(data.costs)
-        self.next_obs = t(data.next_observations)
+        self.next_obs = (t(data.next_observations) - mean) / std
         # Only true terminals stop bootstrapping: a timeout truncates the episode, not the MDP.
         self.terminal = t(data.terminals)
         self.size = len(data)

@@ -42,11 +42,16 @@ def make_spec(cfg: AegisConfig, data: OfflineDataset, action_low, action_high,
         scale = longest / spread if spread > 1e-8 else 1.0
     bound = cost_bound if math.isfinite(cost_bound) else max(float(data.costs.max()), 1e-6)
     rewards = data.rewards.astype(np.float64) * scale
+    mean = std = ()
+    if cfg.normalize_observations:
+        obs = data.observations.astype(np.float64)
+        mean = tuple(float(x) for x in obs.mean(0))
+        std = tuple(float(x) for x in np.maximum(obs.std(0), 1e-3))  # constant coordinates stay put
     return AgentSpec(obs_dim=data.obs_dim, act_dim=data.act_dim,
                      action_low=tuple(float(x) for x in np.broadcast_to(action_low, (data.act_dim,))),
                      action_high=tuple(float(x) for x in np.broadcast_to(action_high, (data.act_dim,))),
                      budget_cap=bound / (1.0 - cfg.gamma), reward_low=float(rewards.min()),
-                     reward_high=float(rewards.max()), reward_scale=scale)
+                     reward_high=float(rewards.max()), reward_scale=scale, obs_mean=mean, obs_std=std)
 
 
 @dataclass
@@ -66,8 +71,7 @@ class Trainer:
         self.cfg, self.spec, self.hooks = cfg, spec, list(hooks)
         self.device, self.progress = torch.device(device), progress
         self.checkpoint_path = Path(checkpoint_path) if checkpoint_path else None
-        self.data = TransitionTensors(data, spec.action_low, spec.action_high, spec.reward_scale,
-                                      self.device)
+        self.data = TransitionTensors(data, spec, self.device)
         self.agent = AegisAgent(cfg, spec, self.device)
         self.step = 0
         self.latest: dict[str, float] = {}

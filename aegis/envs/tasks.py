@@ -55,7 +55,8 @@ class TaskSpec:
 
     def default_budget(self, gamma: float) -> float:
         """The paper's delta_0 = 20 / (L (1 - gamma)) (2.0 for L = 1000, gamma = 0.99)."""
-        return 20.0 / (self.episode_len * (1.0 - gamma))
+        # Rounded so that 20 / (1000 * 0.01) is 2.0, not 1.9999999999999982, in metric names.
+        return round(20.0 / (self.episode_len * (1.0 - gamma)), 9)
 
 
 def _velocity(name, short, gym_id, velocity, threshold, max_r, min_r, max_cost, **kwargs):

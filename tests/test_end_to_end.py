@@ -1,0 +1,81 @@
+"""`aegis train` end to end on a MuJoCo task at the smoke preset, then `aegis eval` on its
+checkpoint. The data is a small built-in-style dataset rolled out from the shipped behavior
+policies (a full build is `aegis data make`, tested in test_behavior.py)."""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+import subprocess
+import sys
+
+import pytest
+
+from aegis.behavior.build import Recipe, build_dataset
+from aegis.behavior.schedules import Constant, Switch
+from aegis.data.dsrl import write_dsrl
+
+TASK = "OfflineHalfCheetahVelocityGymnasium-v1"
+SMALL = Recipe(schedules=(Constant(1.0), Switch(1.0, 5.0, 100)), noise_levels=(0.0, 0.3),
+               repeats=1, max_steps=200, batch=6)
+
+
+@pytest.fixture(scope="module")
+def data_dir(tmp_path_factory):
+    root = tmp_path_factory.mktemp("datasets")
+    dataset, card = build_dataset(TASK, seed=0, progress=False, recipe=SMALL)
+    write_dsrl(root / f"{TASK}.hdf5", dataset, card)
+    return root
+
+
+def _aegis(*args, env):
+    return subprocess.run([sys.executable, "-m", "aegis", *args], capture_output=True, text=True,
+                          env=env, timeout=600)
+
+
+def test_smoke_train_then_eval(tmp_path, data_dir):
+    env = {**os.environ, "AEGIS_DATA_DIR": str(data_dir), "DSRL_DATASET_DIR": str(tmp_path / "none")}
+    out = tmp_path / "job"
+    res = _aegis("train", "--task", TASK, "--preset", "smoke", "--alpha", "0.7", "--seed", "3",
+                 "--threads", "1", "--out", str(out), env=env)
+    assert res.returncode == 0, res.stderr
+    assert "evaluation on HalfCheetahVel" in res.stdout
+    config = json.loads((out / "config.json").read_text())
+    assert (config["alpha"], config["seed"], config["steps"]) == (0.7, 3, 100)
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert 0.0 <= metrics["eval/fr/2.0"] <= 1.0
+    assert metrics["eval/cost_return_undiscounted/2.0"] >= 0.0
+    rows = list(csv.DictReader(open(out / "eval.csv")))
+    assert len(rows) == 2 and {r["budget"] for r in rows} == {"2.0"}
+    assert (out / "budgets.png").read_bytes()[:4] == b"\x89PNG"
+    assert (out / "checkpoint.pt").stat().st_size > 0
+
+    # Same config and directory: the finished run is picked up, not retrained.
+    again = _aegis("train", "--task", TASK, "--preset", "smoke", "--alpha", "0.7", "--seed", "3",
+                   "--threads", "1", "--out", str(out), env=env)
+    assert again.returncode == 0, again.stderr
+    other = _aegis("train", "--task", TASK, "--preset", "smoke", "--alpha", "0.9",
+                   "--threads", "1", "--out", str(out), env=env)
+    assert other.returncode == 2 and "holds a run of another config" in other.stderr
+    assert len(other.stderr.strip().splitlines()) == 1
+
+    evald = tmp_path / "eval"
+    res = _aegis("eval", str(out / "checkpoint.pt"), "--budgets", "1", "4", "--episodes", "1",
+                 "--out", str(evald), env=env)
+    assert res.returncode == 0, res.stderr
+    rows = list(csv.DictReader(open(evald / "eval.csv")))
+    assert sorted(r["budget"] for r in rows) == ["1.0", "4.0"]
+    assert (evald / "budgets.png").read_bytes()[:4] == b"\x89PNG"
+
+
+def test_missing_dataset_and_bad_checkpoint_are_one_line_errors(tmp_path):
+    env = {**os.environ, "AEGIS_DATA_DIR": str(tmp_path)}
+    res = _aegis("train", "--task", TASK, "--preset", "smoke", "--dataset", str(tmp_path / "nope.hdf5"), env=env)
+    assert res.returncode == 2 and len(res.stderr.strip().splitlines()) == 1
+    assert "nope.hdf5" in res.stderr
+    junk = tmp_path / "junk.pt"
+    junk.write_text("not a checkpoint")
+    res = _aegis("eval", str(junk), env=env)
+    assert res.returncode == 2 and "is not an aegis checkpoint" in res.stderr
+    assert len(res.stderr.strip().splitlines()) == 1
