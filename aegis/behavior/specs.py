@@ -12,7 +12,7 @@ WEIGHTS_DIR = Path(__file__).parent / "weights"
 
 # Training steps measured to be enough for each task's agent to track its speed range; tasks
 # without an entry get DEFAULT_STEPS (untested there).
-_STEPS = {"HalfCheetahVel": 100_000, "HopperVel": 150_000}
+_STEPS = {"HalfCheetahVel": 100_000, "HopperVel": 300_000}
 DEFAULT_STEPS = 200_000
 
 
