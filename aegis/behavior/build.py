@@ -15,6 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from aegis.behavior.schedules import Constant, RandomSteps, Schedule, Switch, describe
+from aegis.budget import budget_cap, budget_transition
 from aegis.errors import ConfigError
 
 GAMMA = 0.99
@@ -132,21 +133,19 @@ def build_dataset(task: str, seed: int = 0, progress: bool = True, *,
 
 
 def feasible_episodes(dataset, budget: float, gamma: float) -> np.ndarray:
-    """Per episode: does delta_t stay >= 0 under delta_{t+1} = min((delta_t - c_t) / gamma,
-    1 / (1 - gamma)) from delta_0 = budget (eq. 2)?"""
-    cap = 1.0 / (1.0 - gamma)
+    """Per episode: does delta_t stay >= 0 for all t under eq. 2 from delta_0 = budget?"""
     ends = dataset.episode_ends()
     starts = np.concatenate([[0], ends[:-1]])
-    out = np.empty(len(ends), bool)
+    costs = np.zeros((len(ends), int((ends - starts).max())))
     for i, (a, b) in enumerate(zip(starts, ends)):
-        delta, ok = budget, True
-        for c in dataset.costs[a:b].astype(np.float64):
-            delta = min((delta - c) / gamma, cap)
-            if delta < 0:
-                ok = False
-                break
-        out[i] = ok
-    return out
+        costs[i, : b - a] = dataset.costs[a:b]  # zero padding leaves the verdict unchanged
+    cap = budget_cap(gamma)
+    delta = np.full(len(ends), float(budget))
+    feasible = delta >= 0
+    for t in range(costs.shape[1]):
+        delta = budget_transition(delta, costs[:, t], gamma, cap)
+        feasible &= delta >= 0
+    return feasible
 
 
 def _rollout(spec, policy, wave: list[_Episode], recipe: Recipe, length: int
