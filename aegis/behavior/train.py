@@ -14,6 +14,7 @@ is relabelled with a fresh v* (hindsight relabelling): every transition teaches 
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import math
 import time
@@ -92,9 +93,9 @@ def train_behavior(task: str, seed: int = 0, steps: int | None = None, progress:
     if steps is not None:
         if steps < 1:
             raise ConfigError(f"steps must be >= 1, got {steps}")
-        spec = BehaviorSpec(spec.task, spec.speed_low, spec.speed_high, steps,
-                            spec.checkpoints, min(spec.start_steps, max(steps // 4, 1)),
-                            spec.switch_every)
+        # A short run keeps its random warm-up to a quarter of it.
+        spec = dataclasses.replace(spec, steps=steps,
+                                   start_steps=min(spec.start_steps, max(steps // 4, 1)))
     out_path = Path(out_path) if out_path is not None else spec.weights_path
     with torch.random.fork_rng(), one_torch_thread():
         torch.manual_seed(seed)
