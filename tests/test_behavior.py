@@ -188,9 +188,10 @@ def test_shipped_weights_load_with_weights_only_and_are_small(task):
     assert steps == sorted(steps) and steps[-1] == weights["training"]["steps"]
 
 
-# Mean x-velocity over steps 50..250 of the final checkpoint, deterministic actions; the
-# tolerance is the error measured for the shipped weights plus a margin (see the report).
-TRACKING = {CHEETAH: ((0.5, 1.3), 0.3), HOPPER: ((0.5, 1.4), 0.2)}
+# Mean x-velocity over steps 50..250 of the final checkpoint, deterministic actions, at
+# targets (levels x threshold). Measured errors for the shipped weights (seeds 0-2):
+# HalfCheetah 0.07 and 0.15-0.18 m/s, Hopper 0.003-0.012 and 0.13-0.14 m/s.
+TRACKING = {CHEETAH: ((0.5, 1.3), 0.3), HOPPER: ((0.5, 1.3), 0.2)}
 
 
 @pytest.mark.parametrize("task", SHIPPED)

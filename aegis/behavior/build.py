@@ -53,6 +53,18 @@ DEFAULT_RECIPE = Recipe(
     noise_levels=(0.0, 0.1, 0.2, 0.4),
 )
 
+# A hopping gait's per-step speed swings far above its mean, so Hopper's feasible speeds lie
+# lower: at a mean of half the threshold the final policy already pays costs (measured).
+HOPPER_RECIPE = Recipe(
+    schedules=(Constant(0.3), Constant(0.45), Constant(0.55), Constant(0.65), Constant(0.8),
+               Constant(1.0), Constant(1.3), Switch(0.4, 1.3, 400), Switch(0.5, 1.2, 250),
+               Switch(1.3, 0.4, 300), RandomSteps(0.3, 1.5, 200)),
+    noise_levels=(0.0, 0.1, 0.2, 0.4),
+)
+
+RECIPES = {"HalfCheetahVel": DEFAULT_RECIPE, "HopperVel": HOPPER_RECIPE}
+"""Each task's recipe, tuned so roughly 30-60% of episodes are feasible at delta_0 = 2."""
+
 
 @dataclass(frozen=True)
 class _Episode:
@@ -63,10 +75,11 @@ class _Episode:
 
 
 def make_dataset(task: str, out_path: Path, seed: int = 0, progress: bool = True, *,
-                 recipe: Recipe = DEFAULT_RECIPE, weights_path: Path | None = None) -> Path:
+                 recipe: Recipe | None = None, weights_path: Path | None = None) -> Path:
     """Roll out the task's behavior policies and write a DSRL-format file with a card.
 
-    `weights_path` defaults to the package's weights for the task (DataError if none).
+    `recipe` defaults to the task's (RECIPES, else DEFAULT_RECIPE); `weights_path` to the
+    package's weights for the task (DataError if there are none).
     """
     from aegis.data.dsrl import write_dsrl
 
@@ -75,7 +88,7 @@ def make_dataset(task: str, out_path: Path, seed: int = 0, progress: bool = True
 
 
 def build_dataset(task: str, seed: int = 0, progress: bool = True, *,
-                  recipe: Recipe = DEFAULT_RECIPE, weights_path: Path | None = None):
+                  recipe: Recipe | None = None, weights_path: Path | None = None):
     """The dataset (OfflineDataset) and its card (dict), without writing anything.
 
     The card says how the data was made and its feasible share at the default budget;
@@ -87,6 +100,7 @@ def build_dataset(task: str, seed: int = 0, progress: bool = True, *,
     from aegis.data.dataset import OfflineDataset
 
     spec = behavior_spec(task)
+    recipe = recipe if recipe is not None else RECIPES.get(spec.task.short, DEFAULT_RECIPE)
     weights_path = Path(weights_path) if weights_path is not None else spec.weights_path
     weights = load_weights(spec.task.name, weights_path)
     policies = policies_from(weights)
