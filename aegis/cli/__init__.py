@@ -13,7 +13,7 @@ import sys
 from aegis.errors import AegisError, NonFiniteLossError
 
 # Module names under aegis.cli, in the order `aegis --help` lists them.
-COMMANDS: tuple[str, ...] = ("train", "evaluate", "data", "oracle")
+COMMANDS: tuple[str, ...] = ("train", "evaluate", "data", "oracle", "sweep")
 
 
 class OneLineParser(argparse.ArgumentParser):

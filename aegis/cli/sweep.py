@@ -1,0 +1,100 @@
+"""`aegis sweep FILE`: every job of a sweep file in parallel processes, each an MLflow run."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "sweep", help="run a sweep file's jobs in parallel, each one an MLflow run",
+        description="Run the jobs of a sweep file (sweeps/*.toml: a base config and axes crossed "
+                    "as a product) as parallel worker processes. Each job is an MLflow child run "
+                    "of the sweep's parent run, in the experiment named by the file. Rerunning "
+                    "skips jobs that have a FINISHED run of the same config and reruns failed "
+                    "or killed ones. The store is MLFLOW_TRACKING_URI, else ./mlflow.db.",
+        epilog="exit status: 0 when every job finished, 1 when any failed, 2 for bad input, "
+               "128+N when stopped by signal N. Example: aegis sweep sweeps/smoke.toml --workers 2")
+    p.add_argument("file", type=Path, metavar="FILE", help="the sweep file (TOML)")
+    p.add_argument("--workers", type=int, default=None,
+                   help="jobs at a time (default: the file's run.workers, else 1)")
+    p.add_argument("--threads", type=int, default=None,
+                   help="torch threads per job, 0 = no limit (default: the file's run.threads, else 1)")
+    p.add_argument("--retries", type=int, default=None,
+                   help="extra attempts for a failed job (default: the file's run.retries, else 0)")
+    p.add_argument("--timeout", type=float, default=None, metavar="SECONDS",
+                   help="fail an attempt that runs longer than this (default: the file's "
+                        "run.timeout, else none)")
+    p.add_argument("--only", action="append", default=[], metavar="KEY=VALUE",
+                   help="run only jobs whose config field KEY equals VALUE (repeatable; several "
+                        "values of one KEY: any of them; different KEYs: all)")
+    p.add_argument("--experiment", default=None, help="MLflow experiment (default: the file's)")
+    p.add_argument("--out", type=Path, default=None,
+                   help="root of the job directories (default: runs/<sweep name>/)")
+    p.add_argument("--dry-run", action="store_true",
+                   help="list the jobs and which would be skipped as FINISHED; run nothing")
+    p.add_argument("--backend", choices=("local", "slurm"), default="local",
+                   help="local processes (default) or Slurm through submitit (the file's [slurm])")
+    p.add_argument("--device", default="auto", help="torch device of each job (default: auto)")
+    p.add_argument("--no-progress", action="store_true", help="no live progress display")
+    p.set_defaults(func=handle)
+
+
+def handle(args: argparse.Namespace) -> int:
+    from rich.console import Console
+
+    from aegis.errors import ConfigError
+    from aegis.launch.launcher import LaunchOptions, plan, run_sweep
+    from aegis.launch.sweepfile import load_sweep
+
+    sweep = load_sweep(args.file)
+    opts = LaunchOptions.from_sweep(
+        sweep, workers=args.workers, threads=args.threads, retries=args.retries,
+        timeout=args.timeout, only=tuple(args.only), experiment=args.experiment, out=args.out,
+        device=args.device)
+    console = Console()
+    if args.dry_run:
+        print_plan(plan(sweep, opts), sweep, opts, console)
+        return 0
+    backend = None
+    if args.backend == "slurm":
+        if sweep.slurm is None:
+            raise ConfigError(f"{args.file}: --backend slurm needs a [slurm] table")
+        from aegis.launch.slurm import SlurmBackend
+
+        backend = SlurmBackend(opts.out_of(sweep) / ".submitit", sweep.slurm, opts.threads)
+    report = run_sweep(sweep, opts, backend=backend, live=False if args.no_progress else None)
+    print_report(report, console)
+    return report.exit_code
+
+
+def print_plan(the_plan, sweep, opts, console) -> None:
+    from rich.table import Table
+
+    table = Table(title=f"sweep {sweep.name}: {len(the_plan.jobs)} jobs "
+                        f"(experiment {opts.experiment_of(sweep)}, out {opts.out_of(sweep)})")
+    for col in ("job", "digest", "action"):
+        table.add_column(col)
+    for job in the_plan.jobs:
+        run_id = the_plan.finished.get(job.digest)
+        table.add_row(job.key, job.digest, f"skip (FINISHED run {run_id})" if run_id else "run")
+    console.print(table)
+    console.print(f"{len(the_plan.to_run())} to run, {len(the_plan.skipped())} skipped as FINISHED")
+
+
+def print_report(report, console) -> None:
+    from aegis.launch.launcher import Outcome
+
+    finished, skipped = report.of(Outcome.FINISHED), report.of(Outcome.SKIPPED)
+    failed, killed = report.of(Outcome.FAILED), report.of(Outcome.KILLED)
+    console.print(f"sweep {report.sweep}: {len(finished)} finished, {len(skipped)} skipped "
+                  f"(already FINISHED), {len(failed)} failed, {len(killed)} killed "
+                  f"in {report.seconds:.0f} s; parent run {report.parent_run_id or '-'}",
+                  highlight=False)
+    if report.reaped:
+        console.print(f"marked KILLED {len(report.reaped)} runs left RUNNING by a launcher that "
+                      f"is gone", highlight=False)
+    for o in failed + killed:
+        print(f"  {o.outcome} {o.job.key}: {o.error}  log: {o.log_path}", file=sys.stderr)

@@ -1,0 +1,87 @@
+"""How a worker reports to the launcher: a JSON-lines file of tracker calls in the job directory.
+
+Workers never open the experiment store themselves. The launcher tails each running job's
+events file and replays it into that job's MLflow run, so the store has one writer (no SQLite
+lock contention, no schema race) and a worker does not pay MLflow's import (~4 s here).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from pathlib import Path
+from typing import Any
+
+
+class EventWriter:
+    """An `aegis.hooks.Tracker` that appends each call to a JSON-lines file, flushed per line."""
+
+    def __init__(self, path: str | Path):
+        self.path = Path(path)
+        self._file = open(self.path, "a", encoding="utf-8")
+
+    def log_params(self, params: dict[str, object]) -> None:
+        self._write({"kind": "params", "params": {k: _jsonable(v) for k, v in params.items()}})
+
+    def log_metrics(self, metrics: dict[str, float], step: int) -> None:
+        self._write({"kind": "metrics", "step": int(step), "time": int(time.time() * 1000),
+                     "metrics": {k: float(v) for k, v in metrics.items()}})
+
+    def log_artifact(self, path: str, artifact_path: str | None = None) -> None:
+        self._write({"kind": "artifact", "path": str(Path(path).resolve()),
+                     "artifact_path": artifact_path})
+
+    def close(self) -> None:
+        self._file.close()
+
+    def __enter__(self) -> EventWriter:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def _write(self, event: dict[str, Any]) -> None:
+        # json writes NaN as the token NaN and reads it back: CRR with no feasible episode survives.
+        self._file.write(json.dumps(event, allow_nan=True) + "\n")
+        self._file.flush()
+
+
+class EventTail:
+    """Reads the complete lines appended to an events file since the last read."""
+
+    def __init__(self, path: str | Path):
+        self.path = Path(path)
+        self._offset = 0
+        self._partial = b""
+        self.bad_lines = 0
+
+    def read(self) -> list[dict[str, Any]]:
+        try:
+            with open(self.path, "rb") as f:
+                f.seek(self._offset)
+                data = f.read()
+        except FileNotFoundError:
+            return []
+        self._offset += len(data)
+        lines = (self._partial + data).split(b"\n")
+        self._partial = lines.pop()  # a line still being written
+        events = []
+        for line in lines:
+            if not line.strip():
+                continue
+            try:
+                events.append(json.loads(line))
+            except json.JSONDecodeError:
+                self.bad_lines += 1
+        return events
+
+
+def _jsonable(value: object) -> object:
+    if isinstance(value, float) and not math.isfinite(value):
+        return value
+    if isinstance(value, (str, int, float, bool)) or value is None:
+        return value
+    if isinstance(value, (list, tuple)):
+        return [_jsonable(v) for v in value]
+    return str(value)

@@ -1,0 +1,366 @@
+"""Sweep files: a base config and the axes it is varied along, read from TOML.
+
+    name = "table4-alpha"               # the MLflow experiment and runs/<name>/ (letters, digits, . _ -)
+    description = "Table 4: alpha"      # optional
+    experiment = "table4-alpha"         # optional; default: name
+
+    [base]                              # a preset plus any AegisConfig field
+    preset = "paper"
+    penalty = 8
+
+    [axes]                              # crossed as a product, in file order (the last varies fastest)
+    task = ["OfflineHalfCheetahVelocityGymnasium-v1", "OfflineHopperVelocityGymnasium-v1"]
+    alpha = [0.5, 0.9]
+
+    [[zip]]                             # optional, repeatable: equal-length lists that vary together,
+    method = ["aegis", "idql-saute"]    # one dimension of the product
+    penalty = [8, 100]
+
+    [run]                               # optional; all have defaults
+    workers = 2                         # jobs at a time
+    threads = 1                         # torch threads per job (0: torch's default, all cores)
+    gpus = []                           # CUDA device indices, shared round-robin; empty: CPU
+    retries = 0                         # extra attempts for a failed job
+    timeout = 0                         # seconds per job attempt (0: none)
+
+    [slurm]                             # optional; used by `aegis sweep --backend slurm`
+    partition = "gpu"
+    time = 240                          # minutes per job
+    gpus = 1                            # per job
+    cpus = 4                            # per job
+
+Every job's config goes through `make_config`, so a bad value is named with the key it came from.
+"""
+
+from __future__ import annotations
+
+import itertools
+import math
+import re
+import tomllib
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from aegis.config import PRESETS, AegisConfig, make_config
+from aegis.errors import ConfigError
+
+NAME_PATTERN = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.-]*")
+# The fields every job name shows (conventions: HalfCheetahVel-a0.9-n8-s0).
+NAMED_FIELDS = ("task", "alpha", "penalty", "seed", "method")
+
+
+class SweepFileError(ConfigError):
+    """A sweep file is missing, not TOML, or has a bad key or value; the message names both."""
+
+
+@dataclass(frozen=True)
+class RunOptions:
+    workers: int = 1
+    threads: int = 1
+    gpus: tuple[int, ...] = ()
+    retries: int = 0
+    timeout: float = 0.0
+
+
+@dataclass(frozen=True)
+class SlurmOptions:
+    partition: str = ""
+    time: int = 60
+    """Minutes per job."""
+    gpus: int = 0
+    cpus: int = 1
+
+
+@dataclass(frozen=True)
+class Job:
+    key: str
+    """Stable and unique within the sweep, readable (the MLflow run name and the job's directory)."""
+    config: AegisConfig
+    values: tuple[tuple[str, Any], ...]
+    """The axis values that made this job, in axis order."""
+
+    @property
+    def digest(self) -> str:
+        return self.config.digest()
+
+
+@dataclass(frozen=True)
+class Sweep:
+    name: str
+    path: Path
+    experiment: str
+    description: str
+    preset: str
+    base: tuple[tuple[str, Any], ...]
+    dimensions: tuple[tuple[tuple[str, tuple[Any, ...]], ...], ...]
+    """The product's dimensions: an [axes] entry is one (key, values) pair, a [[zip]] group several."""
+    run: RunOptions
+    slurm: SlurmOptions | None
+    jobs: tuple[Job, ...]
+
+
+_TOP = ("name", "description", "experiment", "base", "axes", "zip", "run", "slurm")
+_RUN = {"workers": (int, 1), "threads": (int, 0), "gpus": (list, None), "retries": (int, 0),
+        "timeout": (float, 0)}
+_SLURM = {"partition": (str, None), "time": (int, 1), "gpus": (int, 0), "cpus": (int, 1)}
+
+
+def load_sweep(path: str | Path) -> Sweep:
+    """Read and check a sweep file; every error is a one-line SweepFileError."""
+    path = Path(path)
+    if not path.is_file():
+        raise SweepFileError(f"sweep file '{path}' does not exist" if not path.exists()
+                             else f"sweep file '{path}' is not a file")
+    try:
+        data = tomllib.loads(path.read_text(encoding="utf-8"))
+    except tomllib.TOMLDecodeError as err:
+        raise SweepFileError(f"{path}: invalid TOML: {err}") from None
+    except UnicodeDecodeError:
+        raise SweepFileError(f"{path}: not a UTF-8 text file") from None
+    return parse_sweep(data, path)
+
+
+def parse_sweep(data: dict[str, Any], path: Path) -> Sweep:
+    def fail(message: str):
+        raise SweepFileError(f"{path}: {message}")
+
+    _unknown(data, _TOP, "", fail)
+    name = data.get("name")
+    if name is None:
+        fail("missing key 'name'")
+    if not isinstance(name, str) or not NAME_PATTERN.fullmatch(name):
+        fail(f"'name' must be a string of letters, digits, '.', '_' or '-', got {name!r}")
+    experiment = _string(data, "experiment", name, fail)
+    description = _string(data, "description", "", fail)
+
+    base = dict(_table(data, "base", fail, required=True))
+    preset = base.pop("preset", "paper")
+    if not isinstance(preset, str) or preset not in PRESETS:
+        fail(f"'base.preset' must be one of {', '.join(PRESETS)}, got {preset!r}")
+    _config(preset, base, fail, "[base]")
+
+    dimensions = []
+    seen: dict[str, str] = {}
+    for key, values in _table(data, "axes", fail).items():
+        where = f"axes.{key}"
+        dimensions.append(((key, _axis(values, where, fail)),))
+        _claim(key, where, seen, base, fail)
+    groups = data.get("zip", [])
+    if not isinstance(groups, list) or not all(isinstance(g, dict) for g in groups):
+        fail("'zip' must be an array of tables ([[zip]])")
+    for i, group in enumerate(groups, 1):
+        if not group:
+            fail(f"zip group {i} is empty")
+        group_dims = []
+        for key, values in group.items():
+            where = f"zip[{i}].{key}"
+            group_dims.append((key, _axis(values, where, fail)))
+            _claim(key, where, seen, base, fail)
+        lengths = {len(v) for _, v in group_dims}
+        if len(lengths) > 1:
+            fail(f"zip group {i} has lists of unequal length: "
+                 + ", ".join(f"{k} ({len(v)})" for k, v in group_dims))
+        dimensions.append(tuple(group_dims))
+    for dim in dimensions:
+        for key, values in dim:
+            where = seen[key]
+            for j, value in enumerate(values):
+                _config(preset, {**base, key: value}, fail, f"{where}[{j}]")
+
+    run = _run_options(_table(data, "run", fail), fail)
+    slurm = _slurm_options(data["slurm"], fail) if "slurm" in data else None
+    jobs = expand(preset, base, dimensions, fail)
+    return Sweep(name, path, experiment, description, preset, tuple(base.items()),
+                 tuple(dimensions), run, slurm, jobs)
+
+
+def expand(preset: str, base: dict[str, Any],
+           dimensions: Sequence[tuple[tuple[str, tuple[Any, ...]], ...]], fail) -> tuple[Job, ...]:
+    """The product of the dimensions (a zip group advances its lists together)."""
+    varied = [key for dim in dimensions for key, _ in dim]
+    ranges = [range(len(dim[0][1])) for dim in dimensions]
+    jobs, keys = [], {}
+    for picks in itertools.product(*ranges):
+        values = tuple((key, vals[i]) for dim, i in zip(dimensions, picks) for key, vals in dim)
+        cfg = _config(preset, {**base, **dict(values)}, fail,
+                      "job " + ", ".join(f"{k}={v!r}" for k, v in values))
+        key = job_key(cfg, varied)
+        if key in keys:
+            fail(f"jobs {keys[key]} and {dict(values)} have the same name '{key}'")
+        keys[key] = dict(values)
+        jobs.append(Job(key, cfg, values))
+    return tuple(jobs)
+
+
+def job_key(cfg: AegisConfig, varied: Iterable[str] = ()) -> str:
+    """`HalfCheetahVel-a0.9-n8-s0` (+ `-idql-saute`), plus `-field=value` for each other varied field."""
+    parts = [task_short(cfg.task), f"a{_fmt(cfg.alpha)}", f"n{_fmt(cfg.penalty)}", f"s{cfg.seed}"]
+    if cfg.method != "aegis":
+        parts.append(cfg.method)
+    for key in varied:
+        if key not in NAMED_FIELDS:
+            parts.append(f"{key}={_fmt(getattr(cfg, key))}")
+    return re.sub(r"[^A-Za-z0-9_.=-]", "_", "-".join(parts))
+
+
+def task_short(task: str) -> str:
+    """The paper's row name of a DSRL task (HalfCheetahVel); a toy task keeps its own name."""
+    from aegis.envs.tasks import TASKS
+
+    spec = TASKS.get(task)
+    return spec.short if spec is not None else task
+
+
+def select(jobs: Sequence[Job], only: Sequence[str]) -> list[Job]:
+    """Jobs matching every `key=value` filter (several filters on one key: any of the values)."""
+    from aegis.config import check_keys, coerce
+
+    wanted: dict[str, list[Any]] = {}
+    for item in only:
+        key, sep, raw = item.partition("=")
+        key = key.strip()
+        if not sep or not key:
+            raise ConfigError(f"--only expects key=value, got {item!r}")
+        check_keys({key: None})
+        value = coerce(key, raw.strip())
+        if key == "task":
+            value = _canonical_task(value)
+        wanted.setdefault(key, []).append(value)
+
+    def matches(job: Job) -> bool:
+        for key, values in wanted.items():
+            have = getattr(job.config, key)
+            if not any(_equal(have, v) for v in values):
+                return False
+        return True
+
+    return [job for job in jobs if matches(job)]
+
+
+# ---- helpers ------------------------------------------------------------------------------------
+
+def _canonical_task(name: str) -> str:
+    from aegis.envs.tasks import TASKS
+
+    by_short = {t.short: t.name for t in TASKS.values()}
+    return by_short.get(name, name)
+
+
+def _equal(a: Any, b: Any) -> bool:
+    if isinstance(a, float) and isinstance(b, float):
+        return a == b or (math.isnan(a) and math.isnan(b))
+    return a == b
+
+
+def _fmt(value: Any) -> str:
+    if isinstance(value, bool):
+        return str(value).lower()
+    if isinstance(value, float):
+        return str(int(value)) if value.is_integer() else repr(value)
+    if isinstance(value, tuple):
+        return "_".join(_fmt(v) for v in value) or "default"
+    if isinstance(value, str) and ("/" in value or "\\" in value):
+        return Path(value).stem
+    return str(value)
+
+
+def _unknown(table: dict[str, Any], allowed: Iterable[str], prefix: str, fail) -> None:
+    allowed = tuple(allowed)
+    for key in table:
+        if key not in allowed:
+            fail(f"unknown key '{prefix}{key}'; valid keys: {', '.join(allowed)}")
+
+
+def _string(data: dict[str, Any], key: str, default: str, fail) -> str:
+    value = data.get(key, default)
+    if not isinstance(value, str):
+        fail(f"'{key}' must be a string, got {value!r}")
+    return value
+
+
+def _table(data: dict[str, Any], key: str, fail, required: bool = False) -> dict[str, Any]:
+    if key not in data:
+        if required:
+            fail(f"missing table [{key}]")
+        return {}
+    value = data[key]
+    if not isinstance(value, dict):
+        fail(f"'{key}' must be a table ([{key}]), got {value!r}")
+    return value
+
+
+def _axis(values: Any, where: str, fail) -> tuple[Any, ...]:
+    if not isinstance(values, list):
+        fail(f"'{where}' must be a list of values, got {values!r}")
+    if not values:
+        fail(f"'{where}' is an empty list")
+    canon = [tuple(v) if isinstance(v, list) else v for v in values]
+    for i, v in enumerate(canon):
+        if v in canon[:i]:
+            fail(f"'{where}' lists {values[i]!r} twice")
+    return tuple(canon)
+
+
+def _claim(key: str, where: str, seen: dict[str, str], base: dict[str, Any], fail) -> None:
+    if key in seen:
+        fail(f"'{key}' is varied twice ({seen[key]} and {where})")
+    if key in base:
+        fail(f"'{key}' is set in [base] and varied in {where}; keep one")
+    seen[key] = where
+
+
+def _config(preset: str, values: dict[str, Any], fail, where: str) -> AegisConfig:
+    values = {k: list(v) if isinstance(v, tuple) else v for k, v in values.items()}
+    if isinstance(values.get("task"), str):
+        # One name per task, so the digest (and skipping finished jobs) does not depend on it.
+        values["task"] = _canonical_task(values["task"])
+    try:
+        return make_config(preset, **values)
+    except ConfigError as err:
+        fail(f"{where}: {err}")
+        raise  # unreachable: fail raises
+
+
+def _checked(table: dict[str, Any], spec: dict[str, tuple[type, Any]], prefix: str, fail) -> dict:
+    _unknown(table, spec, f"{prefix}.", fail)
+    out = {}
+    for key, value in table.items():
+        kind, minimum = spec[key]
+        name = f"{prefix}.{key}"
+        if kind is float:
+            ok = isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
+            kind_name = "a number"
+        elif kind is int:
+            ok = isinstance(value, int) and not isinstance(value, bool)
+            kind_name = "an integer"
+        elif kind is str:
+            ok, kind_name = isinstance(value, str), "a string"
+        else:
+            ok, kind_name = isinstance(value, list), "a list"
+        if not ok:
+            fail(f"'{name}' must be {kind_name}, got {value!r}")
+        if minimum is not None and value < minimum:
+            fail(f"'{name}' must be >= {minimum}, got {value!r}")
+        out[key] = value
+    return out
+
+
+def _run_options(table: dict[str, Any], fail) -> RunOptions:
+    values = _checked(table, _RUN, "run", fail)
+    gpus = values.pop("gpus", [])
+    for g in gpus:
+        if not isinstance(g, int) or isinstance(g, bool) or g < 0:
+            fail(f"'run.gpus' must list device indices (integers >= 0), got {gpus!r}")
+    if len(set(gpus)) != len(gpus):
+        fail(f"'run.gpus' lists a device twice: {gpus!r}")
+    if "timeout" in values:
+        values["timeout"] = float(values["timeout"])
+    return RunOptions(gpus=tuple(gpus), **values)
+
+
+def _slurm_options(table: Any, fail) -> SlurmOptions:
+    if not isinstance(table, dict):
+        fail(f"'slurm' must be a table ([slurm]), got {table!r}")
+    return SlurmOptions(**_checked(table, _SLURM, "slurm", fail))

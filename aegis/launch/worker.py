@@ -1,0 +1,126 @@
+"""The process one job runs in: `python -m aegis.launch.worker JOB_DIR/job.json`.
+
+It limits threads before torch is imported, dies with its launcher, runs `run_job` with an
+`EventWriter` as its tracker (the launcher relays the events to MLflow) and finally writes
+`result.json` atomically: the job's final metrics as a value, never scraped from a log.
+This module imports nothing heavy at import time, so a Slurm worker can set threads first too.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import sys
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+THREAD_VARS = ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS")
+PARENT_ENV = "AEGIS_PARENT_PID"
+"""Set by the local backend: the worker dies when this process does."""
+
+
+@dataclass(frozen=True)
+class JobSpec:
+    """What the launcher tells a worker (the job's `job.json`)."""
+
+    key: str
+    config: dict[str, Any]
+    token: str
+    """The MLflow run id of this attempt; copied into result.json."""
+    attempt: int = 1
+    threads: int = 1
+    device: str = "auto"
+
+    def write(self, path: Path) -> None:
+        from aegis.atomic import atomic_write
+
+        atomic_write(path, lambda tmp: tmp.write_text(json.dumps(asdict(self), indent=2)))
+
+    @classmethod
+    def read(cls, path: Path) -> JobSpec:
+        return cls(**json.loads(Path(path).read_text()))
+
+
+def thread_env(threads: int) -> dict[str, str]:
+    """Environment limiting OpenMP/MKL/OpenBLAS pools; empty for 0 (no limit)."""
+    return {name: str(threads) for name in THREAD_VARS} if threads > 0 else {}
+
+
+def run_spec(spec_path: Path, started: float | None = None) -> dict[str, Any]:
+    """Run the job of `spec_path` and write its result.json; returns the result."""
+    started = time.perf_counter() if started is None else started
+    spec_path = Path(spec_path)
+    job_dir = spec_path.parent
+    spec = JobSpec.read(spec_path)
+    os.environ.update(thread_env(spec.threads))
+    import torch  # after the thread limits: OpenMP reads them once, at load
+
+    if spec.threads > 0:
+        torch.set_num_threads(spec.threads)
+    from aegis.atomic import atomic_write
+    from aegis.config import config_from_dict
+    from aegis.launch.events import EventWriter
+    from aegis.launch.faults import fault_hooks
+    from aegis.run import run_job
+
+    cfg = config_from_dict(spec.config)
+    with EventWriter(job_dir / "events.jsonl") as tracker:
+        job_start = time.perf_counter()
+        job = run_job(cfg, job_dir, tracker=tracker, hooks=fault_hooks(spec.key, job_dir),
+                      device=spec.device, progress=False, resume=True)
+        job_seconds = time.perf_counter() - job_start
+    result = {"token": spec.token, "key": spec.key, "attempt": spec.attempt,
+              "metrics": job.metrics, "steps": job.steps, "train_seconds": job.seconds,
+              "job_seconds": job_seconds, "worker_seconds": time.perf_counter() - started,
+              "torch_threads": torch.get_num_threads()}
+    atomic_write(job_dir / "result.json",
+                 lambda tmp: tmp.write_text(json.dumps(result, indent=2, allow_nan=True)))
+    return result
+
+
+def read_result(path: Path, token: str) -> dict[str, Any] | None:
+    """The result in `path` if it belongs to the attempt `token`, else None."""
+    try:
+        result = json.loads(Path(path).read_text())
+    except (OSError, ValueError):
+        return None
+    return result if isinstance(result, dict) and result.get("token") == token else None
+
+
+def run_redirected(spec_path: str) -> dict[str, Any]:
+    """Entry point for submitit (Slurm): output goes to the job's job.log like a local worker's."""
+    started = time.perf_counter()
+    log = open(Path(spec_path).parent / "job.log", "ab", buffering=0)
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os.dup2(log.fileno(), 1)
+    os.dup2(log.fileno(), 2)
+    return run_spec(Path(spec_path), started)
+
+
+def main(argv: list[str] | None = None) -> int:
+    started = time.perf_counter()
+    argv = sys.argv[1:] if argv is None else argv
+    if len(argv) != 1:
+        print("usage: python -m aegis.launch.worker JOB_DIR/job.json", file=sys.stderr)
+        return 2
+    import faulthandler
+
+    faulthandler.enable()  # a segfault leaves a Python traceback in job.log
+    parent = os.environ.get(PARENT_ENV)
+    if parent:
+        from aegis.launch.liveness import die_with_parent
+
+        die_with_parent(int(parent))
+    spec = JobSpec.read(Path(argv[0]))
+    print(f"aegis worker pid {os.getpid()}: job {spec.key}, attempt {spec.attempt}, "
+          f"run {spec.token}, threads {spec.threads or 'default'}", flush=True)
+    result = run_spec(Path(argv[0]), started)
+    print(f"aegis worker: done in {result['worker_seconds']:.1f} s", flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

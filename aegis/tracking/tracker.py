@@ -1,0 +1,101 @@
+"""An `aegis.hooks.Tracker` writing to one MLflow run.
+
+Metrics are buffered and sent with `MlflowClient.log_batch` every `flush_every` calls or
+`flush_seconds` seconds, whichever comes first, and on `flush`/`close`; one round trip per
+batch instead of one per value keeps the cost to training small (benchmarks/sweep.py measures it).
+NaN values (CRR when no episode is feasible) are stored as NaN.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from typing import Any
+
+# MLflow's limits per log_batch call.
+MAX_METRICS_PER_BATCH = 1000
+MAX_PARAMS_PER_BATCH = 100
+LOCK_RETRIES = 5
+
+
+class MlflowTracker:
+    def __init__(self, client, run_id: str, flush_every: int = 50, flush_seconds: float = 10.0,
+                 clock: Callable[[], float] = time.monotonic):
+        self.client, self.run_id = client, run_id
+        self.flush_every, self.flush_seconds, self.clock = flush_every, flush_seconds, clock
+        self._buffer: list[Any] = []
+        self._calls = 0
+        self._last_flush = clock()
+        self._params: dict[str, str] = {}
+        self.batches = 0
+        """log_batch calls made for metrics (for tests and benchmarks)."""
+
+    def log_params(self, params: dict[str, object]) -> None:
+        """Params as strings (lists as their str(), as the conventions say); a param already
+        logged with the same value is not sent again."""
+        from mlflow.entities import Param
+
+        new = {k: param_value(v) for k, v in params.items()}
+        new = {k: v for k, v in new.items() if self._params.get(k) != v}
+        items = [Param(k, v) for k, v in new.items()]
+        for i in range(0, len(items), MAX_PARAMS_PER_BATCH):
+            self._call(lambda chunk=items[i:i + MAX_PARAMS_PER_BATCH]:
+                       self.client.log_batch(self.run_id, params=chunk))
+        self._params.update(new)
+
+    def log_metrics(self, metrics: dict[str, float], step: int,
+                    timestamp_ms: int | None = None) -> None:
+        from mlflow.entities import Metric
+
+        stamp = int(time.time() * 1000) if timestamp_ms is None else int(timestamp_ms)
+        self._buffer.extend(Metric(k, float(v), stamp, int(step)) for k, v in metrics.items())
+        self._calls += 1
+        if self._calls >= self.flush_every or self.clock() - self._last_flush >= self.flush_seconds:
+            self.flush()
+
+    def log_artifact(self, path: str, artifact_path: str | None = None) -> None:
+        self._call(lambda: self.client.log_artifact(self.run_id, str(path), artifact_path))
+
+    def set_tags(self, tags: dict[str, str]) -> None:
+        from mlflow.entities import RunTag
+
+        items = [RunTag(k, str(v)) for k, v in tags.items()]
+        if items:
+            self._call(lambda: self.client.log_batch(self.run_id, tags=items))
+
+    def flush(self) -> None:
+        while self._buffer:
+            chunk = self._buffer[:MAX_METRICS_PER_BATCH]
+            self._call(lambda: self.client.log_batch(self.run_id, metrics=chunk))
+            del self._buffer[:len(chunk)]
+            self.batches += 1
+        self._calls = 0
+        self._last_flush = self.clock()
+
+    def close(self) -> None:
+        self.flush()
+
+    def __enter__(self) -> MlflowTracker:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def _call(self, fn: Callable[[], Any]) -> Any:
+        return with_lock_retries(fn)
+
+
+def param_value(value: object) -> str:
+    return str(list(value)) if isinstance(value, tuple) else str(value)
+
+
+def with_lock_retries(fn: Callable[[], Any], tries: int = LOCK_RETRIES) -> Any:
+    """Call fn, retrying while SQLite reports the database locked (a reader such as the UI may
+    hold it for a moment)."""
+    for attempt in range(tries):
+        try:
+            return fn()
+        except Exception as err:  # MlflowException or sqlalchemy's OperationalError
+            if "database is locked" not in str(err) or attempt == tries - 1:
+                raise
+            time.sleep(0.2 * 2 ** attempt)
