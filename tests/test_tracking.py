@@ -1,0 +1,217 @@
+"""MLflow tracking: the URI rules, batching, NaN, params as strings, the events relay, and which
+RUNNING runs a new launch may mark KILLED."""
+
+from __future__ import annotations
+
+import math
+import os
+import socket
+import subprocess
+import sys
+
+import pytest
+
+from aegis.config import make_config
+from aegis.errors import ConfigError
+from aegis.launch.events import EventTail, EventWriter
+from aegis.launch.liveness import ProcessIdentity, process_start
+from aegis.tracking import runs as R
+from aegis.tracking.store import tracking_uri
+from aegis.tracking.tracker import MlflowTracker
+from sweep_helpers import _store_template, mlflow_uri, store  # noqa: F401 (fixtures)
+
+
+def test_tracking_uri_follows_mlflow_rules(tmp_path, monkeypatch):
+    monkeypatch.delenv("MLFLOW_TRACKING_URI", raising=False)
+    assert tracking_uri(tmp_path) == f"sqlite:///{tmp_path.resolve() / 'mlflow.db'}"
+    monkeypatch.chdir(tmp_path)
+    assert tracking_uri() == f"sqlite:///{tmp_path.resolve() / 'mlflow.db'}"
+    monkeypatch.setenv("MLFLOW_TRACKING_URI", "sqlite:///sub/x.db")
+    assert tracking_uri() == f"sqlite:///{tmp_path.resolve() / 'sub' / 'x.db'}"
+    monkeypatch.setenv("MLFLOW_TRACKING_URI", "sqlite:////abs/x.db")
+    assert tracking_uri() == "sqlite:////abs/x.db"
+    monkeypatch.setenv("MLFLOW_TRACKING_URI", "http://mlflow:5000")
+    assert tracking_uri() == "http://mlflow:5000"
+    monkeypatch.setenv("MLFLOW_TRACKING_URI", "postgresql://u@h/db")
+    assert tracking_uri() == "postgresql://u@h/db"
+    monkeypatch.setenv("MLFLOW_TRACKING_URI", "mlruns")
+    assert tracking_uri() == str(tmp_path.resolve() / "mlruns")
+
+
+class FakeClient:
+    def __init__(self):
+        self.batches = []
+
+    def log_batch(self, run_id, metrics=(), params=(), tags=()):
+        self.batches.append((list(metrics), list(params), list(tags)))
+
+
+def test_metrics_are_batched_by_calls_and_by_time():
+    client, now = FakeClient(), [0.0]
+    t = MlflowTracker(client, "r", flush_every=3, flush_seconds=10.0, clock=lambda: now[0])
+    for step in range(1, 8):
+        t.log_metrics({"a": step, "b": -step}, step)
+    assert len(client.batches) == 2  # after calls 3 and 6
+    assert [(m.key, m.value, m.step) for m in client.batches[0][0]] == [
+        ("a", 1.0, 1), ("b", -1.0, 1), ("a", 2.0, 2), ("b", -2.0, 2), ("a", 3.0, 3), ("b", -3.0, 3)]
+    now[0] = 10.5  # the 8th call comes after flush_seconds
+    t.log_metrics({"a": 8}, 8)
+    assert len(client.batches) == 3 and [m.step for m in client.batches[2][0]] == [7, 7, 8]
+    t.log_metrics({"a": 9}, 9)
+    t.close()
+    assert len(client.batches) == 4 and client.batches[3][0][0].value == 9.0
+    t.close()
+    assert len(client.batches) == 4  # nothing left to send
+
+
+def test_a_large_flush_is_split_at_mlflows_limit():
+    client = FakeClient()
+    t = MlflowTracker(client, "r", flush_every=1000)
+    t.log_metrics({f"m{i}": i for i in range(2500)}, 1)
+    t.flush()
+    assert [len(b[0]) for b in client.batches] == [1000, 1000, 500]
+
+
+def test_params_are_strings_and_sent_once():
+    client = FakeClient()
+    t = MlflowTracker(client, "r")
+    cfg = make_config("smoke", eval_budgets=[1.0, 2.0])
+    t.log_params(cfg.to_dict())
+    params = {p.key: p.value for p in client.batches[0][1]}
+    assert params["eval_budgets"] == "[1.0, 2.0]" and params["alpha"] == "0.9"
+    assert params["train_actor"] == "True" and len(params) == len(cfg.to_dict())
+    t.log_params(cfg.to_dict())
+    assert len(client.batches) == 1  # same values: not sent again
+
+
+def test_run_job_through_the_mlflow_tracker(store, tmp_path):
+    """The Tracker run_job gets: every param, the metric history, NaN kept, artifacts logged."""
+    from aegis.run import run_job
+
+    client, exp = store
+    run_id = client.create_run(exp).info.run_id
+    cfg = make_config("toy", task="toy-two-state", steps=40, log_every=10, critic_batch_size=32)
+    with MlflowTracker(client, run_id, flush_every=2) as tracker:
+        result = run_job(cfg, tmp_path / "job", tracker=tracker)
+        tracker.log_metrics({"eval/crr/2.0": float("nan")}, 40)
+    run = client.get_run(run_id)
+    assert run.data.params == {k: str(v) for k, v in cfg.to_dict().items()}
+    for key, value in result.metrics.items():
+        assert run.data.metrics[key] == pytest.approx(value, rel=1e-6)
+    assert math.isnan(run.data.metrics["eval/crr/2.0"])
+    history = client.get_metric_history(run_id, "loss/q_f")
+    assert [m.step for m in history] == [10, 20, 30, 40]
+    assert {a.path for a in client.list_artifacts(run_id)} >= {"config.json", "metrics.json",
+                                                               "checkpoint.pt"}
+
+
+def test_events_round_trip_keeps_nan_and_waits_for_whole_lines(tmp_path):
+    path = tmp_path / "events.jsonl"
+    tail = EventTail(path)
+    assert tail.read() == []  # no file yet
+    with EventWriter(path) as w:
+        w.log_params({"eval_budgets": (1.0, 2.0), "alpha": 0.9})
+        w.log_metrics({"eval/crr/2.0": float("nan"), "x": 1}, 7)
+        w.log_artifact(str(tmp_path / "a.csv"))
+    events = tail.read()
+    assert [e["kind"] for e in events] == ["params", "metrics", "artifact"]
+    assert events[0]["params"] == {"eval_budgets": [1.0, 2.0], "alpha": 0.9}
+    assert math.isnan(events[1]["metrics"]["eval/crr/2.0"]) and events[1]["step"] == 7
+    assert events[2]["path"] == str((tmp_path / "a.csv").resolve())
+    with open(path, "a") as f:
+        f.write('{"kind": "metrics", "step": 8, "met')  # a writer caught mid-line
+    assert tail.read() == []
+    with open(path, "a") as f:
+        f.write('rics": {"y": 2.0}}\n')
+    assert tail.read() == [{"kind": "metrics", "step": 8, "metrics": {"y": 2.0}}]
+
+
+# ---- finished jobs and stale runs -----------------------------------------------------------
+
+def _job_run(client, exp, sweep, digest, status, identity=None):
+    tags = {R.KIND: "job", R.SWEEP: sweep, R.DIGEST: digest}
+    if identity is not None:
+        tags |= {R.LAUNCHER_HOST: identity.host, R.LAUNCHER_PID: str(identity.pid),
+                 R.LAUNCHER_STARTED: identity.started}
+    run_id = client.create_run(exp, tags=tags).info.run_id
+    if status != R.RUNNING:
+        client.set_terminated(run_id, status)
+    return run_id
+
+
+def _dead_identity() -> ProcessIdentity:
+    proc = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(0.2)"])
+    identity = ProcessIdentity(socket.gethostname(), proc.pid, process_start(proc.pid))
+    proc.wait()
+    return identity
+
+
+def test_finished_jobs_maps_digest_to_the_finished_run(store):
+    client, exp = store
+    done = _job_run(client, exp, "s", "d1", R.FINISHED)
+    _job_run(client, exp, "s", "d2", R.FAILED)
+    _job_run(client, exp, "s", "d3", R.KILLED)
+    _job_run(client, exp, "other-sweep", "d4", R.FINISHED)
+    assert R.finished_jobs(client, exp) == {"d1": done, "d4": R.finished_jobs(client, exp)["d4"]}
+    assert set(R.finished_jobs(client, exp)) == {"d1", "d4"}
+
+
+def test_process_identity_tells_a_recycled_pid_from_the_launcher():
+    me = ProcessIdentity.current()
+    assert me.is_alive() is True
+    assert ProcessIdentity(me.host, me.pid, me.started + "0").is_alive() is False
+    assert _dead_identity().is_alive() is False
+    assert ProcessIdentity("some-other-host", me.pid, me.started).is_alive() is None
+
+
+def test_reaping_marks_only_this_sweeps_runs_of_dead_launchers(store):
+    from aegis.launch.launcher import reap_stale_runs
+
+    client, exp = store
+    me = ProcessIdentity.current()
+    dead = _dead_identity()
+    stale = _job_run(client, exp, "s", "d1", R.RUNNING, dead)
+    mine = _job_run(client, exp, "s", "d2", R.RUNNING, me)  # an earlier launch in this process
+    remote = _job_run(client, exp, "s", "d3", R.RUNNING,
+                      ProcessIdentity("some-other-host", 1, "x"))
+    other_sweep = _job_run(client, exp, "t", "d4", R.RUNNING, dead)
+    untagged = _job_run(client, exp, "s", "d5", R.RUNNING)
+    assert sorted(reap_stale_runs(client, exp, "s", me)) == sorted([stale, mine])
+    status = {r: client.get_run(r).info.status for r in (stale, mine, remote, other_sweep, untagged)}
+    assert status == {stale: R.KILLED, mine: R.KILLED, remote: R.RUNNING,
+                      other_sweep: R.RUNNING, untagged: R.RUNNING}
+    assert "ended without finishing" in client.get_run(stale).data.tags[R.ERROR]
+
+
+def test_a_live_launcher_of_the_same_sweep_is_an_error(store):
+    from aegis.launch.launcher import reap_stale_runs
+
+    client, exp = store
+    proc = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(30)"])
+    try:
+        other = ProcessIdentity(socket.gethostname(), proc.pid, process_start(proc.pid))
+        run_id = _job_run(client, exp, "s", "d1", R.RUNNING, other)
+        with pytest.raises(ConfigError, match=f"being run by launcher pid {proc.pid} on this host"):
+            reap_stale_runs(client, exp, "s", ProcessIdentity.current())
+        assert client.get_run(run_id).info.status == R.RUNNING
+    finally:
+        proc.kill()
+        proc.wait()
+
+
+def test_end_run_records_error_and_log_tail(store):
+    client, exp = store
+    run_id = client.create_run(exp).info.run_id
+    R.end_run(client, run_id, R.FAILED, error="killed by signal SIGSEGV", note="x" * 9000 + "END")
+    run = client.get_run(run_id)
+    assert run.info.status == R.FAILED and run.info.end_time
+    assert run.data.tags[R.ERROR] == "killed by signal SIGSEGV"
+    assert run.data.tags[R.NOTE].endswith("END") and len(run.data.tags[R.NOTE]) == R.MAX_TAG_CHARS
+
+
+def test_the_trainer_never_imports_mlflow():
+    code = ("import sys, aegis.run, aegis.trainer, aegis.launch.worker, aegis.launch.events; "
+            "print('mlflow' in sys.modules)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True,
+                         env={**os.environ, "PYTHONPATH": os.getcwd()})
+    assert out.stdout.strip() == "False"
