@@ -43,8 +43,6 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def handle(args: argparse.Namespace) -> int:
-    from rich.console import Console
-
     from aegis.errors import ConfigError
     from aegis.launch.launcher import LaunchOptions, plan, run_sweep
     from aegis.launch.sweepfile import load_sweep
@@ -54,9 +52,8 @@ def handle(args: argparse.Namespace) -> int:
         sweep, workers=args.workers, threads=args.threads, retries=args.retries,
         timeout=args.timeout, only=tuple(args.only), experiment=args.experiment, out=args.out,
         device=args.device)
-    console = Console()
     if args.dry_run:
-        print_plan(plan(sweep, opts), sweep, opts, console)
+        print_plan(plan(sweep, opts), sweep, opts)
         return 0
     backend = None
     if args.backend == "slurm":
@@ -66,35 +63,31 @@ def handle(args: argparse.Namespace) -> int:
 
         backend = SlurmBackend(opts.out_of(sweep) / ".submitit", sweep.slurm, opts.threads)
     report = run_sweep(sweep, opts, backend=backend, live=False if args.no_progress else None)
-    print_report(report, console)
+    print_report(report)
     return report.exit_code
 
 
-def print_plan(the_plan, sweep, opts, console) -> None:
-    from rich.table import Table
-
-    table = Table(title=f"sweep {sweep.name}: {len(the_plan.jobs)} jobs "
-                        f"(experiment {opts.experiment_of(sweep)}, out {opts.out_of(sweep)})")
-    for col in ("job", "digest", "action"):
-        table.add_column(col)
+def print_plan(the_plan, sweep, opts) -> None:
+    """One line per job (plain text: easy to grep): what a launch would do with it."""
+    print(f"sweep {sweep.name}: {len(the_plan.jobs)} jobs, experiment "
+          f"{opts.experiment_of(sweep)}, job directories under {opts.out_of(sweep)}")
+    width = max((len(j.key) for j in the_plan.jobs), default=0)
     for job in the_plan.jobs:
         run_id = the_plan.finished.get(job.digest)
-        table.add_row(job.key, job.digest, f"skip (FINISHED run {run_id})" if run_id else "run")
-    console.print(table)
-    console.print(f"{len(the_plan.to_run())} to run, {len(the_plan.skipped())} skipped as FINISHED")
+        action = f"skip (FINISHED run {run_id})" if run_id else "run"
+        print(f"  {job.key:<{width}}  {job.digest}  {action}")
+    print(f"{len(the_plan.to_run())} to run, {len(the_plan.skipped())} skipped as FINISHED")
 
 
-def print_report(report, console) -> None:
+def print_report(report) -> None:
     from aegis.launch.launcher import Outcome
 
     finished, skipped = report.of(Outcome.FINISHED), report.of(Outcome.SKIPPED)
     failed, killed = report.of(Outcome.FAILED), report.of(Outcome.KILLED)
-    console.print(f"sweep {report.sweep}: {len(finished)} finished, {len(skipped)} skipped "
-                  f"(already FINISHED), {len(failed)} failed, {len(killed)} killed "
-                  f"in {report.seconds:.0f} s; parent run {report.parent_run_id or '-'}",
-                  highlight=False)
+    print(f"sweep {report.sweep}: {len(finished)} finished, {len(skipped)} skipped "
+          f"(already FINISHED), {len(failed)} failed, {len(killed)} killed "
+          f"in {report.seconds:.0f} s; parent run {report.parent_run_id or '-'}")
     if report.reaped:
-        console.print(f"marked KILLED {len(report.reaped)} runs left RUNNING by a launcher that "
-                      f"is gone", highlight=False)
+        print(f"marked KILLED {len(report.reaped)} runs left RUNNING by a launcher that is gone")
     for o in failed + killed:
         print(f"  {o.outcome} {o.job.key}: {o.error}  log: {o.log_path}", file=sys.stderr)

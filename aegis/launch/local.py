@@ -32,7 +32,7 @@ class LocalHandle:
     process: subprocess.Popen
     gpu: int | None
     log_offset: int
-    """Where this attempt's output starts in job.log (earlier attempts precede it)."""
+    """Where this attempt's output starts in job.log (earlier attempts and a header precede it)."""
     cancelled: bool = False
     status: JobStatus | None = field(default=None, repr=False)
 
@@ -57,10 +57,10 @@ class LocalBackend:
         env["PYTHONPATH"] = os.pathsep.join(p for p in (root, env.get("PYTHONPATH", "")) if p)
         item.job_dir.mkdir(parents=True, exist_ok=True)
         with open(item.log_path, "ab") as log:
-            offset = log.tell()
             log.write(f"==== {time.strftime('%Y-%m-%d %H:%M:%S')} attempt of run {item.token}"
                       f"{'' if gpu is None else f' on GPU {gpu}'} ====\n".encode())
             log.flush()
+            offset = log.tell()
             process = subprocess.Popen(
                 [self.python, "-m", "aegis.launch.worker", str(item.spec_path)],
                 stdin=subprocess.DEVNULL, stdout=log, stderr=subprocess.STDOUT, env=env,

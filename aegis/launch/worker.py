@@ -97,7 +97,14 @@ def run_redirected(spec_path: str) -> dict[str, Any]:
     sys.stderr.flush()
     os.dup2(log.fileno(), 1)
     os.dup2(log.fileno(), 2)
+    _announce(JobSpec.read(Path(spec_path)), "(submitit)")
     return run_spec(Path(spec_path), started)
+
+
+def _announce(spec: JobSpec, where: str = "") -> None:
+    print(f"aegis worker pid {os.getpid()}{' ' + where if where else ''}: job {spec.key}, "
+          f"attempt {spec.attempt}, run {spec.token}, threads {spec.threads or 'default'}",
+          flush=True)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -115,8 +122,7 @@ def main(argv: list[str] | None = None) -> int:
 
         die_with_parent(int(parent))
     spec = JobSpec.read(Path(argv[0]))
-    print(f"aegis worker pid {os.getpid()}: job {spec.key}, attempt {spec.attempt}, "
-          f"run {spec.token}, threads {spec.threads or 'default'}", flush=True)
+    _announce(spec)
     result = run_spec(Path(argv[0]), started)
     print(f"aegis worker: done in {result['worker_seconds']:.1f} s", flush=True)
     return 0
