@@ -1,0 +1,169 @@
+"""What the sweep launcher costs and gains, measured in one run.
+
+1. Parallel speed: 4 identical short jobs (a toy-MDP job, compute-bound, ~10-20 s each) run
+   - serially: the launcher with 1 worker, 1 torch thread (the baseline of the ratios), and with
+     torch's default threads (all cores);
+   - with 2 workers, 1 torch thread each (the launcher's way);
+   - naively: 2 workers without any thread limit (each job's torch uses every core).
+   Printed: wall times, their ratios to serial, and the launcher's overhead per job
+   (its wall time for the job, submit to end, minus the job's own run_job time), split into the
+   worker's start (python + torch import) and the launcher's share (runs, relay, artifacts, polling).
+2. Logging cost: the same short job in this process with the NullTracker, with the MLflow tracker
+   (buffered log_batch) and with the events file the workers use, alternated, medians.
+
+Every launch gets its own fresh MLflow store and job directories (identical jobs would otherwise
+be skipped as FINISHED). Other processes on the machine make the numbers noisy: the load average
+is printed, and --repeats gives medians.
+
+    python benchmarks/sweep.py                 # ~8 minutes on 2 cores
+    python benchmarks/sweep.py --steps 500 --repeats 3
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import statistics
+import sys
+import tempfile
+import textwrap
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+
+
+def sweep_file(directory: Path, steps: int, jobs: int) -> Path:
+    path = directory / "bench.toml"
+    # Identical jobs: the axis only renames them (dataset sampling and training use seed 0).
+    path.write_text(textwrap.dedent(f"""
+        name = "bench"
+        [base]
+        preset = "toy"
+        task = "toy-random-mdp"
+        steps = {steps}
+        log_every = 100
+        [axes]
+        eval_episodes = {list(range(1, jobs + 1))}
+    """))
+    return path
+
+
+def launch(path: Path, directory: Path, workers: int, threads: int) -> dict:
+    from aegis.launch.launcher import LaunchOptions, Outcome, run_sweep
+    from aegis.launch.sweepfile import load_sweep
+    from aegis.tracking.store import open_store
+
+    uri = f"sqlite:///{directory / 'mlflow.db'}"
+    open_store(uri)  # schema creation is a one-off per store, not part of a launch
+    sweep = load_sweep(path)
+    opts = LaunchOptions.from_sweep(sweep, workers=workers, threads=threads, out=directory / "runs")
+    start = time.perf_counter()
+    report = run_sweep(sweep, opts, live=False, uri=uri)
+    wall = time.perf_counter() - start
+    bad = [o for o in report.outcomes if o.outcome != Outcome.FINISHED]
+    if bad:
+        raise SystemExit(f"benchmark job failed: {bad[0].job.key}: {bad[0].error} ({bad[0].log_path})")
+    per_job = [{"launcher_seconds": o.seconds, "job_seconds": o.result["job_seconds"],
+                "worker_seconds": o.result["worker_seconds"],
+                "train_seconds": o.result["train_seconds"],
+                "torch_threads": o.result["torch_threads"]} for o in report.outcomes]
+    return {"wall": wall, "jobs": per_job}
+
+
+def tracker_cost(directory: Path, steps: int, repeats: int) -> dict[str, list[float]]:
+    """run_job wall time with each tracker, alternated so drifting load hits all alike."""
+    import torch
+
+    torch.set_num_threads(1)
+    from aegis.config import make_config
+    from aegis.hooks import NullTracker
+    from aegis.launch.events import EventWriter
+    from aegis.run import run_job
+    from aegis.tracking.store import ensure_experiment, open_store
+    from aegis.tracking.tracker import MlflowTracker
+
+    client = open_store(f"sqlite:///{directory / 'tracker.db'}")
+    experiment = ensure_experiment(client, "tracker-cost")
+    cfg = make_config("toy", task="toy-random-mdp", steps=steps, log_every=10)
+    run_job(cfg, directory / "warm", resume=False)  # first-use imports out of the way
+    times: dict[str, list[float]] = {"null": [], "mlflow": [], "events": []}
+    for r in range(repeats):
+        for kind in times:
+            out = directory / f"tracker-{kind}-{r}"
+            start = time.perf_counter()
+            if kind == "null":
+                run_job(cfg, out, tracker=NullTracker(), resume=False)
+            elif kind == "mlflow":
+                with MlflowTracker(client, client.create_run(experiment).info.run_id) as t:
+                    run_job(cfg, out, tracker=t, resume=False)
+            else:
+                with EventWriter(out.with_suffix(".jsonl")) as t:
+                    run_job(cfg, out, tracker=t, resume=False)
+            times[kind].append(time.perf_counter() - start)
+    times["log_calls"] = [steps / cfg.log_every]
+    return times
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--steps", type=int, default=1000, help="training steps per job (default 1000)")
+    parser.add_argument("--jobs", type=int, default=4)
+    parser.add_argument("--repeats", type=int, default=1, help="launches per variant (medians)")
+    parser.add_argument("--tracker-steps", type=int, default=500)
+    parser.add_argument("--tracker-repeats", type=int, default=3)
+    parser.add_argument("--json", type=Path, default=None, help="also write the raw figures here")
+    args = parser.parse_args()
+
+    os.environ.pop("AEGIS_TEST_FAULT", None)
+    variants = {"serial (1 worker x 1 thread)": (1, 1),
+                "serial (1 worker, default threads)": (1, 0),
+                "2 workers x 1 thread": (2, 1),
+                "naive (2 workers, no thread limit)": (2, 0)}
+    load_before = os.getloadavg()
+    raw: dict = {"load_before": load_before, "steps": args.steps, "jobs": args.jobs, "cpus": os.cpu_count()}
+    with tempfile.TemporaryDirectory(prefix="aegis-bench-") as tmp:
+        tmp = Path(tmp)
+        path = sweep_file(tmp, args.steps, args.jobs)
+        runs: dict[str, list[dict]] = {name: [] for name in variants}
+        for r in range(args.repeats):
+            for name, (workers, threads) in variants.items():
+                directory = tmp / f"{r}-{workers}-{threads}"
+                directory.mkdir()
+                runs[name].append(launch(path, directory, workers, threads))
+                print(f"  {name}: {runs[name][-1]['wall']:.1f} s", flush=True)
+        raw["launches"] = runs
+        raw["tracker"] = tracker_cost(tmp, args.tracker_steps, args.tracker_repeats)
+    raw["load_after"] = os.getloadavg()
+
+    print(f"\n{args.jobs} identical jobs (toy-random-mdp, {args.steps} steps), {os.cpu_count()} CPUs, "
+          f"load average before {load_before[0]:.2f}, after {raw['load_after'][0]:.2f}, "
+          f"medians of {args.repeats}")
+    serial = statistics.median(l["wall"] for l in runs[next(iter(variants))])
+    print(f"{'variant':<38}{'wall s':>9}{'/ serial':>10}{'job s':>8}{'overhead s/job':>16}"
+          f"{'(start':>8}{'launcher)':>11}")
+    for name in variants:
+        wall = statistics.median(l["wall"] for l in runs[name])
+        jobs = [j for l in runs[name] for j in l["jobs"]]
+        job_s = statistics.median(j["job_seconds"] for j in jobs)
+        over = statistics.median(j["launcher_seconds"] - j["job_seconds"] for j in jobs)
+        start = statistics.median(j["worker_seconds"] - j["job_seconds"] for j in jobs)
+        print(f"{name:<38}{wall:>9.1f}{wall / serial:>10.2f}{job_s:>8.1f}{over:>16.2f}"
+              f"{start:>8.2f}{over - start:>11.2f}")
+    t = raw["tracker"]
+    null = statistics.median(t["null"])
+    print(f"\nlogging cost, run_job of {args.tracker_steps} steps logging every 10 "
+          f"({int(t['log_calls'][0])} log calls), medians of {args.tracker_repeats}:")
+    for kind in ("null", "mlflow", "events"):
+        m = statistics.median(t[kind])
+        print(f"  {kind:<8}{m:8.2f} s  ({100 * (m - null) / null:+.1f}% vs null, "
+              f"{1000 * (m - null) / t['log_calls'][0]:+.2f} ms per log call)")
+    if args.json:
+        args.json.write_text(json.dumps(raw, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
