@@ -53,7 +53,7 @@ def by_key(runs):
 
 def worker_pids(out: Path) -> list[int]:
     pids = []
-    for log in out.glob("*/job.log"):
+    for log in out.glob("*/*/job.log"):
         pids += [int(p) for p in re.findall(r"aegis worker pid (\d+):", log.read_text())]
     return pids
 
@@ -154,7 +154,7 @@ def test_crashes_fail_their_jobs_the_others_finish_and_retries_make_new_runs(
         3: (Outcome.FINISHED, 2)}
     assert "InjectedFault: injected fault" in got[1].error
     assert got[2].error.startswith("killed by signal SIGSEGV")
-    assert got[1].log_path == tmp_path / "runs" / got[1].job.key / "job.log"
+    assert got[1].log_path == tmp_path / "runs" / got[1].job.key / got[1].job.digest / "job.log"
     assert report.exit_code == 1
 
     client, runs = job_runs(mlflow_uri, "faults")
@@ -305,6 +305,16 @@ def test_missing_dataset_is_one_error_before_any_job_starts(mlflow_uri, tmp_path
     assert not (tmp_path / "runs" / sweep.jobs[0].key).exists()
 
 
+def test_editing_the_base_config_gives_the_job_a_new_directory(tmp_path):
+    from aegis.launch.launcher import job_dir_of
+
+    first = load_sweep(toy_sweep(tmp_path, "edit", steps=30)).jobs[0]
+    second = load_sweep(toy_sweep(tmp_path, "edit", steps=40)).jobs[0]
+    assert first.key == second.key
+    assert job_dir_of(tmp_path, first) == tmp_path / first.key / first.digest
+    assert job_dir_of(tmp_path, first) != job_dir_of(tmp_path, second)
+
+
 def fake_worker(tmp_path: Path, body: str) -> str:
     """A stand-in for `python` that runs a shell body instead of the worker."""
     path = tmp_path / "fake-python"
@@ -417,7 +427,7 @@ def test_slurm_backend_runs_a_sweep_through_submitits_local_executor(mlflow_uri,
     assert "loss/q_f" in outcome.metrics and outcome.result["torch_threads"] == 1
     (run,) = job_runs(mlflow_uri, "slurm-local")[1]
     assert run.info.status == R.FINISHED and "loss/q_f" in run.data.metrics
-    log = (tmp_path / "runs" / outcome.job.key / "job.log").read_text()
+    log = outcome.log_path.read_text()
     assert "aegis worker pid" in log and "(submitit)" in log  # the job's output, in job.log
 
 

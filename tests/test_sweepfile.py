@@ -115,6 +115,9 @@ def test_only_filters_on_config_fields(tmp_path):
         select(sweep.jobs, ["seed"])
     with pytest.raises(ConfigError, match="'seed' must be an integer"):
         select(sweep.jobs, ["seed=one"])
+    with pytest.raises(ConfigError, match="--only seed=7 matches none of the 12 jobs"):
+        select(sweep.jobs, ["seed=7"])
+    assert len(select(sweep.jobs, [])) == 12
 
 
 # ---- the shipped sweep files ------------------------------------------------------------------

@@ -205,6 +205,12 @@ def run_sweep(sweep: Sweep, opts: LaunchOptions, backend: Backend | None = None,
         return report
 
 
+def job_dir_of(out: Path, job: Job) -> Path:
+    """<out>/<job key>/<config digest>: editing a sweep's base config changes the digest, so a
+    rerun starts afresh beside the old job's files instead of tripping over its checkpoint."""
+    return out / job.key / job.digest
+
+
 def prepare_datasets(jobs: Sequence[Job], progress: bool = False) -> None:
     """Find (or build, once) every dataset the jobs need, before any worker starts: a missing
     file is one error now instead of one failed job each, and two workers never build the same
@@ -299,7 +305,7 @@ class _Run:
     def _start(self, job: Job, attempt: int, outcomes: dict[str, JobOutcome]) -> _Active | None:
         from aegis.tracking.tracker import MlflowTracker
 
-        job_dir = self.out / job.key
+        job_dir = job_dir_of(self.out, job)
         job_dir.mkdir(parents=True, exist_ok=True)
         run_id = R.create_job_run(self.client, self.experiment_id, self.parent_id, self.sweep.name,
                                   job.key, job.config, task_short(job.config.task), attempt,

@@ -236,7 +236,10 @@ def select(jobs: Sequence[Job], only: Sequence[str]) -> list[Job]:
                 return False
         return True
 
-    return [job for job in jobs if matches(job)]
+    chosen = [job for job in jobs if matches(job)]
+    if wanted and not chosen:
+        raise ConfigError(f"--only {' '.join(only)} matches none of the {len(jobs)} jobs")
+    return chosen
 
 
 # ---- helpers ------------------------------------------------------------------------------------
