@@ -120,6 +120,7 @@ def test_smoke_sweep_two_workers_then_a_rerun_skips_everything(mlflow_uri, cheet
         assert run.data.params == {k: str(v) for k, v in job.config.to_dict().items()}
         # The metrics that came back as a value (result.json) are the run's latest values.
         result = outcomes[key].metrics
+        assert outcomes[key].result["torch_threads"] == 1
         assert any(k.startswith("eval/fr/") for k in result) and "loss/q_f" in result
         assert set(result) <= set(run.data.metrics)
         assert all(equal_or_both_nan(run.data.metrics[k], v) for k, v in result.items())
@@ -171,15 +172,22 @@ def test_crashes_fail_their_jobs_the_others_finish_and_retries_make_new_runs(
     assert client.get_run(report.parent_run_id).info.status == R.FAILED
 
 
-def test_timeout_fails_a_hanging_job_and_ends_its_process(mlflow_uri, tmp_path, monkeypatch):
+def test_timeout_fails_a_hanging_job_and_ends_its_process(mlflow_uri, tmp_path, monkeypatch,
+                                                          capsys):
+    from aegis.cli import main
+
     monkeypatch.setenv("AEGIS_TEST_FAULT", "*:hang")
-    sweep = load_sweep(toy_sweep(tmp_path, "hang", seeds=(0,)))
+    sweep_file = toy_sweep(tmp_path, "hang", seeds=(0,))
     out = tmp_path / "runs"
     start = time.monotonic()
-    report = run_sweep(sweep, LaunchOptions.from_sweep(sweep, timeout=8, out=out), live=False)
+    code = main(["sweep", str(sweep_file), "--timeout", "8", "--out", str(out), "--no-progress"])
     assert time.monotonic() - start < 60
-    (outcome,) = report.outcomes
-    assert outcome.outcome == Outcome.FAILED and outcome.error == "timed out after 8 s"
+    assert code == 1
+    (job,) = load_sweep(sweep_file).jobs
+    log = out / job.key / job.digest / "job.log"
+    captured = capsys.readouterr()
+    assert "1 failed" in captured.out
+    assert f"FAILED {job.key}: timed out after 8 s  log: {log}" in captured.err
     (run,) = job_runs(mlflow_uri, "hang")[1]
     assert run.info.status == R.FAILED and "timed out after 8 s" in run.data.tags[R.NOTE]
     assert not any(alive(p) for p in worker_pids(out))
@@ -237,6 +245,17 @@ def test_a_signal_stops_the_workers_and_marks_runs_killed(mlflow_uri, tmp_path, 
     assert len(runs) == 2 and {r.info.status for r in runs} == {R.KILLED}
     parent = client.get_run(runs[0].data.tags[R.PARENT])
     assert parent.info.status == R.KILLED
+
+
+def test_eta_is_the_mean_job_time_of_the_work_left_shared_by_the_workers():
+    from aegis.launch.display import eta_seconds, format_duration
+
+    assert eta_seconds([], [5.0], 3, 2) is None
+    # mean 10 s; running jobs have 10 - 4 = 6 and 0 s left; 3 pending = 30 s; 2 workers.
+    assert eta_seconds([8.0, 12.0], [4.0, 15.0], 3, 2) == pytest.approx((6 + 0 + 30) / 2)
+    assert eta_seconds([10.0], [], 1, 4) == pytest.approx(10.0)  # one job cannot use 4 workers
+    assert eta_seconds([10.0], [], 0, 2) == 0.0
+    assert [format_duration(x) for x in (None, 59.6, 61, 3725)] == ["?", "1:00", "1:01", "1:02:05"]
 
 
 # ---- the CLI, the lock, the backends ------------------------------------------------------------
@@ -448,3 +467,21 @@ def test_slurm_failures_come_back_as_values(tmp_path, monkeypatch):
     assert "InjectedFault: injected fault" in status.failure.error
     assert "InjectedFault" in (job_dir / "job.log").read_text()
     shutil.rmtree(tmp_path / "submitit", ignore_errors=True)
+
+
+def test_a_second_worker_in_the_same_job_directory_fails_at_once(tmp_path):
+    import fcntl
+
+    from aegis.launch.worker import JobSpec, run_spec
+
+    job_dir = tmp_path / "job"
+    job_dir.mkdir()
+    JobSpec("j", make_config("toy", task="toy-two-state", steps=5).to_dict(), "t").write(
+        job_dir / "job.json")
+    with open(job_dir / ".worker.lock", "a+") as held:
+        fcntl.flock(held, fcntl.LOCK_EX)
+        held.write("12345\n")
+        held.flush()
+        with pytest.raises(RuntimeError, match=f"{job_dir} is in use by another worker \\(pid 12345\\)"):
+            run_spec(job_dir / "job.json")
+    assert not (job_dir / "checkpoint.pt").exists()

@@ -54,6 +54,7 @@ def run_spec(spec_path: Path, started: float | None = None) -> dict[str, Any]:
     spec_path = Path(spec_path)
     job_dir = spec_path.parent
     spec = JobSpec.read(spec_path)
+    lock = _lock_job_dir(job_dir)  # held until the process ends
     os.environ.update(thread_env(spec.threads))
     import torch  # after the thread limits: OpenMP reads them once, at load
 
@@ -77,7 +78,28 @@ def run_spec(spec_path: Path, started: float | None = None) -> dict[str, Any]:
               "torch_threads": torch.get_num_threads()}
     atomic_write(job_dir / "result.json",
                  lambda tmp: tmp.write_text(json.dumps(result, indent=2, allow_nan=True)))
+    lock.close()
     return result
+
+
+def _lock_job_dir(job_dir: Path):
+    """One worker per job directory: a second one (say a Slurm job still running after its
+    launcher died, and its rerun) fails at once instead of sharing the checkpoint."""
+    import fcntl
+
+    f = open(job_dir / ".worker.lock", "a+")
+    try:
+        fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        f.seek(0)
+        holder = f.read().strip() or "?"
+        f.close()
+        raise RuntimeError(f"job directory {job_dir} is in use by another worker (pid {holder})") from None
+    f.seek(0)
+    f.truncate()
+    f.write(f"{os.getpid()}\n")
+    f.flush()
+    return f
 
 
 def read_result(path: Path, token: str) -> dict[str, Any] | None:
