@@ -485,3 +485,26 @@ def test_a_second_worker_in_the_same_job_directory_fails_at_once(tmp_path):
         with pytest.raises(RuntimeError, match=f"{job_dir} is in use by another worker \\(pid 12345\\)"):
             run_spec(job_dir / "job.json")
     assert not (job_dir / "checkpoint.pt").exists()
+
+
+def test_a_launcher_error_still_stops_the_workers_and_records_them_killed(mlflow_uri, tmp_path):
+    class Breaks(LocalBackend):
+        polls = 0
+
+        def poll(self, handle):
+            Breaks.polls += 1
+            if Breaks.polls == 3:
+                raise RuntimeError("lost the cluster")
+            return super().poll(handle)
+
+    backend = Breaks(python=fake_worker(tmp_path, 'echo "aegis worker pid $$:"; exec sleep 300'),
+                     grace_seconds=1)
+    sweep = load_sweep(toy_sweep(tmp_path, "breaks", seeds=(0,)))
+    with pytest.raises(RuntimeError, match="lost the cluster"):
+        run_sweep(sweep, LaunchOptions.from_sweep(sweep, out=tmp_path / "runs"), backend=backend,
+                  live=False)
+    (pid,) = worker_pids(tmp_path / "runs")
+    assert not alive(pid)
+    client, (run,) = job_runs(mlflow_uri, "breaks")
+    assert run.info.status == R.KILLED and run.data.tags[R.ERROR] == "the launcher failed"
+    assert client.get_run(run.data.tags[R.PARENT]).info.status == R.KILLED

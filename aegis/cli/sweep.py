@@ -90,4 +90,4 @@ def print_report(report) -> None:
     if report.reaped:
         print(f"marked KILLED {len(report.reaped)} runs left RUNNING by a launcher that is gone")
     for o in failed + killed:
-        print(f"  {o.outcome} {o.job.key}: {o.error}  log: {o.log_path}", file=sys.stderr)
+        print(f"  {o.outcome.value} {o.job.key}: {o.error}  log: {o.log_path}", file=sys.stderr)

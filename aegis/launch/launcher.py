@@ -16,9 +16,11 @@ from __future__ import annotations
 
 import collections
 import contextlib
+import enum
 import fcntl
 import os
 import signal
+import sys
 import threading
 import time
 from collections.abc import Iterator, Sequence
@@ -75,14 +77,22 @@ class LaunchOptions:
         return (self.out or Path("runs") / sweep.name).resolve()
 
 
-class Outcome:
-    FINISHED, FAILED, KILLED, SKIPPED = "FINISHED", "FAILED", "KILLED", "SKIPPED"
+class Outcome(enum.Enum):
+    """What became of a job in one launch."""
+
+    FINISHED = "FINISHED"
+    FAILED = "FAILED"
+    """Failed on its last attempt (retries used up)."""
+    KILLED = "KILLED"
+    """Stopped by a signal to the launcher (or never started because of one)."""
+    SKIPPED = "SKIPPED"
+    """Not run: a FINISHED run of the same config exists."""
 
 
 @dataclass
 class JobOutcome:
     job: Job
-    outcome: str
+    outcome: Outcome
     run_id: str = ""
     attempts: int = 0
     error: str = ""
@@ -115,7 +125,7 @@ class SweepReport:
     signal: int | None = None
     seconds: float = 0.0
 
-    def of(self, outcome: str) -> list[JobOutcome]:
+    def of(self, outcome: Outcome) -> list[JobOutcome]:
         return [o for o in self.outcomes if o.outcome == outcome]
 
     @property
@@ -182,7 +192,7 @@ def run_sweep(sweep: Sweep, opts: LaunchOptions, backend: Backend | None = None,
         reaped = reap_stale_runs(client, experiment_id, sweep.name, me)
         finished = R.finished_jobs(client, experiment_id)
         todo = [j for j in jobs if j.digest not in finished]
-        prepare_datasets(todo, progress=bool(live))
+        prepare_datasets(todo, progress=sys.stderr.isatty() if live is None else live)
         outcomes = {j.key: JobOutcome(j, Outcome.SKIPPED, run_id=finished[j.digest])
                     for j in jobs if j.digest in finished}
         report = SweepReport(sweep.name, experiment_id, "", [], reaped)
@@ -285,19 +295,25 @@ class _Run:
                         time.sleep(self.opts.poll_seconds)
                 ok = True
             finally:
-                # Interrupted, or the launcher itself failed: stop every worker, record KILLED.
+                # Interrupted, or the launcher itself failed: stop every worker first, then record
+                # KILLED (if the launcher failed, the store may be what failed: best effort).
+                why = ("interrupted by signal " + signal.Signals(self.signal).name if self.signal
+                       else "the launcher failed")
                 for a in active:
-                    self._stop(a, outcomes, "interrupted by signal "
-                               + (signal.Signals(self.signal).name if self.signal else "(launcher error)"))
+                    with contextlib.suppress(Exception):
+                        self.backend.cancel(a.handle)
+                for a in active:
+                    with contextlib.suppress(*(() if ok else (Exception,))):
+                        self._end(a, outcomes, Outcome.KILLED, why)
                 for job, _ in pending:
                     if job.key not in outcomes:
                         outcomes[job.key] = JobOutcome(job, Outcome.KILLED, error="not started")
                 status = (R.KILLED if self.signal is not None or not ok else
                           R.FAILED if any(o.outcome != Outcome.FINISHED for o in outcomes.values())
                           else R.FINISHED)
-                with contextlib.suppress(Exception):
+                with contextlib.suppress(*(() if ok else (Exception,))):
                     self._parent_summary(outcomes)
-                R.end_run(self.client, self.parent_id, status)
+                    R.end_run(self.client, self.parent_id, status)
         return outcomes
 
     # ---- one attempt -------------------------------------------------------------------------
@@ -350,12 +366,7 @@ class _Run:
             self._end(a, outcomes, Outcome.KILLED, "cancelled")
         return True
 
-    def _stop(self, a: _Active, outcomes: dict[str, JobOutcome], why: str) -> None:
-        with contextlib.suppress(Exception):
-            self.backend.cancel(a.handle)
-        self._end(a, outcomes, Outcome.KILLED, why)
-
-    def _end(self, a: _Active, outcomes: dict[str, JobOutcome], outcome: str, error: str = "",
+    def _end(self, a: _Active, outcomes: dict[str, JobOutcome], outcome: Outcome, error: str = "",
              result: dict[str, Any] | None = None) -> None:
         seconds = time.monotonic() - a.submitted
         self._relay(a)
@@ -368,7 +379,7 @@ class _Run:
         note = ""
         if outcome != Outcome.FINISHED:
             tail = log_tail(a.item.log_path, 0)
-            note = f"**{outcome}**: {error}\n\nlog tail ({a.item.log_path}):\n\n```\n{tail}\n```"
+            note = f"**{outcome.value}**: {error}\n\nlog tail ({a.item.log_path}):\n\n```\n{tail}\n```"
         status = {Outcome.FINISHED: R.FINISHED, Outcome.FAILED: R.FAILED}.get(outcome, R.KILLED)
         R.end_run(self.client, a.run_id, status, error=error, note=note)
         outcomes[a.job.key] = JobOutcome(a.job, outcome, a.run_id, a.attempt, error,
@@ -380,7 +391,7 @@ class _Run:
             if outcome == Outcome.FAILED:
                 self.failed_attempts += 1
             retry = " (will retry)" if outcome == Outcome.FAILED and a.attempt <= self.opts.retries else ""
-            self._message(f"{outcome:<8} {a.job.key} (attempt {a.attempt}){retry}: {error}  "
+            self._message(f"{outcome.value:<8} {a.job.key} (attempt {a.attempt}){retry}: {error}  "
                           f"log: {a.item.log_path}")
 
     def _relay(self, a: _Active) -> None:
@@ -413,7 +424,7 @@ class _Run:
         from aegis.tracking.tracker import MlflowTracker
 
         with MlflowTracker(self.client, self.parent_id) as t:
-            t.log_metrics({f"jobs/{k.lower()}": float(counts.get(k, 0)) for k in
+            t.log_metrics({f"jobs/{k.value.lower()}": float(counts.get(k, 0)) for k in
                            (Outcome.FINISHED, Outcome.FAILED, Outcome.KILLED)}
                           | {"jobs/failed_attempts": float(self.failed_attempts)}, 0)
 
