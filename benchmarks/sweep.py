@@ -73,8 +73,33 @@ def launch(path: Path, directory: Path, workers: int, threads: int) -> dict:
     return {"wall": wall, "jobs": per_job}
 
 
+class Timed:
+    """Wraps a tracker and adds up the time spent inside each of its methods."""
+
+    def __init__(self, tracker):
+        self.tracker = tracker
+        self.seconds = {"log_params": 0.0, "log_metrics": 0.0, "log_artifact": 0.0}
+        self.calls = dict.fromkeys(self.seconds, 0)
+
+    def _timed(self, name, *args):
+        start = time.perf_counter()
+        getattr(self.tracker, name)(*args)
+        self.seconds[name] += time.perf_counter() - start
+        self.calls[name] += 1
+
+    def log_params(self, params):
+        self._timed("log_params", params)
+
+    def log_metrics(self, metrics, step):
+        self._timed("log_metrics", metrics, step)
+
+    def log_artifact(self, path, artifact_path=None):
+        self._timed("log_artifact", path, artifact_path)
+
+
 def tracker_cost(directory: Path, steps: int, repeats: int) -> dict[str, list[float]]:
-    """run_job wall time with each tracker, alternated so drifting load hits all alike."""
+    """run_job wall time with each tracker, alternated so drifting load hits all alike, and the
+    time spent inside the tracker's calls (the final flush counted with log_metrics)."""
     import torch
 
     torch.set_num_threads(1)
@@ -89,21 +114,26 @@ def tracker_cost(directory: Path, steps: int, repeats: int) -> dict[str, list[fl
     experiment = ensure_experiment(client, "tracker-cost")
     cfg = make_config("toy", task="toy-random-mdp", steps=steps, log_every=10)
     run_job(cfg, directory / "warm", resume=False)  # first-use imports out of the way
-    times: dict[str, list[float]] = {"null": [], "mlflow": [], "events": []}
+    kinds = ("null", "mlflow", "events")
+    times: dict[str, list] = {k: [] for k in kinds} | {f"{k}_inside": [] for k in kinds}
     for r in range(repeats):
-        for kind in times:
+        for kind in kinds:
             out = directory / f"tracker-{kind}-{r}"
-            start = time.perf_counter()
             if kind == "null":
-                run_job(cfg, out, tracker=NullTracker(), resume=False)
+                tracker = NullTracker()
             elif kind == "mlflow":
-                with MlflowTracker(client, client.create_run(experiment).info.run_id) as t:
-                    run_job(cfg, out, tracker=t, resume=False)
+                tracker = MlflowTracker(client, client.create_run(experiment).info.run_id)
             else:
-                with EventWriter(out.with_suffix(".jsonl")) as t:
-                    run_job(cfg, out, tracker=t, resume=False)
+                tracker = EventWriter(out.with_suffix(".jsonl"))
+            timed = Timed(tracker)
+            start = time.perf_counter()
+            run_job(cfg, out, tracker=timed, resume=False)
+            if kind != "null":  # the final flush belongs to the metrics' cost
+                flush_start = time.perf_counter()
+                tracker.close()
+                timed.seconds["log_metrics"] += time.perf_counter() - flush_start
             times[kind].append(time.perf_counter() - start)
-    times["log_calls"] = [steps / cfg.log_every]
+            times[f"{kind}_inside"].append({"seconds": timed.seconds, "calls": timed.calls})
     return times
 
 
@@ -154,12 +184,19 @@ def main() -> int:
               f"{start:>8.2f}{over - start:>11.2f}")
     t = raw["tracker"]
     null = statistics.median(t["null"])
-    print(f"\nlogging cost, run_job of {args.tracker_steps} steps logging every 10 "
-          f"({int(t['log_calls'][0])} log calls), medians of {args.tracker_repeats}:")
+    calls = t["null_inside"][0]["calls"]
+    print(f"\nlogging cost: run_job of a toy job, {args.tracker_steps} steps, "
+          f"{calls['log_metrics']} log_metrics calls (every 10 steps), {calls['log_artifact']} "
+          f"artifacts; medians of {args.tracker_repeats}")
+    print(f"  {'tracker':<9}{'run_job s':>10}{'vs null':>9}{'in log_metrics':>16}{'per call':>10}"
+          f"{'in log_artifact':>17}")
     for kind in ("null", "mlflow", "events"):
         m = statistics.median(t[kind])
-        print(f"  {kind:<8}{m:8.2f} s  ({100 * (m - null) / null:+.1f}% vs null, "
-              f"{1000 * (m - null) / t['log_calls'][0]:+.2f} ms per log call)")
+        inside = t[f"{kind}_inside"]
+        metrics_s = statistics.median(i["seconds"]["log_metrics"] for i in inside)
+        artifact_s = statistics.median(i["seconds"]["log_artifact"] for i in inside)
+        print(f"  {kind:<9}{m:>10.2f}{100 * (m - null) / null:>+8.1f}%{metrics_s:>15.3f}s"
+              f"{1000 * metrics_s / calls['log_metrics']:>8.2f}ms{artifact_s:>16.3f}s")
     if args.json:
         args.json.write_text(json.dumps(raw, indent=2))
     return 0
