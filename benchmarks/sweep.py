@@ -15,8 +15,8 @@ Every launch gets its own fresh MLflow store and job directories (identical jobs
 be skipped as FINISHED). Other processes on the machine make the numbers noisy: the load average
 is printed, and --repeats gives medians.
 
-    python benchmarks/sweep.py                 # ~8 minutes on 2 cores
-    python benchmarks/sweep.py --steps 500 --repeats 3
+    python benchmarks/sweep.py                 # ~5 minutes on 2 idle cores, far more if loaded
+    python benchmarks/sweep.py --repeats 3     # medians; the unlimited-thread variants run once
 """
 
 from __future__ import annotations
@@ -139,9 +139,11 @@ def tracker_cost(directory: Path, steps: int, repeats: int) -> dict[str, list[fl
 
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--steps", type=int, default=1000, help="training steps per job (default 1000)")
+    parser.add_argument("--steps", type=int, default=2000, help="training steps per job (default 2000)")
     parser.add_argument("--jobs", type=int, default=4)
     parser.add_argument("--repeats", type=int, default=1, help="launches per variant (medians)")
+    parser.add_argument("--repeat-unlimited", action="store_true",
+                        help="repeat the variants without thread limits too (default: once)")
     parser.add_argument("--tracker-steps", type=int, default=500)
     parser.add_argument("--tracker-repeats", type=int, default=3)
     parser.add_argument("--json", type=Path, default=None, help="also write the raw figures here")
@@ -160,17 +162,22 @@ def main() -> int:
         runs: dict[str, list[dict]] = {name: [] for name in variants}
         for r in range(args.repeats):
             for name, (workers, threads) in variants.items():
+                if threads == 0 and r > 0 and not args.repeat_unlimited:
+                    continue  # far slower on a loaded machine; once makes the point
                 directory = tmp / f"{r}-{workers}-{threads}"
                 directory.mkdir()
                 runs[name].append(launch(path, directory, workers, threads))
-                print(f"  {name}: {runs[name][-1]['wall']:.1f} s", flush=True)
+                runs[name][-1]["load"] = os.getloadavg()[0]
+                print(f"  {name}: {runs[name][-1]['wall']:.1f} s "
+                      f"(load average {runs[name][-1]['load']:.2f})", flush=True)
         raw["launches"] = runs
         raw["tracker"] = tracker_cost(tmp, args.tracker_steps, args.tracker_repeats)
     raw["load_after"] = os.getloadavg()
 
     print(f"\n{args.jobs} identical jobs (toy-random-mdp, {args.steps} steps), {os.cpu_count()} CPUs, "
-          f"load average before {load_before[0]:.2f}, after {raw['load_after'][0]:.2f}, "
-          f"medians of {args.repeats}")
+          f"load average before {load_before[0]:.2f}, after {raw['load_after'][0]:.2f}; "
+          f"medians of {args.repeats} launches (unlimited-thread variants: "
+          f"{len(runs[list(variants)[1]])})")
     serial = statistics.median(l["wall"] for l in runs[next(iter(variants))])
     print(f"{'variant':<38}{'wall s':>9}{'/ serial':>10}{'job s':>8}{'overhead s/job':>16}"
           f"{'(start':>8}{'launcher)':>11}")
@@ -182,6 +189,10 @@ def main() -> int:
         start = statistics.median(j["worker_seconds"] - j["job_seconds"] for j in jobs)
         print(f"{name:<38}{wall:>9.1f}{wall / serial:>10.2f}{job_s:>8.1f}{over:>16.2f}"
               f"{start:>8.2f}{over - start:>11.2f}")
+    names = list(variants)
+    pairs = [p["wall"] / s["wall"] for s, p in zip(runs[names[0]], runs[names[2]])]
+    print(f"2 workers / serial, paired by repeat (launched one after the other): "
+          + ", ".join(f"{x:.2f}" for x in pairs) + f"; median {statistics.median(pairs):.2f}")
     t = raw["tracker"]
     null = statistics.median(t["null"])
     calls = t["null_inside"][0]["calls"]

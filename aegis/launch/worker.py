@@ -54,7 +54,7 @@ def run_spec(spec_path: Path, started: float | None = None) -> dict[str, Any]:
     spec_path = Path(spec_path)
     job_dir = spec_path.parent
     spec = JobSpec.read(spec_path)
-    lock = _lock_job_dir(job_dir)  # held until the process ends
+    lock = _lock_job_dir(job_dir)  # held until the result is written (or the process ends)
     os.environ.update(thread_env(spec.threads))
     import torch  # after the thread limits: OpenMP reads them once, at load
 
