@@ -15,8 +15,12 @@ def register(sub: argparse._SubParsersAction) -> None:
                     "of the sweep's parent run, in the experiment named by the file. Rerunning "
                     "skips jobs that have a FINISHED run of the same config and reruns failed "
                     "or killed ones. The store is MLFLOW_TRACKING_URI, else ./mlflow.db.",
-        epilog="exit status: 0 when every job finished, 1 when any failed, 2 for bad input, "
-               "128+N when stopped by signal N. Example: aegis sweep sweeps/smoke.toml --workers 2")
+        epilog="The file format is described in aegis/launch/sweepfile.py; sweeps/ has examples "
+               "(table1-baseline.toml varies method and penalty together with a [[zip]] group). "
+               "Job directories are <out>/<job>/<config digest>/ with job.log, result.json and "
+               "the job's files. Exit status: 0 when every job finished, 1 when any failed, "
+               "2 for bad input, 128+N when stopped by signal N. "
+               "Example: aegis sweep sweeps/smoke.toml --workers 2 --only seed=0")
     p.add_argument("file", type=Path, metavar="FILE", help="the sweep file (TOML)")
     p.add_argument("--workers", type=int, default=None,
                    help="jobs at a time (default: the file's run.workers, else 1)")
