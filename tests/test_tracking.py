@@ -58,10 +58,16 @@ def test_metrics_are_batched_by_calls_and_by_time():
     t.log_metrics({"a": 8}, 8)
     assert len(client.batches) == 3 and [m.step for m in client.batches[2][0]] == [7, 7, 8]
     t.log_metrics({"a": 9}, 9)
-    t.close()
+    t.flush_if_due()
+    assert len(client.batches) == 3  # 1 call and 0 s since the last flush: not yet
+    now[0] = 21.0
+    t.flush_if_due()  # a quiet caller's buffered values go out once flush_seconds pass
     assert len(client.batches) == 4 and client.batches[3][0][0].value == 9.0
+    t.log_metrics({"a": 10}, 10)
     t.close()
-    assert len(client.batches) == 4  # nothing left to send
+    assert len(client.batches) == 5 and client.batches[4][0][0].value == 10.0
+    t.close()
+    assert len(client.batches) == 5  # nothing left to send
 
 
 def test_a_large_flush_is_split_at_mlflows_limit():

@@ -404,6 +404,7 @@ class _Run:
             elif kind == "artifact":
                 # Sent when the job ends, when its files are final.
                 a.artifacts.append((event["path"], event.get("artifact_path")))
+        a.tracker.flush_if_due()
 
     # ---- display, summary, signals -----------------------------------------------------------
 

@@ -50,7 +50,13 @@ class MlflowTracker:
         stamp = int(time.time() * 1000) if timestamp_ms is None else int(timestamp_ms)
         self._buffer.extend(Metric(k, float(v), stamp, int(step)) for k, v in metrics.items())
         self._calls += 1
-        if self._calls >= self.flush_every or self.clock() - self._last_flush >= self.flush_seconds:
+        self.flush_if_due()
+
+    def flush_if_due(self) -> None:
+        """Flush if `flush_every` calls or `flush_seconds` have passed since the last flush (a
+        caller that goes quiet can call this so buffered values do not wait for the next log)."""
+        if self._buffer and (self._calls >= self.flush_every
+                             or self.clock() - self._last_flush >= self.flush_seconds):
             self.flush()
 
     def log_artifact(self, path: str, artifact_path: str | None = None) -> None:
