@@ -5,7 +5,9 @@
      torch's default threads (all cores);
    - with 2 workers, 1 torch thread each (the launcher's way);
    - naively: 2 workers without any thread limit (each job's torch uses every core).
-   Printed: wall times, their ratios to serial, and the launcher's overhead per job
+   Printed: wall times, their ratios to serial, each job's CPU time, the cores the workers got
+   (their CPU seconds per wall second: other users of the machine show here), and the launcher's
+   overhead per job
    (its wall time for the job, submit to end, minus the job's own run_job time), split into the
    worker's start (python + torch import) and the launcher's share (runs, relay, artifacts, polling).
 2. Logging cost: the same short job in this process with the NullTracker, with the MLflow tracker
@@ -69,6 +71,8 @@ def launch(path: Path, directory: Path, workers: int, threads: int) -> dict:
     per_job = [{"launcher_seconds": o.seconds, "job_seconds": o.result["job_seconds"],
                 "worker_seconds": o.result["worker_seconds"],
                 "train_seconds": o.result["train_seconds"],
+                "job_cpu_seconds": o.result["job_cpu_seconds"],
+                "worker_cpu_seconds": o.result["worker_cpu_seconds"],
                 "torch_threads": o.result["torch_threads"]} for o in report.outcomes]
     return {"wall": wall, "jobs": per_job}
 
@@ -179,16 +183,20 @@ def main() -> int:
           f"medians of {args.repeats} launches (unlimited-thread variants: "
           f"{len(runs[list(variants)[1]])})")
     serial = statistics.median(l["wall"] for l in runs[next(iter(variants))])
-    print(f"{'variant':<38}{'wall s':>9}{'/ serial':>10}{'job s':>8}{'overhead s/job':>16}"
-          f"{'(start':>8}{'launcher)':>11}")
+    print(f"{'variant':<38}{'wall s':>9}{'/ serial':>10}{'job s':>8}{'job CPU s':>10}"
+          f"{'cores used':>11}{'overhead s/job':>16}{'(start':>8}{'launcher)':>11}")
     for name in variants:
         wall = statistics.median(l["wall"] for l in runs[name])
         jobs = [j for l in runs[name] for j in l["jobs"]]
         job_s = statistics.median(j["job_seconds"] for j in jobs)
         over = statistics.median(j["launcher_seconds"] - j["job_seconds"] for j in jobs)
         start = statistics.median(j["worker_seconds"] - j["job_seconds"] for j in jobs)
-        print(f"{name:<38}{wall:>9.1f}{wall / serial:>10.2f}{job_s:>8.1f}{over:>16.2f}"
-              f"{start:>8.2f}{over - start:>11.2f}")
+        cpu = statistics.median(j["job_cpu_seconds"] for j in jobs)
+        # CPU seconds the workers got per wall second: what the machine (and its other users) let us have.
+        cores = statistics.median(sum(j["worker_cpu_seconds"] for j in l["jobs"]) / l["wall"]
+                                  for l in runs[name])
+        print(f"{name:<38}{wall:>9.1f}{wall / serial:>10.2f}{job_s:>8.1f}{cpu:>10.1f}{cores:>11.2f}"
+              f"{over:>16.2f}{start:>8.2f}{over - start:>11.2f}")
     names = list(variants)
     pairs = [p["wall"] / s["wall"] for s, p in zip(runs[names[0]], runs[names[2]])]
     print(f"2 workers / serial, paired by repeat (launched one after the other): "

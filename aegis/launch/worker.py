@@ -68,13 +68,14 @@ def run_spec(spec_path: Path, started: float | None = None) -> dict[str, Any]:
 
     cfg = config_from_dict(spec.config)
     with EventWriter(job_dir / "events.jsonl") as tracker:
-        job_start = time.perf_counter()
+        job_start, job_cpu = time.perf_counter(), time.process_time()
         job = run_job(cfg, job_dir, tracker=tracker, hooks=fault_hooks(spec.key, job_dir),
                       device=spec.device, progress=False, resume=True)
-        job_seconds = time.perf_counter() - job_start
+        job_seconds, job_cpu = time.perf_counter() - job_start, time.process_time() - job_cpu
     result = {"token": spec.token, "key": spec.key, "attempt": spec.attempt,
               "metrics": job.metrics, "steps": job.steps, "train_seconds": job.seconds,
               "job_seconds": job_seconds, "worker_seconds": time.perf_counter() - started,
+              "job_cpu_seconds": job_cpu, "worker_cpu_seconds": time.process_time(),
               "torch_threads": torch.get_num_threads()}
     atomic_write(job_dir / "result.json",
                  lambda tmp: tmp.write_text(json.dumps(result, indent=2, allow_nan=True)))
