@@ -15,7 +15,6 @@ from __future__ import annotations
 import csv
 import io
 import math
-import os
 import statistics
 from collections import defaultdict
 from collections.abc import Iterable, Mapping, Sequence
@@ -23,6 +22,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from aegis.errors import ConfigError, DataError
+from aegis.tracking.store import tracking_uri
 
 BY_CHOICES = ("alpha", "penalty", "method")
 DEFAULT_BUDGET = 2.0
@@ -494,21 +494,6 @@ RENDERERS = {"md": render_md, "latex": render_latex, "csv": render_csv}
 
 # ---- MLflow ------------------------------------------------------------------------------------
 
-def _tracking_uri() -> str:
-    """MLFLOW_TRACKING_URI, else sqlite:///<abs cwd>/mlflow.db (a relative SQLite path made absolute).
-
-    A stand-in for aegis.tracking.store.tracking_uri() from the launcher branch: switch to that
-    one when both are merged."""
-    uri = os.environ.get("MLFLOW_TRACKING_URI", "").strip()
-    if not uri:
-        return f"sqlite:///{Path.cwd().resolve() / 'mlflow.db'}"
-    if uri.startswith("sqlite:///"):
-        path = uri[len("sqlite:///"):]
-        if path and path != ":memory:" and not path.startswith("/"):
-            return f"sqlite:///{(Path.cwd() / path).resolve()}"
-    return uri
-
-
 def check_store(uri: str) -> None:
     """A SQLite store must exist: opening a missing one would create an empty database."""
     if uri.startswith("sqlite:///"):
@@ -524,7 +509,7 @@ def open_client(uri: str | None = None):
     from mlflow.tracking import MlflowClient
     from sqlalchemy.exc import SQLAlchemyError
 
-    uri = uri or _tracking_uri()
+    uri = uri or tracking_uri()
     check_store(uri)
     if uri.startswith(("http://", "https://")):
         check_server(uri)

@@ -98,11 +98,12 @@ def server_command(backend_uri: str, host: str, port: int) -> list[str]:
 
 def _ui(args: argparse.Namespace) -> int:
     from aegis.errors import ConfigError
-    from aegis.tables import _tracking_uri, check_store, open_client
+    from aegis.tables import check_store, open_client
+    from aegis.tracking.store import tracking_uri
 
     if not 0 < args.port < 65536:
         raise ConfigError(f"--port must be in 1..65535, got {args.port}")
-    uri = _tracking_uri()
+    uri = tracking_uri()
     if uri.startswith(("http://", "https://")):
         return _links_only(uri)
     if not uri.startswith(("sqlite:", "postgresql:", "postgresql+", "mysql")):
