@@ -1,6 +1,6 @@
 """Where jobs run: the one seam between the launcher and processes, clusters and so on.
 
-A backend starts a job's worker (`aegis.launch.worker`) for a `WorkItem` and reports on it. It
+A backend starts a job's worker (`aegis.launch.worker`, or a study's) for a `WorkItem` and reports on it. It
 knows nothing of MLflow: the launcher owns the runs, the backend only the processes. Failures come
 back as values (a `Failure` with the error text and the log's path), never as exceptions.
 """
@@ -39,6 +39,9 @@ class WorkItem:
     """The attempt's id (its MLflow run id); a result file carrying another token is stale."""
     threads: int = 1
     """Torch (and OpenMP/MKL) threads; 0 leaves the worker's default (all cores)."""
+    module: str = "aegis.launch.worker"
+    """The worker's module: run as `python -m <module> <spec_path>`; its `run_redirected(spec_path)`
+    is the Slurm entry point (sweep jobs and study workers differ only here)."""
 
     @property
     def spec_path(self) -> Path:

@@ -185,7 +185,7 @@ def run_sweep(sweep: Sweep, opts: LaunchOptions, backend: Backend | None = None,
     jobs = select(sweep.jobs, opts.only)
     out = opts.out_of(sweep)
     out.mkdir(parents=True, exist_ok=True)
-    with _exclusive(out):
+    with exclusive_dir(out, "a sweep"):
         client = open_store(uri)
         experiment_id = ensure_experiment(client, opts.experiment_of(sweep))
         me = ProcessIdentity.current()
@@ -447,14 +447,14 @@ class _Run:
 
 
 @contextlib.contextmanager
-def _exclusive(out: Path) -> Iterator[None]:
+def exclusive_dir(out: Path, what: str = "a sweep") -> Iterator[None]:
     """One launcher per output directory (the lock goes with the process, even on kill -9)."""
     f = open(out / LOCK_NAME, "a+")
     try:
         try:
             fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError:
-            raise ConfigError(f"another launcher is running a sweep into '{out}'") from None
+            raise ConfigError(f"another launcher is running {what} into '{out}'") from None
         f.seek(0)
         f.truncate()
         f.write(f"{os.getpid()}\n")

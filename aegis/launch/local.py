@@ -62,7 +62,7 @@ class LocalBackend:
             log.flush()
             offset = log.tell()
             process = subprocess.Popen(
-                [self.python, "-m", "aegis.launch.worker", str(item.spec_path)],
+                [self.python, "-m", item.module, str(item.spec_path)],
                 stdin=subprocess.DEVNULL, stdout=log, stderr=subprocess.STDOUT, env=env,
                 start_new_session=True)
         handle = LocalHandle(item, process, gpu, offset)

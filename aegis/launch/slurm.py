@@ -1,6 +1,6 @@
 """The Slurm backend: each job one submitit job, from the same sweep file's [slurm] table.
 
-The job function is `aegis.launch.worker.run_redirected`, so a Slurm job writes the same job.log,
+The job function is the work item's `run_redirected` (`aegis.launch.worker`'s for sweep jobs), so a Slurm job writes the same job.log,
 events file and result.json as a local one (the job directories must be on a file system the
 nodes share). submitit's own files go to `folder`.
 """
@@ -45,8 +45,9 @@ class SlurmBackend:
         self.executor.update_parameters(**slurm_parameters(options, threads))
 
     def submit(self, item: WorkItem) -> SlurmHandle:
-        from aegis.launch.worker import run_redirected
+        import importlib
 
+        run_redirected = importlib.import_module(item.module).run_redirected
         self.executor.update_parameters(name=item.key)
         return SlurmHandle(item, self.executor.submit(run_redirected, str(item.spec_path)))
 

@@ -37,14 +37,15 @@ from __future__ import annotations
 import itertools
 import math
 import re
-import tomllib
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from aegis.config import PRESETS, AegisConfig, make_config
+from aegis.config import PRESETS, AegisConfig
 from aegis.errors import ConfigError
+from aegis.tomlcheck import (canonical_task, checked, checked_config, read_toml, string_value, subtable,
+                             unknown_keys)
 
 NAME_PATTERN = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.-]*")
 # The fields every job name shows (conventions: HalfCheetahVel-a0.9-n8-s0).
@@ -110,40 +111,31 @@ _SLURM = {"partition": (str, None), "time": (int, 1), "gpus": (int, 0), "cpus": 
 def load_sweep(path: str | Path) -> Sweep:
     """Read and check a sweep file; every error is a one-line SweepFileError."""
     path = Path(path)
-    if not path.is_file():
-        raise SweepFileError(f"sweep file '{path}' does not exist" if not path.exists()
-                             else f"sweep file '{path}' is not a file")
-    try:
-        data = tomllib.loads(path.read_text(encoding="utf-8"))
-    except tomllib.TOMLDecodeError as err:
-        raise SweepFileError(f"{path}: invalid TOML: {err}") from None
-    except UnicodeDecodeError:
-        raise SweepFileError(f"{path}: not a UTF-8 text file") from None
-    return parse_sweep(data, path)
+    return parse_sweep(read_toml(path, "sweep file", SweepFileError), path)
 
 
 def parse_sweep(data: dict[str, Any], path: Path) -> Sweep:
     def fail(message: str):
         raise SweepFileError(f"{path}: {message}")
 
-    _unknown(data, _TOP, "", fail)
+    unknown_keys(data, _TOP, "", fail)
     name = data.get("name")
     if name is None:
         fail("missing key 'name'")
     if not isinstance(name, str) or not NAME_PATTERN.fullmatch(name):
         fail(f"'name' must be a string of letters, digits, '.', '_' or '-', got {name!r}")
-    experiment = _string(data, "experiment", name, fail)
-    description = _string(data, "description", "", fail)
+    experiment = string_value(data, "experiment", name, fail)
+    description = string_value(data, "description", "", fail)
 
-    base = dict(_table(data, "base", fail, required=True))
+    base = dict(subtable(data, "base", fail, required=True))
     preset = base.pop("preset", "paper")
     if not isinstance(preset, str) or preset not in PRESETS:
         fail(f"'base.preset' must be one of {', '.join(PRESETS)}, got {preset!r}")
-    _config(preset, base, fail, "[base]")
+    checked_config(preset, base, fail, "[base]")
 
     dimensions = []
     seen: dict[str, str] = {}
-    for key, values in _table(data, "axes", fail).items():
+    for key, values in subtable(data, "axes", fail).items():
         where = f"axes.{key}"
         dimensions.append(((key, _axis(values, where, fail)),))
         _claim(key, where, seen, base, fail)
@@ -167,10 +159,10 @@ def parse_sweep(data: dict[str, Any], path: Path) -> Sweep:
         for key, values in dim:
             where = seen[key]
             for j, value in enumerate(values):
-                _config(preset, {**base, key: value}, fail, f"{where}[{j}]")
+                checked_config(preset, {**base, key: value}, fail, f"{where}[{j}]")
 
-    run = _run_options(_table(data, "run", fail), fail)
-    slurm = _slurm_options(data["slurm"], fail) if "slurm" in data else None
+    run = _run_options(subtable(data, "run", fail), fail)
+    slurm = slurm_options(data["slurm"], fail) if "slurm" in data else None
     jobs = expand(preset, base, dimensions, fail)
     return Sweep(name, path, experiment, description, preset, tuple(base.items()),
                  tuple(dimensions), run, slurm, jobs)
@@ -184,7 +176,7 @@ def expand(preset: str, base: dict[str, Any],
     jobs, keys = [], {}
     for picks in itertools.product(*ranges):
         values = tuple((key, vals[i]) for dim, i in zip(dimensions, picks) for key, vals in dim)
-        cfg = _config(preset, {**base, **dict(values)}, fail,
+        cfg = checked_config(preset, {**base, **dict(values)}, fail,
                       "job " + ", ".join(f"{k}={v!r}" for k, v in values))
         key = job_key(cfg, varied)
         if key in keys:
@@ -226,7 +218,7 @@ def select(jobs: Sequence[Job], only: Sequence[str]) -> list[Job]:
         check_keys({key: None})
         value = coerce(key, raw.strip())
         if key == "task":
-            value = _canonical_task(value)
+            value = canonical_task(value)
         wanted.setdefault(key, []).append(value)
 
     def matches(job: Job) -> bool:
@@ -244,11 +236,6 @@ def select(jobs: Sequence[Job], only: Sequence[str]) -> list[Job]:
 
 # ---- helpers ------------------------------------------------------------------------------------
 
-def _canonical_task(name: str) -> str:
-    from aegis.envs.tasks import TASKS
-
-    by_short = {t.short: t.name for t in TASKS.values()}
-    return by_short.get(name, name)
 
 
 def _equal(a: Any, b: Any) -> bool:
@@ -269,29 +256,10 @@ def _fmt(value: Any) -> str:
     return str(value)
 
 
-def _unknown(table: dict[str, Any], allowed: Iterable[str], prefix: str, fail) -> None:
-    allowed = tuple(allowed)
-    for key in table:
-        if key not in allowed:
-            fail(f"unknown key '{prefix}{key}'; valid keys: {', '.join(allowed)}")
 
 
-def _string(data: dict[str, Any], key: str, default: str, fail) -> str:
-    value = data.get(key, default)
-    if not isinstance(value, str):
-        fail(f"'{key}' must be a string, got {value!r}")
-    return value
 
 
-def _table(data: dict[str, Any], key: str, fail, required: bool = False) -> dict[str, Any]:
-    if key not in data:
-        if required:
-            fail(f"missing table [{key}]")
-        return {}
-    value = data[key]
-    if not isinstance(value, dict):
-        fail(f"'{key}' must be a table ([{key}]), got {value!r}")
-    return value
 
 
 def _axis(values: Any, where: str, fail) -> tuple[Any, ...]:
@@ -314,44 +282,12 @@ def _claim(key: str, where: str, seen: dict[str, str], base: dict[str, Any], fai
     seen[key] = where
 
 
-def _config(preset: str, values: dict[str, Any], fail, where: str) -> AegisConfig:
-    values = {k: list(v) if isinstance(v, tuple) else v for k, v in values.items()}
-    if isinstance(values.get("task"), str):
-        # One name per task, so the digest (and skipping finished jobs) does not depend on it.
-        values["task"] = _canonical_task(values["task"])
-    try:
-        return make_config(preset, **values)
-    except ConfigError as err:
-        fail(f"{where}: {err}")
-        raise  # unreachable: fail raises
 
 
-def _checked(table: dict[str, Any], spec: dict[str, tuple[type, Any]], prefix: str, fail) -> dict:
-    _unknown(table, spec, f"{prefix}.", fail)
-    out = {}
-    for key, value in table.items():
-        kind, minimum = spec[key]
-        name = f"{prefix}.{key}"
-        if kind is float:
-            ok = isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
-            kind_name = "a number"
-        elif kind is int:
-            ok = isinstance(value, int) and not isinstance(value, bool)
-            kind_name = "an integer"
-        elif kind is str:
-            ok, kind_name = isinstance(value, str), "a string"
-        else:
-            ok, kind_name = isinstance(value, list), "a list"
-        if not ok:
-            fail(f"'{name}' must be {kind_name}, got {value!r}")
-        if minimum is not None and value < minimum:
-            fail(f"'{name}' must be >= {minimum}, got {value!r}")
-        out[key] = value
-    return out
 
 
 def _run_options(table: dict[str, Any], fail) -> RunOptions:
-    values = _checked(table, _RUN, "run", fail)
+    values = checked(table, _RUN, "run", fail)
     gpus = values.pop("gpus", [])
     for g in gpus:
         if not isinstance(g, int) or isinstance(g, bool) or g < 0:
@@ -363,7 +299,7 @@ def _run_options(table: dict[str, Any], fail) -> RunOptions:
     return RunOptions(gpus=tuple(gpus), **values)
 
 
-def _slurm_options(table: Any, fail) -> SlurmOptions:
+def slurm_options(table: Any, fail) -> SlurmOptions:
     if not isinstance(table, dict):
         fail(f"'slurm' must be a table ([slurm]), got {table!r}")
-    return SlurmOptions(**_checked(table, _SLURM, "slurm", fail))
+    return SlurmOptions(**checked(table, _SLURM, "slurm", fail))

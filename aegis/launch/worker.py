@@ -151,7 +151,7 @@ def main(argv: list[str] | None = None) -> int:
     return 0
 
 
-def _exit_now(code: int) -> None:
+def exit_now(code: int) -> None:
     """Leave without the interpreter's teardown: with torch loaded it takes ~1.5 s here, and
     everything the job produced is already written (result.json atomically, logs flushed)."""
     sys.stdout.flush()
@@ -169,4 +169,4 @@ if __name__ == "__main__":
 
         traceback.print_exc()
         status = 1
-    _exit_now(status)
+    exit_now(status)
