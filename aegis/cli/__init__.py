@@ -13,7 +13,7 @@ import sys
 from aegis.errors import AegisError, NonFiniteLossError
 
 # Module names under aegis.cli, in the order `aegis --help` lists them.
-COMMANDS: tuple[str, ...] = ("train", "evaluate", "data", "oracle", "sweep", "table", "ui")
+COMMANDS: tuple[str, ...] = ("train", "evaluate", "data", "oracle", "sweep", "study", "table", "ui")
 
 
 class OneLineParser(argparse.ArgumentParser):
@@ -34,7 +34,9 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+    from aegis.cli.study import normalize_argv
+
+    args = build_parser().parse_args(normalize_argv(sys.argv[1:] if argv is None else list(argv)))
     try:
         return int(args.func(args) or 0)
     except AegisError as err:

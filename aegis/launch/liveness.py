@@ -45,7 +45,8 @@ class ProcessIdentity:
 
 
 def process_start(pid: int) -> str:
-    """'<boot id>/<start ticks>' of a Linux process, '' if it does not exist or is not Linux."""
+    """'<boot id>/<start ticks>' of a Linux process, '' if it does not exist, has ended (a zombie)
+    or this is not Linux."""
     try:
         stat = Path(f"/proc/{pid}/stat").read_text()
         boot = Path("/proc/sys/kernel/random/boot_id").read_text().strip()
@@ -53,6 +54,10 @@ def process_start(pid: int) -> str:
         return ""
     # The command name (field 2) may hold spaces and parentheses; fields resume after the last ')'.
     fields = stat[stat.rindex(")") + 2:].split()
+    if fields[0] in ("Z", "X"):
+        # A zombie has ended; one whose parent died first may never be reaped (pid 1 here
+        # does not reap), and it must not pass for a live worker.
+        return ""
     return f"{boot}/{fields[19]}"  # field 22 of stat: starttime
 
 

@@ -1,0 +1,119 @@
+"""`aegis study FILE` (run or resume a study) and `aegis study report FILE|NAME`."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+SUBCOMMANDS = ("run", "report")
+
+
+def normalize_argv(argv: list[str]) -> list[str]:
+    """`aegis study FILE ...` means `aegis study run FILE ...`."""
+    if argv and argv[0] == "study" and len(argv) > 1 and argv[1] not in (*SUBCOMMANDS, "-h", "--help"):
+        return ["study", "run", *argv[1:]]
+    return argv
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "study", help="an Optuna study over the trainer: parallel workers, every trial an MLflow run",
+        description="Optuna studies over AEGIS's hyperparameters. `aegis study FILE` runs (or "
+                    "resumes) the study of a study file; `aegis study report FILE|NAME` prints its "
+                    "best feasible trial or Pareto front and parameter importances, and logs "
+                    "plots on the study's MLflow parent run.",
+        epilog="The study file format is described in aegis/study/studyfile.py; sweeps/study-*.toml "
+               "are examples. The same storage opens in optuna-dashboard: "
+               "`optuna-dashboard ./optuna-journal.log` (journal file) or "
+               "`optuna-dashboard postgresql://...`.")
+    ss = p.add_subparsers(dest="study_command", metavar="SUBCOMMAND", parser_class=type(p))
+    ss.required = True
+
+    run = ss.add_parser(
+        "run", help="run or resume a study (also: aegis study FILE)",
+        description="Run the study of a study file until it holds the asked number of COMPLETE or "
+                    "PRUNED trials; rerunning the same file resumes it. Workers are parallel "
+                    "processes pulling trials from one Optuna storage: by default a "
+                    "JournalFileBackend file next to the MLflow store (optuna-journal.log beside "
+                    "mlflow.db); any RDB URL works, with heartbeats. Each trial is an MLflow child "
+                    "run of the study's parent run.",
+        epilog="Exit status: 0 when the study holds the asked trials, 1 when workers stopped "
+               "short, 2 for bad input, 128+N when stopped by signal N. "
+               "Example: aegis study sweeps/study-aegis-cpu.toml --workers 2 --trials 8")
+    run.add_argument("file", type=Path, metavar="FILE", help="the study file (TOML)")
+    run.add_argument("--workers", type=int, default=None,
+                     help="parallel worker processes (default: the file's run.workers, else 1)")
+    run.add_argument("--trials", type=int, default=None,
+                     help="COMPLETE or PRUNED trials the study ends with (default: the file's "
+                          "run.trials)")
+    run.add_argument("--storage", default=None, metavar="URL",
+                     help="Optuna storage: an RDB URL (postgresql://user:pass@host/db) or a "
+                          "journal file path (default: optuna-journal.log next to the MLflow store)")
+    run.add_argument("--threads", type=int, default=None,
+                     help="torch threads per worker, 0 = no limit (default: the file's run.threads)")
+    run.add_argument("--experiment", default="", help="MLflow experiment (default: the file's)")
+    run.add_argument("--out", type=Path, default=None,
+                     help="trial directories (default: runs/studies/<name>/)")
+    run.add_argument("--backend", choices=("local", "slurm"), default="local",
+                     help="worker processes here (default) or Slurm jobs through submitit")
+    run.add_argument("--device", default="auto", help="torch device of each trial (default: auto)")
+    run.add_argument("--no-progress", action="store_true", help="no live progress display")
+    run.set_defaults(func=handle_run)
+
+    report = ss.add_parser(
+        "report", help="best feasible trial or Pareto front, importances, plots",
+        description="Print a study's best feasible trial (constrained) or its Pareto front "
+                    "(multi-objective) and parameter importances (fANOVA), and save an "
+                    "optimization-history and an importance plot (PNG) that are logged as "
+                    "artifacts on the study's MLflow parent run.")
+    report.add_argument("target", metavar="FILE|NAME", help="a study file or a study name")
+    report.add_argument("--storage", default=None, metavar="URL",
+                        help="Optuna storage (default: optuna-journal.log next to the MLflow store)")
+    report.add_argument("--out", type=Path, default=None,
+                        help="where the plots go (default: runs/studies/<name>/report/)")
+    report.set_defaults(func=handle_report)
+
+
+def handle_run(args: argparse.Namespace) -> int:
+    from aegis.errors import ConfigError
+    from aegis.study.runner import StudyOptions, run_study
+    from aegis.study.studyfile import load_study
+
+    study = load_study(args.file)
+    opts = StudyOptions(workers=args.workers, trials=args.trials, storage=args.storage,
+                        threads=args.threads, out=args.out, experiment=args.experiment,
+                        device=args.device)
+    backend = None
+    if args.backend == "slurm":
+        from aegis.launch.slurm import SlurmBackend
+
+        if study.slurm is None:
+            raise ConfigError(f"{args.file}: --backend slurm needs a [slurm] table")
+        if opts.storage is None:
+            raise ConfigError("--backend slurm needs --storage with an RDB URL (workers on other "
+                              "nodes cannot share a journal file safely)")
+        backend = SlurmBackend(opts.out_of(study) / ".submitit", study.slurm,
+                               opts.threads or 1)
+    result = run_study(study, opts, backend=backend, live=False if args.no_progress else None)
+    print(f"study {result.name}: {result.done}/{result.trials} trials COMPLETE or PRUNED, "
+          f"{result.failed} failed, in {result.seconds:.0f} s; storage {result.storage}; "
+          f"parent run {result.parent_run_id}")
+    if result.reaped:
+        print(f"marked FAIL trials {result.reaped}: their workers were gone")
+    for error in result.worker_errors:
+        print(f"  worker failed: {error}", file=sys.stderr)
+    if result.done >= result.trials:
+        from aegis.study.report import study_report
+
+        for line in study_report(str(args.file), storage=args.storage).lines():
+            print(line)
+    return result.exit_code
+
+
+def handle_report(args: argparse.Namespace) -> int:
+    from aegis.study.report import study_report
+
+    for line in study_report(args.target, storage=args.storage, out=args.out).lines():
+        print(line)
+    return 0

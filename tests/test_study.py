@@ -1,0 +1,269 @@
+"""Optuna studies end to end: real worker processes pulling trials from one journal file, each
+trial an MLflow child run; exact trial counts, resume, pruning, a worker killed mid-trial and a
+runner killed with -9, and the report's plots."""
+
+from __future__ import annotations
+
+import math
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+from pathlib import Path
+
+import optuna
+import pytest
+from optuna.trial import TrialState
+
+from aegis.study.objective import ReportHook, objective_keys
+from aegis.study.report import study_report
+from aegis.study.runner import StudyOptions, run_study
+from aegis.study.storage import default_storage, open_storage
+from aegis.study.studyfile import load_study
+from sweep_helpers import CHEETAH, _store_template, cheetah_dataset, mlflow_uri  # noqa: F401
+
+ROOT = Path(__file__).resolve().parent.parent
+pytestmark = pytest.mark.timeout(300)
+
+
+def study_file(tmp_path: Path, dataset: Path, name: str = "st", kind: str = "constrained",
+               trials: int = 4, extra: str = "") -> Path:
+    """A study of tiny trials: 10 smoke-preset steps, one evaluation episode at the end."""
+    objective = ("kind = \"constrained\"\nfr_threshold = 0.5" if kind == "constrained"
+                 else "kind = \"multi\"")
+    path = tmp_path / f"{name}.toml"
+    path.write_text(textwrap.dedent(f"""
+        name = "{name}"
+        [base]
+        preset = "smoke"
+        task = "{CHEETAH}"
+        dataset = "{dataset}"
+        steps = 10
+        eval_every = 0
+        eval_episodes = 1
+        log_every = 5
+        [space.alpha]
+        type = "float"
+        low = 0.5
+        high = 0.95
+        [space.penalty]
+        type = "int"
+        low = 0
+        high = 12
+        [objective]
+        {objective}
+        [sampler]
+        seed = 0
+        startup_trials = 2
+        [run]
+        trials = {trials}
+        workers = 2
+        threads = 1
+    """) + textwrap.dedent(extra))
+    return path
+
+
+def stored(uri: str, name: str):
+    storage = open_storage(default_storage(uri))
+    return optuna.load_study(study_name=name, storage=storage)
+
+
+def trial_runs(name: str):
+    from aegis.tracking.store import open_store
+
+    client = open_store()
+    exp = client.get_experiment_by_name(name)
+    runs = client.search_runs([exp.experiment_id], "tags.\"aegis.kind\" = 'trial'", max_results=1000)
+    parents = client.search_runs([exp.experiment_id], "tags.\"aegis.kind\" = 'study'")
+    return client, runs, parents
+
+
+def by_state(study) -> dict[str, list[int]]:
+    out: dict[str, list[int]] = {}
+    for t in study.get_trials(deepcopy=False):
+        out.setdefault(t.state.name, []).append(t.number)
+    return out
+
+
+def test_constrained_study_two_workers_exact_count_runs_report_and_resume(
+        tmp_path, mlflow_uri, cheetah_dataset):
+    path = study_file(tmp_path, cheetah_dataset, trials=4)
+    result = run_study(load_study(path), StudyOptions(), live=False)
+    assert result.exit_code == 0 and result.done == 4
+
+    study = stored(mlflow_uri, "st")
+    assert by_state(study) == {"COMPLETE": [0, 1, 2, 3]}  # exactly the asked count, not more
+    workers = {t.user_attrs["aegis_worker"]["pid"] for t in study.trials}
+    assert len(workers) == 2  # both workers took trials
+
+    client, runs, parents = trial_runs("st")
+    assert len(parents) == 1 and parents[0].info.status == "FINISHED"
+    assert len(runs) == 4
+    for run in runs:
+        tags = run.data.tags
+        number = int(tags["aegis.trial_number"])
+        trial = study.trials[number]
+        assert run.info.status == "FINISHED"
+        assert tags["mlflow.parentRunId"] == parents[0].info.run_id
+        assert tags["aegis.study"] == "st" and tags["aegis.trial_state"] == "COMPLETE"
+        assert trial.user_attrs["mlflow_run_id"] == run.info.run_id
+        assert float(run.data.params["alpha"]) == pytest.approx(trial.params["alpha"])
+        assert float(run.data.params["penalty"]) == trial.params["penalty"]
+        fr_key, crr_key = objective_keys(2.0)
+        assert run.data.metrics["objective/fr"] == pytest.approx(trial.user_attrs["fr"])
+        assert run.data.metrics[fr_key] == pytest.approx(trial.user_attrs["fr"])
+        assert trial.value == pytest.approx(trial.user_attrs["crr"])
+        # the constraint FR >= 0.5 went through trial.set_constraint as 0.5 - FR
+        assert trial.constraints == {"fr": pytest.approx(0.5 - trial.user_attrs["fr"])}
+        history = client.get_metric_history(run.info.run_id, "loss/q_f")
+        assert sorted(m.step for m in history) == [5, 10]
+
+    report = study_report(str(path))
+    feasible = [t for t in study.trials if t.user_attrs["fr"] >= 0.5]
+    if feasible:
+        best = max(feasible, key=lambda t: t.value)
+        assert report.best.number == best.number and report.best.user_attrs["fr"] >= 0.5
+    else:
+        assert report.best is None and "no feasible trial" in report.lines()[1]
+    names = sorted(p.name for p in report.plots)
+    assert names == ["history.png", "importance.png"]
+    for plot in report.plots:
+        assert plot.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    artifacts = {a.path for a in client.list_artifacts(parents[0].info.run_id, "report")}
+    assert artifacts == {"report/history.png", "report/importance.png"}
+
+    # Rerunning resumes: nothing to do at 4, exactly one more trial at --trials 5.
+    again = run_study(load_study(path), StudyOptions(), live=False)
+    assert again.done == 4 and len(stored(mlflow_uri, "st").trials) == 4
+    more = run_study(load_study(path), StudyOptions(trials=5), live=False)
+    assert more.done == 5 and by_state(stored(mlflow_uri, "st")) == {"COMPLETE": [0, 1, 2, 3, 4]}
+    client, runs, parents = trial_runs("st")
+    assert len(runs) == 5 and len(parents) == 1  # the same parent run, resumed
+
+
+def test_multi_objective_study_reports_a_pareto_front(tmp_path, mlflow_uri, cheetah_dataset):
+    path = study_file(tmp_path, cheetah_dataset, name="mo", kind="multi", trials=3)
+    result = run_study(load_study(path), StudyOptions(), live=False)
+    assert result.done == 3
+    study = stored(mlflow_uri, "mo")
+    assert [d.name for d in study.directions] == ["MAXIMIZE", "MAXIMIZE"]
+    for t in study.trials:
+        assert t.values == [pytest.approx(t.user_attrs["fr"]), pytest.approx(t.user_attrs["crr"])]
+        assert not t.constraints
+    report = study_report("mo")
+    front = {t.number for t in report.front}
+    assert front
+    # Nothing on the front is dominated by another trial.
+    for t in report.front:
+        for u in study.trials:
+            assert not (u.values[0] >= t.values[0] and u.values[1] >= t.values[1]
+                        and u.values != t.values)
+    assert "Pareto front (maximize FR, CRR)" in "\n".join(report.lines())
+    assert sorted(p.name for p in report.plots) == ["history.png", "importance.png", "pareto.png"]
+
+
+def test_a_worker_killed_mid_trial_fails_that_trial_and_the_count_completes(
+        tmp_path, mlflow_uri, cheetah_dataset, monkeypatch):
+    monkeypatch.setenv("AEGIS_TEST_FAULT", "kt-trial1-s0:kill")
+    path = study_file(tmp_path, cheetah_dataset, name="kt", trials=3)
+    result = run_study(load_study(path), StudyOptions(), live=False)
+    assert result.done == 3 and result.exit_code == 0
+    assert len(result.worker_errors) == 1 and "SIGKILL" in result.worker_errors[0]
+    study = stored(mlflow_uri, "kt")
+    assert by_state(study) == {"COMPLETE": [0, 2, 3], "FAIL": [1]}
+    client, runs, _ = trial_runs("kt")
+    run = {r.data.tags["aegis.trial_number"]: r for r in runs}["1"]
+    assert run.info.status == "FAILED" and run.data.tags["aegis.trial_state"] == "FAIL"
+    assert "ended during the trial" in run.data.tags["aegis.error"]
+    monkeypatch.delenv("AEGIS_TEST_FAULT")
+    again = run_study(load_study(path), StudyOptions(), live=False)
+    assert again.done == 3 and len(stored(mlflow_uri, "kt").trials) == 4
+
+
+def test_kill_9_of_the_runner_mid_trial_then_a_rerun_fails_the_stale_trial_and_completes(
+        tmp_path, mlflow_uri, cheetah_dataset):
+    path = str(study_file(tmp_path, cheetah_dataset, name="k9", trials=2))
+    env = {**os.environ, "AEGIS_TEST_FAULT": "k9-trial0-s0:hang"}
+    runner = subprocess.Popen([sys.executable, "-m", "aegis", "study", path, "--workers", "1",
+                               "--no-progress"], cwd=tmp_path, env=env,
+                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    journal = Path(default_storage(mlflow_uri))
+    deadline = time.monotonic() + 120
+    while time.monotonic() < deadline:
+        if journal.exists():
+            try:
+                trials = stored(mlflow_uri, "k9").trials
+            except KeyError:
+                trials = []
+            if trials and trials[0].state == TrialState.RUNNING and "mlflow_run_id" in trials[0].user_attrs:
+                break
+        time.sleep(0.5)
+    else:
+        runner.kill()
+        pytest.fail("trial 0 never started")
+    time.sleep(2)  # well inside the hanging trial
+    runner.send_signal(signal.SIGKILL)
+    runner.wait(30)
+    worker_pid = stored(mlflow_uri, "k9").trials[0].user_attrs["aegis_worker"]["pid"]
+    deadline = time.monotonic() + 30
+    while _alive(worker_pid) and time.monotonic() < deadline:
+        time.sleep(0.2)
+    assert not _alive(worker_pid)  # the worker died with its runner
+    assert stored(mlflow_uri, "k9").trials[0].state == TrialState.RUNNING  # stuck until a rerun
+
+    result = run_study(load_study(path), StudyOptions(workers=1), live=False)
+    assert result.reaped == [0]
+    assert result.done == 2
+    study = stored(mlflow_uri, "k9")
+    assert by_state(study) == {"FAIL": [0], "COMPLETE": [1, 2]}
+    client, runs, parents = trial_runs("k9")
+    assert {r.info.status for r in runs} == {"FAILED", "FINISHED"}
+    assert all(r.info.status != "RUNNING" for r in runs + parents)  # nothing left orphaned
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    try:
+        return Path(f"/proc/{pid}/stat").read_text().split(")")[-1].split()[0] != "Z"
+    except OSError:
+        return False
+
+
+def test_cli_bad_study_file_is_one_line_and_exit_2(tmp_path):
+    bad = tmp_path / "bad.toml"
+    bad.write_text('name = "x"\n[base]\npreset = "smoke"\n')
+    out = subprocess.run([sys.executable, "-m", "aegis", "study", str(bad)], capture_output=True,
+                         text=True, cwd=tmp_path)
+    assert out.returncode == 2
+    assert out.stderr.strip().count("\n") == 0 and "Traceback" not in out.stderr
+    assert "'base.task' must be a MuJoCo task" in out.stderr or "missing table [space]" in out.stderr
+    report = subprocess.run([sys.executable, "-m", "aegis", "study", "report", "nosuch"],
+                            capture_output=True, text=True, cwd=tmp_path)
+    assert report.returncode == 2 and "no Optuna journal" in report.stderr
+
+
+# ---- the pruning hook, without processes --------------------------------------------------
+
+class _Trainer:
+    pass
+
+
+def test_report_hook_reports_crr_at_offset_steps_and_prunes():
+    study = optuna.create_study(direction="maximize",
+                                pruner=optuna.pruners.ThresholdPruner(lower=0.2))
+    trial = study.ask()
+    _, crr_key = objective_keys(2.0)
+    hook = ReportHook(trial, crr_key, offset=1000)
+    hook.on_metrics(_Trainer(), 10, {"loss/q_f": 1.0})  # not an evaluation: nothing reported
+    hook.on_metrics(_Trainer(), 50, {"eval/fr/2.0": 1.0, crr_key: 0.5})
+    assert study.trials[0].intermediate_values == {1050: 0.5}
+    # No feasible episode: CRR is absent, reported as 0, below the threshold: pruned.
+    with pytest.raises(optuna.TrialPruned):
+        hook.on_metrics(_Trainer(), 100, {"eval/fr/2.0": 0.0})
+    assert study.trials[0].intermediate_values[1100] == 0.0
+    assert math.isfinite(study.trials[0].intermediate_values[1100])
