@@ -267,3 +267,35 @@ def test_report_hook_reports_crr_at_offset_steps_and_prunes():
         hook.on_metrics(_Trainer(), 100, {"eval/fr/2.0": 0.0})
     assert study.trials[0].intermediate_values[1100] == 0.0
     assert math.isfinite(study.trials[0].intermediate_values[1100])
+
+
+def test_best_trial_is_the_best_feasible_one_not_the_best_value():
+    from aegis.study.report import build_report
+
+    study = optuna.create_study(direction="maximize")
+    for crr, fr in ((0.9, 0.5), (0.6, 0.8), (0.7, 0.75), (0.95, 0.1)):
+        trial = study.ask()
+        trial.suggest_float("alpha", 0.5, 0.9)
+        trial.set_user_attr("fr", fr)
+        trial.set_user_attr("crr", crr)
+        trial.set_constraint("fr", 0.75 - fr)
+        study.tell(trial, crr)
+    study.set_user_attr("aegis_objective", {"fr_threshold": 0.75})
+    report = build_report(study)
+    assert report.best.number == 2  # CRR 0.7 at FR 0.75; 0.9 and 0.95 break the constraint
+    assert study.best_trial.number == 2  # Optuna 5 agrees: constraints from set_constraint
+    assert "best feasible trial (FR >= 0.75): trial 2" in report.lines()[1]
+
+
+def test_an_rdb_storage_url_works_with_heartbeats(tmp_path, mlflow_uri, cheetah_dataset):
+    path = study_file(tmp_path, cheetah_dataset, name="rdb", trials=2)
+    url = f"sqlite:///{tmp_path}/optuna.db"
+    result = run_study(load_study(path), StudyOptions(storage=url), live=False)
+    assert result.done == 2 and result.storage == url
+    storage = open_storage(url)
+    assert storage.heartbeat_interval is not None
+    study = optuna.load_study(study_name="rdb", storage=storage)
+    assert by_state(study) == {"COMPLETE": [0, 1]}
+    _, runs, parents = trial_runs("rdb")
+    assert {r.data.tags["aegis.storage"] for r in runs + parents} == {url}
+    assert not Path(default_storage(mlflow_uri)).exists()  # no journal file when an RDB is given
