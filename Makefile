@@ -3,7 +3,7 @@ PYTHON ?= python3
 VENV ?= .venv
 BIN := $(VENV)/bin
 
-.PHONY: setup system-deps demo test bench clean
+.PHONY: setup system-deps demo demo-toy test bench clean
 
 # The CPU build of torch 2.13.0 is installed first and on its own, so that nothing can
 # resolve torch to a multi-GB CUDA build.
@@ -22,14 +22,24 @@ system-deps:
 	@if ! command -v chromium >/dev/null 2>&1 || ! command -v chromedriver >/dev/null 2>&1; then \
 	  apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium chromium-driver >/dev/null; fi
 
+# The main job: a short alpha sweep on HalfCheetahVel's built-in dataset (built first, ~30 s),
+# 4 jobs, 2 at a time (~15-25 minutes on 2 cores), then its Table 4 from MLflow (./mlflow.db).
 demo: setup
-	$(BIN)/aegis train --preset toy --threads 1
+	$(BIN)/aegis sweep sweeps/demo-alpha.toml
+	$(BIN)/aegis table --experiment demo-alpha --by alpha --paper
+	@echo "Browse every run in the MLflow UI:  $(BIN)/aegis ui"
+
+# A minute: the critics on appendix C's two-state MDP against the exact fixed point.
+demo-toy: setup
+	$(BIN)/aegis train --preset toy --task toy-two-state --threads 1
 
 test: setup system-deps
 	$(BIN)/python -m pytest -q
 
 bench: setup
 	$(BIN)/python benchmarks/train_step.py
+	$(BIN)/python benchmarks/evaluate.py
+	$(BIN)/python benchmarks/sweep.py
 
 clean:
 	rm -rf $(VENV) .pytest_cache
