@@ -94,3 +94,17 @@ def test_slurm_example_sweep_has_the_documented_slurm_table():
     script = (INFRA / "slurm" / "launch-sweep.sbatch").read_text()
     assert script.startswith("#!/bin/bash")
     assert "aegis sweep \"$SWEEP_FILE\" --backend slurm" in script
+
+
+def test_ci_runs_the_readmes_test_command_and_make_installs_what_tests_need():
+    root = Path(__file__).resolve().parent.parent
+    readme = (root / "README.md").read_text()
+    assert "make test" in readme and "make demo" in readme
+    assert "make test" in (root / ".ci" / "run").read_text()
+    makefile = (root / "Makefile").read_text()
+    test_rule = makefile.split("\ntest:", 1)[1].split("\n\n", 1)[0]
+    assert "setup" in test_rule and "system-deps" in test_rule and "pytest" in test_rule
+    assert "torch==2.13.0" in makefile  # the CPU build, installed before anything can pull CUDA
+    assert "apt-get update" in makefile
+    demo_rule = makefile.split("\ndemo:", 1)[1].split("\n\n", 1)[0]
+    assert "aegis sweep sweeps/demo-alpha.toml" in demo_rule and "aegis table" in demo_rule

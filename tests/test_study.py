@@ -299,3 +299,18 @@ def test_an_rdb_storage_url_works_with_heartbeats(tmp_path, mlflow_uri, cheetah_
     _, runs, parents = trial_runs("rdb")
     assert {r.data.tags["aegis.storage"] for r in runs + parents} == {url}
     assert not Path(default_storage(mlflow_uri)).exists()  # no journal file when an RDB is given
+
+
+def test_study_workers_run_as_slurm_jobs_through_submitits_local_executor(
+        tmp_path, mlflow_uri, cheetah_dataset, monkeypatch):
+    from aegis.launch.slurm import SlurmBackend
+    from aegis.launch.sweepfile import SlurmOptions
+
+    monkeypatch.setenv("PYTHONPATH", str(ROOT))  # submitit's process imports this aegis
+    path = study_file(tmp_path, cheetah_dataset, name="sl", trials=2)
+    backend = SlurmBackend(tmp_path / "submitit", SlurmOptions(time=5), cluster="local")
+    result = run_study(load_study(path), StudyOptions(workers=1), backend=backend, live=False)
+    assert result.done == 2 and not result.worker_errors
+    assert by_state(stored(mlflow_uri, "sl")) == {"COMPLETE": [0, 1]}
+    _, runs, _ = trial_runs("sl")
+    assert len(runs) == 2 and {r.info.status for r in runs} == {"FINISHED"}
