@@ -314,3 +314,34 @@ def test_study_workers_run_as_slurm_jobs_through_submitits_local_executor(
     assert by_state(stored(mlflow_uri, "sl")) == {"COMPLETE": [0, 1]}
     _, runs, _ = trial_runs("sl")
     assert len(runs) == 2 and {r.info.status for r in runs} == {"FINISHED"}
+
+
+def test_sigterm_stops_the_workers_fails_their_trials_and_marks_runs_killed(
+        tmp_path, mlflow_uri, cheetah_dataset):
+    path = str(study_file(tmp_path, cheetah_dataset, name="sg", trials=2))
+    env = {**os.environ, "AEGIS_TEST_FAULT": "*:hang"}
+    runner = subprocess.Popen([sys.executable, "-m", "aegis", "study", path, "--no-progress"],
+                              cwd=tmp_path, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                              text=True)
+    journal = Path(default_storage(mlflow_uri))
+    deadline = time.monotonic() + 120
+    while time.monotonic() < deadline:
+        trials = stored(mlflow_uri, "sg").trials if journal.exists() else []
+        if len([t for t in trials if "mlflow_run_id" in t.user_attrs]) == 2:
+            break
+        time.sleep(0.5)
+    else:
+        runner.kill()
+        pytest.fail("the trials never started")
+    runner.send_signal(signal.SIGTERM)
+    _, err = runner.communicate(timeout=60)
+    assert runner.returncode == 128 + signal.SIGTERM, err
+    assert "Traceback" not in err
+    study = stored(mlflow_uri, "sg")
+    assert by_state(study) == {"FAIL": [0, 1]}
+    pids = [t.user_attrs["aegis_worker"]["pid"] for t in study.trials]
+    assert not any(_alive(pid) for pid in pids)
+    _, runs, parents = trial_runs("sg")
+    assert {r.info.status for r in runs} == {"KILLED"}
+    assert {r.data.tags["aegis.trial_state"] for r in runs} == {"FAIL"}
+    assert parents[0].info.status == "KILLED"
