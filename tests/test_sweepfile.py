@@ -260,3 +260,17 @@ def test_cli_reports_a_bad_file_in_one_line(tmp_path, capsys):
     assert main(["sweep", str(path), "--dry-run"]) == 2
     err = capsys.readouterr().err
     assert err == f"aegis sweep: error: {path}: 'axes.alpha' is an empty list\n"
+
+
+@pytest.mark.parametrize("path", sorted(p for p in SWEEPS.glob("*.toml") if not p.name.startswith("study-")),
+                         ids=lambda p: p.name)
+def test_every_shipped_sweep_file_parses_and_is_named_for_its_file(path):
+    sweep = load_sweep(path)
+    assert sweep.name == path.stem and sweep.jobs
+
+
+def test_uniform_weight_control_pairs_the_same_job_with_and_without_weights():
+    sweep = load_sweep(SWEEPS / "control-uniform-cpu.toml")
+    a, b = (j.config for j in sweep.jobs)
+    assert (a.uniform_weights, b.uniform_weights) == (False, True)
+    assert a.to_dict() | {"uniform_weights": True} == b.to_dict()
