@@ -29,7 +29,7 @@ pytestmark = pytest.mark.timeout(300)
 
 
 def study_file(tmp_path: Path, dataset: Path, name: str = "st", kind: str = "constrained",
-               trials: int = 4, extra: str = "") -> Path:
+               trials: int = 4, extra: str = "", seeds: tuple[int, ...] = (0,)) -> Path:
     """A study of tiny trials: 10 smoke-preset steps, one evaluation episode at the end."""
     objective = ("kind = \"constrained\"\nfr_threshold = 0.5" if kind == "constrained"
                  else "kind = \"multi\"")
@@ -54,6 +54,7 @@ def study_file(tmp_path: Path, dataset: Path, name: str = "st", kind: str = "con
         high = 12
         [objective]
         {objective}
+        seeds = {list(seeds)}
         [sampler]
         seed = 0
         startup_trials = 2
@@ -144,7 +145,7 @@ def test_constrained_study_two_workers_exact_count_runs_report_and_resume(
 
 
 def test_multi_objective_study_reports_a_pareto_front(tmp_path, mlflow_uri, cheetah_dataset):
-    path = study_file(tmp_path, cheetah_dataset, name="mo", kind="multi", trials=3)
+    path = study_file(tmp_path, cheetah_dataset, name="mo", kind="multi", trials=3, seeds=(0, 1))
     result = run_study(load_study(path), StudyOptions(), live=False)
     assert result.done == 3
     study = stored(mlflow_uri, "mo")
@@ -152,6 +153,16 @@ def test_multi_objective_study_reports_a_pareto_front(tmp_path, mlflow_uri, chee
     for t in study.trials:
         assert t.values == [pytest.approx(t.user_attrs["fr"]), pytest.approx(t.user_attrs["crr"])]
         assert not t.constraints
+        frs = t.user_attrs["fr_per_seed"]
+        assert len(frs) == 2 and t.user_attrs["fr"] == pytest.approx(sum(frs) / 2)
+    # Two seeds a trial: each seed's metrics under its prefix, one run per trial.
+    client, runs, _ = trial_runs("mo")
+    assert len(runs) == 3
+    metrics = runs[0].data.metrics
+    assert "seed0/eval/fr/2.0" in metrics and "seed1/eval/fr/2.0" in metrics
+    assert runs[0].data.params["seed"] == "[0, 1]"
+    assert metrics["objective/fr"] == pytest.approx(
+        (metrics["seed0/eval/fr/2.0"] + metrics["seed1/eval/fr/2.0"]) / 2)
     report = study_report("mo")
     front = {t.number for t in report.front}
     assert front
@@ -267,6 +278,18 @@ def test_report_hook_reports_crr_at_offset_steps_and_prunes():
         hook.on_metrics(_Trainer(), 100, {"eval/fr/2.0": 0.0})
     assert study.trials[0].intermediate_values[1100] == 0.0
     assert math.isfinite(study.trials[0].intermediate_values[1100])
+
+
+def test_report_hook_never_prunes_the_final_evaluation():
+    study = optuna.create_study(direction="maximize",
+                                pruner=optuna.pruners.ThresholdPruner(lower=0.2))
+    trial = study.ask()
+    _, crr_key = objective_keys(2.0)
+    hook = ReportHook(trial, crr_key, offset=100, last_step=200)
+    with pytest.raises(optuna.TrialPruned):
+        hook.on_metrics(_Trainer(), 50, {"eval/fr/2.0": 1.0, crr_key: 0.0})  # step 150 of 200
+    hook.on_metrics(_Trainer(), 100, {"eval/fr/2.0": 1.0, crr_key: 0.0})  # step 200: only reported
+    assert study.trials[0].intermediate_values == {150: 0.0, 200: 0.0}
 
 
 def test_best_trial_is_the_best_feasible_one_not_the_best_value():

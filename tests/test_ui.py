@@ -213,7 +213,7 @@ class UiProcess:
         if self.proc.poll() is None:
             self.proc.send_signal(signal.SIGINT)
             try:
-                return self.proc.wait(30)
+                return self.proc.wait(60)  # the server has 10 s to stop, then SIGKILL; a busy machine is slow
             except subprocess.TimeoutExpired:
                 os.killpg(self.proc.pid, signal.SIGKILL)
                 self.proc.wait(10)

@@ -22,7 +22,7 @@ from pathlib import Path
 
 START_TIMEOUT = 120.0
 """Seconds to wait for the server to answer (mlflow 3.18 takes about 20-30 s here)."""
-STOP_TIMEOUT = 15.0
+STOP_TIMEOUT = 10.0
 KINDS = ("job", "trial")
 """Run kinds (tag aegis.kind) whose runs table is worth a link; parents fold them otherwise."""
 

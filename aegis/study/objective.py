@@ -75,8 +75,11 @@ class SeedTracker:
 class ReportHook(Hook):
     """Hands each evaluation's CRR to `trial.report` and stops a trial the pruner rejects."""
 
-    def __init__(self, trial, crr_key: str, offset: int):
+    def __init__(self, trial, crr_key: str, offset: int, last_step: int | None = None):
         self.trial, self.crr_key, self.offset = trial, crr_key, offset
+        self.last_step = last_step
+        """The trial's final step (last seed's last step): reported, never pruned, since the
+        training it would save is already spent."""
 
     def on_metrics(self, trainer, step: int, metrics: dict[str, float]) -> None:
         if not any(k.startswith("eval/fr/") for k in metrics):
@@ -85,6 +88,8 @@ class ReportHook(Hook):
 
         value = metrics.get(self.crr_key, 0.0)
         self.trial.report(value if math.isfinite(value) else 0.0, self.offset + step)
+        if self.last_step is not None and self.offset + step >= self.last_step:
+            return
         if self.trial.should_prune():
             raise optuna.TrialPruned(f"pruned at step {self.offset + step} (CRR {value:.4g})")
 
@@ -148,7 +153,8 @@ class TrialObjective:
             job_dir = self.context.out / f"trial-{trial.number:04d}" / f"seed-{cfg.seed}"
             seed_tracker = SeedTracker(tracker, f"seed{cfg.seed}/" if several else "",
                                        f"seed-{cfg.seed}" if several else None)
-            hooks = [] if objective.kind == "multi" else [ReportHook(trial, crr_key, index * cfg.steps)]
+            hooks = [] if objective.kind == "multi" else [
+                ReportHook(trial, crr_key, index * cfg.steps, len(configs) * cfg.steps)]
             hooks += _fault_hooks(self.study.name, trial.number, cfg.seed, job_dir)
             job = run_job(cfg, job_dir, tracker=seed_tracker, hooks=hooks,
                           device=self.context.device, progress=False, resume=False)

@@ -146,13 +146,22 @@ def fail_stale_trials(optuna_study, client, journal: bool) -> list[int]:
             why = "the trial's worker ended before it started training"
         else:
             continue
-        optuna_study._storage.set_trial_user_attr(trial._trial_id, "aegis_error", why)
-        optuna_study._storage.set_trial_state_values(trial._trial_id, TrialState.FAIL)
+        fail_trial(optuna_study, trial, why)
         run_id = trial.user_attrs.get(RUN_ATTR)
         if run_id and client is not None:
             end_orphaned_run(client, run_id, "FAIL", R.FAILED, why)
         failed.append(trial.number)
     return failed
+
+
+def fail_trial(optuna_study, trial, why: str) -> None:
+    """FAIL another process's RUNNING trial, with the reason as its user attribute aegis_error.
+    Optuna has no public call to annotate a trial one does not hold, hence the storage; the state
+    goes through `tell`, which takes a trial number."""
+    from optuna.trial import TrialState
+
+    optuna_study._storage.set_trial_user_attr(trial._trial_id, "aegis_error", why)
+    optuna_study.tell(trial.number, state=TrialState.FAIL)
 
 
 def parent_run(client, experiment_id: str, study: Study, storage_label: str) -> str:
@@ -298,7 +307,7 @@ class _Watch:
 
         for trial in self.optuna_study.get_trials(deepcopy=False, states=(TrialState.RUNNING,)):
             with contextlib.suppress(Exception):
-                self.optuna_study._storage.set_trial_state_values(trial._trial_id, TrialState.FAIL)
+                fail_trial(self.optuna_study, trial, why)
                 run_id = trial.user_attrs.get(RUN_ATTR)
                 if run_id:
                     end_orphaned_run(self.client, run_id, "FAIL", R.KILLED, why)
