@@ -168,6 +168,28 @@ def _require_browser():
         pytest.skip(message)
 
 
+def _process_state(pid: int) -> str:
+    """State, blocked and ignored signal masks, and kernel wait channel of a process."""
+    try:
+        status = Path(f"/proc/{pid}/status").read_text().splitlines()
+        wchan = Path(f"/proc/{pid}/wchan").read_text()
+    except OSError as err:
+        return f"unreadable: {err}"
+    keep = [ln for ln in status if ln.startswith(("State:", "SigBlk:", "SigIgn:", "SigCgt:", "Threads:"))]
+    return "; ".join(keep + [f"wchan: {wchan}"])
+
+
+def _kill_servers_of(store: Path) -> None:
+    """SIGKILL every process whose command line names `store` (a leaked MLflow server)."""
+    for proc in Path("/proc").iterdir():
+        if proc.name.isdigit():
+            try:
+                if str(store).encode() in (proc / "cmdline").read_bytes():
+                    os.kill(int(proc.name), signal.SIGKILL)
+            except (OSError, ProcessLookupError):
+                pass
+
+
 class UiProcess:
     """`aegis ui` as a subprocess; its stdout lines arrive on a queue."""
 
@@ -208,16 +230,22 @@ class UiProcess:
             except queue.Empty:
                 return
 
-    def stop(self) -> int:
-        """Ctrl-C, as a user would; the process group is killed if it does not exit."""
+    def stop(self, store: Path | None = None) -> int:
+        """Ctrl-C, as a user would. If `aegis ui` does not exit, its group and any server still
+        serving `store` are killed, and the error says what the process was doing."""
         if self.proc.poll() is None:
             self.proc.send_signal(signal.SIGINT)
             try:
                 return self.proc.wait(60)  # the server has 10 s to stop, then SIGKILL; a busy machine is slow
             except subprocess.TimeoutExpired:
+                state = _process_state(self.proc.pid)
                 os.killpg(self.proc.pid, signal.SIGKILL)
                 self.proc.wait(10)
-                raise
+                if store is not None:
+                    _kill_servers_of(store)
+                self.drain()
+                raise AssertionError(f"aegis ui ignored SIGINT for 60 s ({state}); output:\n"
+                                     + "\n".join(self.output)) from None
         return self.proc.returncode
 
 
@@ -315,7 +343,14 @@ def test_chromium_shows_the_runs_table_with_names_alpha_penalty_seed(tmp_path):
     finally:
         if driver is not None:
             driver.quit()
-        code = ui.stop()
+        failing = sys.exc_info()[0] is not None
+        try:
+            code = ui.stop(tmp_path / "mlflow.db")
+        except AssertionError as err:
+            if not failing:
+                raise
+            print(err, file=sys.stderr)  # the test's own failure is the news; this is secondary
+            code = -1
     ui.drain()
     assert code == 0, "\n".join(ui.output)
     assert ui.output[-1] == "stopping the MLflow UI"

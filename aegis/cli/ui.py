@@ -124,6 +124,9 @@ def _ui(args: argparse.Namespace) -> int:
                                  stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
                                  start_new_session=True)
     previous = signal.signal(signal.SIGTERM, _raise_interrupt)
+    # Ctrl-C stops the UI even when started where SIGINT is ignored (a background job of a
+    # non-interactive shell inherits SIG_IGN, and Python then never raises KeyboardInterrupt).
+    previous_int = signal.signal(signal.SIGINT, signal.default_int_handler)
     keep_log = False  # only a server that failed leaves its log behind
     try:
         # Read the links while the server boots (it takes 20 s or more); a store that cannot be
@@ -152,6 +155,7 @@ def _ui(args: argparse.Namespace) -> int:
     finally:
         _stop(child)
         signal.signal(signal.SIGTERM, previous)
+        signal.signal(signal.SIGINT, previous_int)
         if not keep_log:
             log.unlink(missing_ok=True)
 
