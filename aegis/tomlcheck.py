@@ -5,13 +5,17 @@ which raises the file's own one-line error."""
 from __future__ import annotations
 
 import math
+import re
 import tomllib
 from collections.abc import Iterable
 from pathlib import Path
 from typing import Any
 
-from aegis.config import AegisConfig, make_config
+from aegis.config import PRESETS, AegisConfig, make_config
 from aegis.errors import ConfigError
+
+NAME_PATTERN = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.-]*")
+"""Names of sweeps and studies: they become MLflow experiments and directory names."""
 
 
 def read_toml(path: str | Path, what: str, error: type[ConfigError]) -> dict[str, Any]:
@@ -26,6 +30,27 @@ def read_toml(path: str | Path, what: str, error: type[ConfigError]) -> dict[str
         raise error(f"{path}: invalid TOML: {err}") from None
     except UnicodeDecodeError:
         raise error(f"{path}: not a UTF-8 text file") from None
+
+
+def header(data: dict[str, Any], top_keys: Iterable[str], fail) -> tuple[str, str, str]:
+    """(name, experiment, description) of a sweep or study file, after rejecting unknown
+    top-level keys; the experiment defaults to the name."""
+    unknown_keys(data, top_keys, "", fail)
+    name = data.get("name")
+    if name is None:
+        fail("missing key 'name'")
+    if not isinstance(name, str) or not NAME_PATTERN.fullmatch(name):
+        fail(f"'name' must be a string of letters, digits, '.', '_' or '-', got {name!r}")
+    return name, string_value(data, "experiment", name, fail), string_value(data, "description", "", fail)
+
+
+def base_table(data: dict[str, Any], fail) -> tuple[str, dict[str, Any], AegisConfig]:
+    """(preset, the other [base] values, their checked config) of a sweep or study file."""
+    base = dict(subtable(data, "base", fail, required=True))
+    preset = base.pop("preset", "paper")
+    if not isinstance(preset, str) or preset not in PRESETS:
+        fail(f"'base.preset' must be one of {', '.join(PRESETS)}, got {preset!r}")
+    return preset, base, checked_config(preset, base, fail, "[base]")
 
 
 def canonical_task(name: str) -> str:

@@ -199,7 +199,7 @@ def main() -> int:
               f"{over:>16.2f}{start:>8.2f}{over - start:>11.2f}")
     names = list(variants)
     pairs = [p["wall"] / s["wall"] for s, p in zip(runs[names[0]], runs[names[2]])]
-    print(f"2 workers / serial, paired by repeat (launched one after the other): "
+    print("2 workers / serial, paired by repeat (launched one after the other): "
           + ", ".join(f"{x:.2f}" for x in pairs) + f"; median {statistics.median(pairs):.2f}")
     t = raw["tracker"]
     null = statistics.median(t["null"])

@@ -13,6 +13,20 @@ import pytest
 CHEETAH = "OfflineHalfCheetahVelocityGymnasium-v1"
 
 
+def alive(pid: int) -> bool:
+    """Whether `pid` runs; a zombie (ended, not reaped yet) counts as dead."""
+    import os
+
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    try:
+        return Path(f"/proc/{pid}/stat").read_text().split(")")[-1].split()[0] != "Z"
+    except OSError:
+        return False
+
+
 @pytest.fixture(scope="session")
 def _store_template(tmp_path_factory) -> Path:
     from aegis.tracking.store import open_store

@@ -22,8 +22,8 @@ from aegis.launch.launcher import LaunchOptions, Outcome, run_sweep
 from aegis.launch.local import LocalBackend
 from aegis.launch.sweepfile import SlurmOptions, load_sweep
 from aegis.tracking import runs as R
-from sweep_helpers import (CHEETAH, _store_template, cheetah_dataset, mlflow_uri,  # noqa: F401
-                           toy_sweep)
+from sweep_helpers import (CHEETAH, _store_template, alive, cheetah_dataset,  # noqa: F401
+                           mlflow_uri, toy_sweep)
 
 ROOT = Path(__file__).resolve().parent.parent
 pytestmark = pytest.mark.timeout(240)
@@ -56,18 +56,6 @@ def worker_pids(out: Path) -> list[int]:
     for log in out.glob("*/*/job.log"):
         pids += [int(p) for p in re.findall(r"aegis worker pid (\d+):", log.read_text())]
     return pids
-
-
-def alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    # A zombie is dead for our purposes (its parent has not reaped it yet).
-    try:
-        return Path(f"/proc/{pid}/stat").read_text().split(")")[-1].split()[0] != "Z"
-    except OSError:
-        return False
 
 
 def wait_for(predicate, timeout: float, what: str, interval: float = 0.2):

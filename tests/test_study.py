@@ -22,7 +22,7 @@ from aegis.study.report import study_report
 from aegis.study.runner import StudyOptions, run_study
 from aegis.study.storage import default_storage, open_storage
 from aegis.study.studyfile import load_study
-from sweep_helpers import CHEETAH, _store_template, cheetah_dataset, mlflow_uri  # noqa: F401
+from sweep_helpers import CHEETAH, _store_template, alive, cheetah_dataset, mlflow_uri  # noqa: F401
 
 ROOT = Path(__file__).resolve().parent.parent
 pytestmark = pytest.mark.timeout(300)
@@ -219,9 +219,9 @@ def test_kill_9_of_the_runner_mid_trial_then_a_rerun_fails_the_stale_trial_and_c
     runner.wait(30)
     worker_pid = stored(mlflow_uri, "k9").trials[0].user_attrs["aegis_worker"]["pid"]
     deadline = time.monotonic() + 30
-    while _alive(worker_pid) and time.monotonic() < deadline:
+    while alive(worker_pid) and time.monotonic() < deadline:
         time.sleep(0.2)
-    assert not _alive(worker_pid)  # the worker died with its runner
+    assert not alive(worker_pid)  # the worker died with its runner
     assert stored(mlflow_uri, "k9").trials[0].state == TrialState.RUNNING  # stuck until a rerun
 
     result = run_study(load_study(path), StudyOptions(workers=1), live=False)
@@ -232,17 +232,6 @@ def test_kill_9_of_the_runner_mid_trial_then_a_rerun_fails_the_stale_trial_and_c
     client, runs, parents = trial_runs("k9")
     assert {r.info.status for r in runs} == {"FAILED", "FINISHED"}
     assert all(r.info.status != "RUNNING" for r in runs + parents)  # nothing left orphaned
-
-
-def _alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    try:
-        return Path(f"/proc/{pid}/stat").read_text().split(")")[-1].split()[0] != "Z"
-    except OSError:
-        return False
 
 
 def test_cli_bad_study_file_is_one_line_and_exit_2(tmp_path):
@@ -363,7 +352,7 @@ def test_sigterm_stops_the_workers_fails_their_trials_and_marks_runs_killed(
     study = stored(mlflow_uri, "sg")
     assert by_state(study) == {"FAIL": [0, 1]}
     pids = [t.user_attrs["aegis_worker"]["pid"] for t in study.trials]
-    assert not any(_alive(pid) for pid in pids)
+    assert not any(alive(pid) for pid in pids)
     _, runs, parents = trial_runs("sg")
     assert {r.info.status for r in runs} == {"KILLED"}
     assert {r.data.tags["aegis.trial_state"] for r in runs} == {"FAIL"}

@@ -29,7 +29,7 @@ from pathlib import Path
 from typing import Any
 
 from aegis.errors import ConfigError
-from aegis.launch.backend import Backend, JobState, JobStatus, WorkItem
+from aegis.launch.backend import Backend, JobState, WorkItem
 from aegis.launch.display import SweepDisplay, eta_seconds
 from aegis.launch.events import EventTail
 from aegis.launch.liveness import ProcessIdentity
@@ -429,21 +429,25 @@ class _Run:
                            (Outcome.FINISHED, Outcome.FAILED, Outcome.KILLED)}
                           | {"jobs/failed_attempts": float(self.failed_attempts)}, 0)
 
-    @contextlib.contextmanager
-    def _signals(self) -> Iterator[None]:
-        if threading.current_thread() is not threading.main_thread():
-            yield
-            return
+    def _signals(self):
+        return stop_signals(lambda signum: setattr(self, "signal", signum))
 
-        def handler(signum, frame):
-            self.signal = signum
 
-        old = {s: signal.signal(s, handler) for s in (signal.SIGINT, signal.SIGTERM)}
-        try:
-            yield
-        finally:
-            for s, h in old.items():
-                signal.signal(s, h)
+@contextlib.contextmanager
+def stop_signals(on_signal) -> Iterator[None]:
+    """While inside, SIGINT and SIGTERM call `on_signal(signum)` instead of stopping the process
+    (the caller's loop notices and shuts its workers down); the old handlers come back after.
+    Signals reach only the main thread, so elsewhere this does nothing."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    old = {s: signal.signal(s, lambda signum, frame: on_signal(signum))
+           for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        yield
+    finally:
+        for s, h in old.items():
+            signal.signal(s, h)
 
 
 @contextlib.contextmanager

@@ -42,12 +42,11 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from aegis.config import PRESETS, AegisConfig
+from aegis.config import AegisConfig
 from aegis.errors import ConfigError
-from aegis.tomlcheck import (canonical_task, checked, checked_config, read_toml, string_value, subtable,
-                             unknown_keys)
+from aegis.tomlcheck import (base_table, canonical_task, checked, checked_config, header, read_toml,
+                             subtable)
 
-NAME_PATTERN = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.-]*")
 # The fields every job name shows (conventions: HalfCheetahVel-a0.9-n8-s0).
 NAMED_FIELDS = ("task", "alpha", "penalty", "seed", "method")
 
@@ -118,20 +117,8 @@ def parse_sweep(data: dict[str, Any], path: Path) -> Sweep:
     def fail(message: str):
         raise SweepFileError(f"{path}: {message}")
 
-    unknown_keys(data, _TOP, "", fail)
-    name = data.get("name")
-    if name is None:
-        fail("missing key 'name'")
-    if not isinstance(name, str) or not NAME_PATTERN.fullmatch(name):
-        fail(f"'name' must be a string of letters, digits, '.', '_' or '-', got {name!r}")
-    experiment = string_value(data, "experiment", name, fail)
-    description = string_value(data, "description", "", fail)
-
-    base = dict(subtable(data, "base", fail, required=True))
-    preset = base.pop("preset", "paper")
-    if not isinstance(preset, str) or preset not in PRESETS:
-        fail(f"'base.preset' must be one of {', '.join(PRESETS)}, got {preset!r}")
-    checked_config(preset, base, fail, "[base]")
+    name, experiment, description = header(data, _TOP, fail)
+    preset, base, _ = base_table(data, fail)
 
     dimensions = []
     seen: dict[str, str] = {}

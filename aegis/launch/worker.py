@@ -48,6 +48,38 @@ def thread_env(threads: int) -> dict[str, str]:
     return {name: str(threads) for name in THREAD_VARS} if threads > 0 else {}
 
 
+def limit_threads(threads: int):
+    """Limit OpenMP/MKL/OpenBLAS and torch to `threads` (0: no limit); returns torch, which is
+    imported only here, after the limits: OpenMP reads them once, at load."""
+    os.environ.update(thread_env(threads))
+    import torch
+
+    if threads > 0:
+        torch.set_num_threads(threads)
+    return torch
+
+
+def redirect_output(log_path: Path) -> None:
+    """Send this process's stdout and stderr (file descriptors 1 and 2) to the end of `log_path`."""
+    log = open(log_path, "ab", buffering=0)
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os.dup2(log.fileno(), 1)
+    os.dup2(log.fileno(), 2)
+
+
+def start_worker_process() -> None:
+    """What every local worker does first: tracebacks on a segfault, and death with its launcher."""
+    import faulthandler
+
+    faulthandler.enable()  # a segfault leaves a Python traceback in job.log
+    parent = os.environ.get(PARENT_ENV)
+    if parent:
+        from aegis.launch.liveness import die_with_parent
+
+        die_with_parent(int(parent))
+
+
 def run_spec(spec_path: Path, started: float | None = None) -> dict[str, Any]:
     """Run the job of `spec_path` and write its result.json; returns the result."""
     started = time.perf_counter() if started is None else started
@@ -55,11 +87,7 @@ def run_spec(spec_path: Path, started: float | None = None) -> dict[str, Any]:
     job_dir = spec_path.parent
     spec = JobSpec.read(spec_path)
     lock = _lock_job_dir(job_dir)  # held until the result is written (or the process ends)
-    os.environ.update(thread_env(spec.threads))
-    import torch  # after the thread limits: OpenMP reads them once, at load
-
-    if spec.threads > 0:
-        torch.set_num_threads(spec.threads)
+    torch = limit_threads(spec.threads)
     from aegis.atomic import atomic_write
     from aegis.config import config_from_dict
     from aegis.launch.events import EventWriter
@@ -115,11 +143,7 @@ def read_result(path: Path, token: str) -> dict[str, Any] | None:
 def run_redirected(spec_path: str) -> dict[str, Any]:
     """Entry point for submitit (Slurm): output goes to the job's job.log like a local worker's."""
     started = time.perf_counter()
-    log = open(Path(spec_path).parent / "job.log", "ab", buffering=0)
-    sys.stdout.flush()
-    sys.stderr.flush()
-    os.dup2(log.fileno(), 1)
-    os.dup2(log.fileno(), 2)
+    redirect_output(Path(spec_path).parent / "job.log")
     _announce(JobSpec.read(Path(spec_path)), "(submitit)")
     return run_spec(Path(spec_path), started)
 
@@ -136,14 +160,7 @@ def main(argv: list[str] | None = None) -> int:
     if len(argv) != 1:
         print("usage: python -m aegis.launch.worker JOB_DIR/job.json", file=sys.stderr)
         return 2
-    import faulthandler
-
-    faulthandler.enable()  # a segfault leaves a Python traceback in job.log
-    parent = os.environ.get(PARENT_ENV)
-    if parent:
-        from aegis.launch.liveness import die_with_parent
-
-        die_with_parent(int(parent))
+    start_worker_process()
     spec = JobSpec.read(Path(argv[0]))
     _announce(spec)
     result = run_spec(Path(argv[0]), started)
@@ -159,7 +176,8 @@ def exit_now(code: int) -> None:
     os._exit(code)
 
 
-if __name__ == "__main__":
+def run_as_main(main) -> None:
+    """`main()`'s exit status (a traceback in the log for an exception), then `exit_now`."""
     try:
         status = main()
     except SystemExit as stop:
@@ -170,3 +188,7 @@ if __name__ == "__main__":
         traceback.print_exc()
         status = 1
     exit_now(status)
+
+
+if __name__ == "__main__":
+    run_as_main(main)

@@ -246,8 +246,8 @@ def study_report(target: str, storage: str | None = None, uri: str | None = None
     """Report on the study of a study file or a study name; logs the plots on its parent run."""
     import optuna
 
-    from aegis.study.runner import KIND_STUDY, STORAGE_TAG
-    from aegis.study.storage import default_storage, open_storage, redact
+    from aegis.study.runner import find_parent_runs
+    from aegis.study.storage import default_storage, journal_path, open_storage, redact
     from aegis.study.studyfile import load_study
     from aegis.tracking.store import find_experiment, tracking_uri
 
@@ -260,8 +260,6 @@ def study_report(target: str, storage: str | None = None, uri: str | None = None
     else:
         name = target
     storage_url = storage or default_storage(uri)
-    from aegis.study.storage import journal_path
-
     journal = journal_path(storage_url)
     if journal is not None and not journal.is_file():
         raise ConfigError(f"no Optuna journal at {journal} (give --storage, or run where the "
@@ -278,13 +276,9 @@ def study_report(target: str, storage: str | None = None, uri: str | None = None
     if log:
         client, experiment_id = find_experiment(uri, experiment or name)
         if experiment_id is not None:
-            from aegis.tracking import runs as R
             from aegis.tracking.tracker import with_lock_retries
 
-            runs = [r for r in R.search(client, experiment_id,
-                                        f"tags.\"aegis.kind\" = '{KIND_STUDY}' and "
-                                        f"tags.\"aegis.study\" = '{name}'")
-                    if r.data.tags.get(STORAGE_TAG) == redact(storage_url)]
+            runs = find_parent_runs(client, experiment_id, name, redact(storage_url))
             if runs:
                 report.parent_run_id = runs[0].info.run_id
                 for plot in report.plots:

@@ -18,7 +18,6 @@ from __future__ import annotations
 import contextlib
 import signal
 import sys
-import threading
 import time
 import uuid
 import warnings
@@ -30,7 +29,7 @@ from aegis.errors import ConfigError
 from aegis.launch.backend import Backend, JobState, WorkItem
 from aegis.launch.display import SweepDisplay, eta_seconds
 from aegis.launch.liveness import ProcessIdentity
-from aegis.study.objective import RUN_ATTR, STATE_TAG, STUDY_TAG, WORKER_ATTR
+from aegis.study.objective import RUN_ATTR, STUDY_TAG, WORKER_ATTR
 from aegis.study.studyfile import Study
 from aegis.tracking import runs as R
 from aegis.tracking.tracker import with_lock_retries
@@ -164,12 +163,16 @@ def fail_trial(optuna_study, trial, why: str) -> None:
     optuna_study.tell(trial.number, state=TrialState.FAIL)
 
 
+def find_parent_runs(client, experiment_id: str, name: str, storage_label: str) -> list:
+    """The parent runs of study `name` on the storage `storage_label` (redacted URL)."""
+    runs = R.search(client, experiment_id,
+                    f"tags.\"{R.KIND}\" = '{KIND_STUDY}' and tags.\"{STUDY_TAG}\" = '{name}'")
+    return [r for r in runs if r.data.tags.get(STORAGE_TAG) == storage_label]
+
+
 def parent_run(client, experiment_id: str, study: Study, storage_label: str) -> str:
     """The study's parent run: the one an earlier start made (resumed), else a new one."""
-    runs = list(R.search(client, experiment_id,
-                         f"tags.\"{R.KIND}\" = '{KIND_STUDY}' and tags.\"{STUDY_TAG}\" = "
-                         f"'{study.name}'"))
-    runs = [r for r in runs if r.data.tags.get(STORAGE_TAG) == storage_label]
+    runs = find_parent_runs(client, experiment_id, study.name, storage_label)
     if runs:
         run_id = runs[0].info.run_id
         with_lock_retries(lambda: client.update_run(run_id, status=R.RUNNING))
@@ -331,21 +334,10 @@ class _Watch:
         eta = eta_seconds(durations, elapsed, pending, self.opts.workers)
         self.display.update(len(finished), len(running), failed, eta)
 
-    @contextlib.contextmanager
     def signals(self):
-        if threading.current_thread() is not threading.main_thread():
-            yield
-            return
+        from aegis.launch.launcher import stop_signals
 
-        def handler(signum, frame):
-            self.signal = signum
-
-        old = {s: signal.signal(s, handler) for s in (signal.SIGINT, signal.SIGTERM)}
-        try:
-            yield
-        finally:
-            for s, h in old.items():
-                signal.signal(s, h)
+        return stop_signals(lambda signum: setattr(self, "signal", signum))
 
 
 def describe_trial(trial) -> str:

@@ -58,10 +58,10 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from aegis.config import PRESETS, AegisConfig
+from aegis.config import AegisConfig
 from aegis.errors import ConfigError
-from aegis.launch.sweepfile import NAME_PATTERN, SlurmOptions, slurm_options
-from aegis.tomlcheck import (checked, checked_config, read_toml, string_value, subtable,
+from aegis.launch.sweepfile import SlurmOptions, slurm_options
+from aegis.tomlcheck import (base_table, checked, checked_config, header, read_toml, subtable,
                              unknown_keys)
 
 KINDS = ("constrained", "multi")
@@ -219,20 +219,8 @@ def parse_study(data: dict[str, Any], path: Path) -> Study:
     def fail(message: str):
         raise StudyFileError(f"{path}: {message}")
 
-    unknown_keys(data, _TOP, "", fail)
-    name = data.get("name")
-    if name is None:
-        fail("missing key 'name'")
-    if not isinstance(name, str) or not NAME_PATTERN.fullmatch(name):
-        fail(f"'name' must be a string of letters, digits, '.', '_' or '-', got {name!r}")
-    experiment = string_value(data, "experiment", name, fail)
-    description = string_value(data, "description", "", fail)
-
-    base = dict(subtable(data, "base", fail, required=True))
-    preset = base.pop("preset", "paper")
-    if not isinstance(preset, str) or preset not in PRESETS:
-        fail(f"'base.preset' must be one of {', '.join(PRESETS)}, got {preset!r}")
-    base_cfg = checked_config(preset, base, fail, "[base]")
+    name, experiment, description = header(data, _TOP, fail)
+    preset, base, base_cfg = base_table(data, fail)
     from aegis.toy import is_toy
 
     if is_toy(base_cfg.task):

@@ -131,14 +131,10 @@ def run_worker(spec: WorkerSpec) -> dict:
 
 
 def run_spec(spec_path: Path) -> dict:
-    from aegis.launch.worker import thread_env
+    from aegis.launch.worker import limit_threads
 
     spec = WorkerSpec.read(spec_path)
-    os.environ.update(thread_env(spec.threads))
-    import torch  # after the thread limits: OpenMP reads them once, at load
-
-    if spec.threads > 0:
-        torch.set_num_threads(spec.threads)
+    limit_threads(spec.threads)
     result = run_worker(spec)
     from aegis.atomic import atomic_write
 
@@ -149,11 +145,9 @@ def run_spec(spec_path: Path) -> dict:
 
 def run_redirected(spec_path: str) -> dict:
     """Entry point for submitit (Slurm): output goes to the worker's job.log."""
-    log = open(Path(spec_path).parent / "job.log", "ab", buffering=0)
-    sys.stdout.flush()
-    sys.stderr.flush()
-    os.dup2(log.fileno(), 1)
-    os.dup2(log.fileno(), 2)
+    from aegis.launch.worker import redirect_output
+
+    redirect_output(Path(spec_path).parent / "job.log")
     return run_spec(Path(spec_path))
 
 
@@ -162,16 +156,9 @@ def main(argv: list[str] | None = None) -> int:
     if len(argv) != 1:
         print("usage: python -m aegis.study.worker WORKER_DIR/job.json", file=sys.stderr)
         return 2
-    import faulthandler
+    from aegis.launch.worker import start_worker_process
 
-    faulthandler.enable()
-    from aegis.launch.worker import PARENT_ENV
-
-    parent = os.environ.get(PARENT_ENV)
-    if parent:
-        from aegis.launch.liveness import die_with_parent
-
-        die_with_parent(int(parent))
+    start_worker_process()
     print(f"aegis study worker pid {os.getpid()}: {argv[0]}", flush=True)
     result = run_spec(Path(argv[0]))
     print(f"aegis study worker: done, {result['trials']}", flush=True)
@@ -179,15 +166,6 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    from aegis.launch.worker import exit_now
+    from aegis.launch.worker import run_as_main
 
-    try:
-        status = main()
-    except SystemExit as stop:
-        status = stop.code if isinstance(stop.code, int) else 1
-    except BaseException:
-        import traceback
-
-        traceback.print_exc()
-        status = 1
-    exit_now(status)
+    run_as_main(main)
