@@ -17,7 +17,9 @@ Every launch gets its own fresh MLflow store and job directories (identical jobs
 be skipped as FINISHED). Other processes on the machine make the numbers noisy: the load average
 is printed, and --repeats gives medians.
 
-    python benchmarks/sweep.py                 # ~5 minutes on 2 idle cores, far more if loaded
+    python benchmarks/sweep.py                 # ~5 minutes on 2 idle cores, far more if loaded:
+                                               # the naive variant alone once took 17 minutes
+                                               # (26x serial), which is the point it makes
     python benchmarks/sweep.py --repeats 3     # medians; the unlimited-thread variants run once
 """
 
