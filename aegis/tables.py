@@ -1,4 +1,5 @@
-"""The paper's Tables 4 and 5 (and Table 1's AEGIS/IDQL-Sauté rows) from a sweep's MLflow runs.
+"""The paper's Tables 4 and 5 (and Table 1's AEGIS/IDQL-Sauté rows) from a sweep's MLflow runs,
+and the same layout by `uniform_weights` for the uniform-weight control (no paper counterpart).
 
 Three pure steps, testable without MLflow:
     runs (JobRun) --build_table--> ResultTable (cells) --render_md / render_latex / render_csv--> text
@@ -24,7 +25,7 @@ from pathlib import Path
 from aegis.errors import ConfigError, DataError
 from aegis.tracking.store import tracking_uri
 
-BY_CHOICES = ("alpha", "penalty", "method")
+BY_CHOICES = ("alpha", "penalty", "method", "uniform_weights")
 DEFAULT_BUDGET = 2.0
 GAP = "—"
 NO_FEASIBLE = "n/f"
@@ -63,7 +64,8 @@ class JobRun:
         return self.tags.get("aegis.config_digest") or self.run_id
 
     def level(self, by: str) -> str:
-        """The run's column: its alpha or penalty written canonically, or its method."""
+        """The run's column: its alpha, penalty or uniform_weights written canonically, or its
+        method."""
         if by == "method":
             return self.tags.get("aegis.method") or self.params.get("method", "?")
         return canonical_number(self.params.get(by, "?"))
@@ -139,7 +141,8 @@ def metric_key(kind: str, budget: float) -> str:
 def level_label(by: str, level: str, latex: bool = False) -> str:
     if by == "method":
         return PAPER_METHOD.get(level, level)
-    symbol = {"alpha": r"$\alpha$" if latex else "α", "penalty": "$n$" if latex else "n"}[by]
+    symbol = {"alpha": r"$\alpha$" if latex else "α", "penalty": "$n$" if latex else "n",
+              "uniform_weights": "uniform"}[by]
     return f"{symbol}={level}"
 
 
@@ -178,6 +181,8 @@ def build_table(runs: Iterable[JobRun], by: str, budget: float = DEFAULT_BUDGET,
         raise DataError(f"no FINISHED job run logged {fr_key}; budgets logged: "
                         f"{', '.join(logged) or 'none'} (pick one with --budget)")
 
+    if paper_rows is not None and by not in PAPER_TABLE:
+        raise ConfigError(f"the paper has no table by {by}; drop --paper")
     paper_table = PAPER_TABLE[by] if paper_rows is not None else ""
     paper = _paper_values(paper_rows or (), paper_table, by)
     tasks = tuple(sorted({r.task for r in runs}, key=_task_order(paper_rows or ())))

@@ -271,6 +271,10 @@ def test_every_shipped_sweep_file_parses_and_is_named_for_its_file(path):
 
 def test_uniform_weight_control_pairs_the_same_job_with_and_without_weights():
     sweep = load_sweep(SWEEPS / "control-uniform-cpu.toml")
-    a, b = (j.config for j in sweep.jobs)
-    assert (a.uniform_weights, b.uniform_weights) == (False, True)
-    assert a.to_dict() | {"uniform_weights": True} == b.to_dict()
+    configs = [j.config for j in sweep.jobs]
+    assert len(configs) == 6
+    for seed in (0, 1, 2):
+        a, b = sorted((c for c in configs if c.seed == seed), key=lambda c: c.uniform_weights)
+        assert (a.uniform_weights, b.uniform_weights) == (False, True)
+        assert a.to_dict() | {"uniform_weights": True} == b.to_dict()
+        assert a.steps == 5000 and a.seed == seed

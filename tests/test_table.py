@@ -298,3 +298,19 @@ def test_bad_by_and_missing_store_are_one_line(tmp_path, monkeypatch, capsys):
     assert capsys.readouterr().err == (
         f"aegis table: error: cannot read the MLflow store sqlite:///{tmp_path / 'mlflow.db'}: "
         "(sqlite3.DatabaseError) file is not a database\n")
+
+
+def test_by_uniform_weights_puts_the_control_beside_aegis_and_has_no_paper_column():
+    def control(seed, uniform, fr, crr):
+        run = job(HC, 0.9, seed, fr, crr, digest=f"{seed}/{uniform}")
+        return JobRun(**{**run.__dict__, "params": {**run.params, "uniform_weights": str(uniform)}})
+
+    runs = [control(0, False, 1.0, 0.3), control(1, False, 0.8, 0.1),
+            control(0, True, 0.6, 0.2), control(1, True, 0.4, 0.4)]
+    table = build_table(runs, "uniform_weights")
+    assert table.levels == ("False", "True")
+    assert cell_texts(table, HC, "False") == ("0.90 ± 0.14 (2)", "0.20 ± 0.14 (2)")
+    assert cell_texts(table, HC, "True") == ("0.50 ± 0.14 (2)", "0.30 ± 0.14 (2)")
+    assert "uniform=True FR" in render_md(table)
+    with pytest.raises(ConfigError, match="^the paper has no table by uniform_weights; drop --paper$"):
+        build_table(runs, "uniform_weights", paper_rows=read_csv("paper_tables.csv"))

@@ -8,8 +8,10 @@ import sys
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
+    from aegis.tables import BY_CHOICES
+
     parser = subparsers.add_parser(
-        "table", help="FR/CRR table of a sweep's runs, by alpha, penalty or method",
+        "table", help="FR/CRR table of a sweep's runs, by alpha, penalty, method or uniform_weights",
         description="Read the job runs (tag aegis.kind=job) of an MLflow experiment and print "
                     "tasks as rows and the levels of --by as columns, FR and CRR at the initial "
                     "budget in each cell as mean ± std over seeds (seed count), plus the average "
@@ -18,8 +20,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                     "is n/f. The store is $MLFLOW_TRACKING_URI, else ./mlflow.db.")
     parser.add_argument("--experiment", required=True, metavar="NAME",
                         help="MLflow experiment (a sweep's experiment is its name by default)")
-    parser.add_argument("--by", required=True, choices=("alpha", "penalty", "method"),
-                        help="the columns: alpha (Table 4), penalty n (Table 5) or method (Table 1)")
+    parser.add_argument("--by", required=True, choices=BY_CHOICES,
+                        help="the columns: alpha (Table 4), penalty n (Table 5), method (Table 1) "
+                             "or uniform_weights (AEGIS's weights against the uniform-weight "
+                             "control; no --paper)")
     parser.add_argument("--format", default="md", choices=("md", "latex", "csv"),
                         help="md (default), latex (booktabs tabular) or csv (long format; "
                              "the notes go to stderr)")
