@@ -170,6 +170,8 @@ def build_table(runs: Iterable[JobRun], by: str, budget: float = DEFAULT_BUDGET,
     paper's values beside ours."""
     if by not in BY_CHOICES:
         raise ConfigError(f"--by must be one of {', '.join(BY_CHOICES)}, got '{by}'")
+    if paper_rows is not None and by not in PAPER_TABLE:
+        raise ConfigError(f"the paper has no table by {by}; drop --paper")
     runs = list(runs)
     if not runs:
         raise DataError("no job runs to tabulate")
@@ -181,8 +183,6 @@ def build_table(runs: Iterable[JobRun], by: str, budget: float = DEFAULT_BUDGET,
         raise DataError(f"no FINISHED job run logged {fr_key}; budgets logged: "
                         f"{', '.join(logged) or 'none'} (pick one with --budget)")
 
-    if paper_rows is not None and by not in PAPER_TABLE:
-        raise ConfigError(f"the paper has no table by {by}; drop --paper")
     paper_table = PAPER_TABLE[by] if paper_rows is not None else ""
     paper = _paper_values(paper_rows or (), paper_table, by)
     tasks = tuple(sorted({r.task for r in runs}, key=_task_order(paper_rows or ())))

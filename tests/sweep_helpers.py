@@ -3,6 +3,7 @@ made per session: creating MLflow's schema takes seconds) and a tiny synthetic H
 
 from __future__ import annotations
 
+import os
 import shutil
 import textwrap
 from pathlib import Path
@@ -15,8 +16,6 @@ CHEETAH = "OfflineHalfCheetahVelocityGymnasium-v1"
 
 def alive(pid: int) -> bool:
     """Whether `pid` runs; a zombie (ended, not reaped yet) counts as dead."""
-    import os
-
     try:
         os.kill(pid, 0)
     except ProcessLookupError:

@@ -28,6 +28,7 @@ from typing import Any
 from aegis.errors import ConfigError
 from aegis.launch.backend import Backend, JobState, WorkItem
 from aegis.launch.display import SweepDisplay, eta_seconds
+from aegis.launch.launcher import exclusive_dir, stop_signals
 from aegis.launch.liveness import ProcessIdentity
 from aegis.study.objective import RUN_ATTR, STUDY_TAG, WORKER_ATTR
 from aegis.study.studyfile import Study
@@ -187,7 +188,6 @@ def parent_run(client, experiment_id: str, study: Study, storage_label: str) -> 
 def run_study(study: Study, opts: StudyOptions, backend: Backend | None = None,
               live: bool | None = None, uri: str | None = None, console=None) -> StudyRun:
     """Run `study` until it holds `trials` finished trials (module docstring)."""
-    from aegis.launch.launcher import exclusive_dir
     from aegis.study.storage import default_storage, journal_path, open_storage, redact
     from aegis.study.worker import counts
     from aegis.tracking.store import ensure_experiment, open_store, tracking_uri
@@ -335,8 +335,6 @@ class _Watch:
         self.display.update(len(finished), len(running), failed, eta)
 
     def signals(self):
-        from aegis.launch.launcher import stop_signals
-
         return stop_signals(lambda signum: setattr(self, "signal", signum))
 
 
