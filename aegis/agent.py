@@ -31,7 +31,7 @@ from aegis.budget import budget_transition
 from aegis.config import AegisConfig
 from aegis.diffusion import ddpm_sample, noise_actions, vp_beta_schedule
 from aegis.networks import NoiseModel, StateActionValue, StateValue, polyak_update
-from aegis.selection import select_feasible_highest_reward, select_highest_reward
+from aegis.selection import select_highest_reward, selection_details
 
 
 @dataclass(frozen=True)
@@ -71,6 +71,21 @@ class Batch:
     cost: torch.Tensor
     next_obs: torch.Tensor
     terminal: torch.Tensor
+
+
+@dataclass(frozen=True)
+class Decision:
+    """The actions `AegisAgent.decide` took for E rows, and how (numpy arrays of E rows)."""
+
+    actions: np.ndarray
+    fallback: np.ndarray
+    """No candidate had Q_f <= delta: the smallest-Q_f one was taken (appendix D)."""
+    min_q_f: np.ndarray
+    """The smallest Q_f among the candidates (NaN for IDQL-Sauté)."""
+    disagree: np.ndarray
+    """Q_r's pick differs from the first feasible candidate (the policy's own sample)."""
+    v_f: np.ndarray
+    """V_f(s) of the row's state (NaN for IDQL-Sauté)."""
 
 
 class AegisAgent(nn.Module):
@@ -220,7 +235,12 @@ class AegisAgent(nn.Module):
 
     @torch.no_grad()
     def act(self, observations: np.ndarray, budgets: np.ndarray) -> np.ndarray:
-        """One action per row: N candidates from the EMA policy, then appendix D's choice.
+        """One action per row: N candidates from the EMA policy, then appendix D's choice."""
+        return self.decide(observations, budgets).actions
+
+    @torch.no_grad()
+    def decide(self, observations: np.ndarray, budgets: np.ndarray) -> Decision:
+        """`act` with what shows how each choice was made (the evaluator logs it).
 
         Every candidate of every row goes through each denoising step in one batched pass.
         """
@@ -234,13 +254,51 @@ class AegisAgent(nn.Module):
             cand = ddpm_sample(self.actor_ema, obs_n, code_n, self.spec.act_dim, self.schedule,
                                self.sample_generator).float()
         q_r = self.q_r(obs_n, code_n, cand).min(0).values.view(rows, n)
+        nan = np.full(rows, np.nan)
         if self.feasibility:
             q_f = self.q_f(obs_n, cand).mean(0).view(rows, n)
-            idx = select_feasible_highest_reward(q_r, q_f, delta)
+            choice = selection_details(q_r, q_f, delta)
+            idx = choice.index
+            details = dict(fallback=choice.fallback.cpu().numpy(), min_q_f=choice.min_q_f.cpu().numpy(),
+                           disagree=choice.disagree.cpu().numpy(), v_f=self.v_f(obs).cpu().numpy())
         else:
             idx = select_highest_reward(q_r)
+            details = dict(fallback=np.zeros(rows, bool), min_q_f=nan, disagree=np.zeros(rows, bool),
+                           v_f=nan)
         chosen = cand.view(rows, n, -1)[torch.arange(rows, device=self.device), idx]
-        return self.unnormalize_actions(chosen).cpu().numpy()
+        return Decision(actions=self.unnormalize_actions(chosen).cpu().numpy(), **details)
+
+    # ---- critics on raw data (calibration) ------------------------------------------------
+
+    @torch.no_grad()
+    def critic_q_f(self, observations: np.ndarray, actions: np.ndarray) -> np.ndarray:
+        """Q_f(s, a) as acting uses it (ensemble mean), for raw observations and actions."""
+        obs, act = self._raw(observations, actions)
+        return self.q_f(obs, act).mean(0).cpu().numpy()
+
+    @torch.no_grad()
+    def critic_q_r(self, observations: np.ndarray, budgets: np.ndarray, actions: np.ndarray) -> np.ndarray:
+        """Q_r(s, delta, a) as acting uses it (ensemble min), in the training reward's units."""
+        obs, act = self._raw(observations, actions)
+        code = self.budget_code(torch.as_tensor(budgets, dtype=torch.float32, device=self.device))
+        return self.q_r(obs, code, act).min(0).values.cpu().numpy()
+
+    @torch.no_grad()
+    def training_reward(self, observations: np.ndarray, rewards: np.ndarray, budgets: np.ndarray) -> np.ndarray:
+        """The reward Q_r is trained on: scaled, with eq. 10's penalty (Sauté's for the baseline)."""
+        reward = torch.as_tensor(rewards, dtype=torch.float32, device=self.device) * self.spec.reward_scale
+        delta = torch.as_tensor(budgets, dtype=torch.float32, device=self.device)
+        if not self.feasibility:
+            return losses.saute_reward(reward, delta, self.cfg.penalty).cpu().numpy()
+        obs, _ = self._raw(observations, None)
+        return losses.augmented_reward(reward, self.v_f(obs), delta, self.cfg.penalty).cpu().numpy()
+
+    def _raw(self, observations: np.ndarray, actions: np.ndarray | None):
+        obs = self.normalize_observations(torch.as_tensor(observations, dtype=torch.float32, device=self.device))
+        if actions is None:
+            return obs, None
+        act = self.normalize_actions(torch.as_tensor(actions, dtype=torch.float32, device=self.device))
+        return obs, act.clamp(-1.0, 1.0)
 
     # ---- checkpoints -----------------------------------------------------------------------
 

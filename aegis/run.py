@@ -90,8 +90,11 @@ class _Evaluation:
         self.report = None
         if data.task is not None:
             from aegis.evaluation import reward_return_range
+            from aegis.evaluation.calibration import calibration_episodes
 
             self.return_range = reward_return_range(data.dataset, cfg.gamma)
+            # The same episodes at every evaluation of every run, so curves compare like with like.
+            self.calibration_data = calibration_episodes(data.dataset, seed=0)
 
     def __call__(self, trainer: Trainer) -> dict[str, float]:
         if self.data.mdp is not None:
@@ -106,7 +109,18 @@ class _Evaluation:
         self.report = evaluate(trainer.agent, self.data.task, self.cfg.eval_budgets or None,
                                self.cfg.eval_episodes, self.cfg.gamma, self.cfg.seed,
                                self.return_range, progress=self.progress)
-        return {f"eval/{k}": v for k, v in self.report.metrics().items()}
+        return {**{f"eval/{k}": v for k, v in self.report.metrics().items()},
+                **{f"calib/{k}": v for k, v in self.calibrate(trainer.agent).items()}}
+
+    def calibrate(self, agent) -> dict[str, float]:
+        """Q_f - G_c and Q_r - G_r on dataset episodes (aegis.evaluation.calibration)."""
+        from aegis.evaluation.calibration import calibrate
+
+        result = calibrate(self.calibration_data, self.cfg.gamma,
+                           agent.critic_q_f if agent.feasibility else None, agent.critic_q_r,
+                           agent.training_reward, delta0=self.report.budgets[0],
+                           cap=agent.spec.budget_cap if self.data.cost_bound < float("inf") else None)
+        return result.metrics()
 
 
 def run_job(cfg: AegisConfig, out_dir: str | Path, tracker: Tracker | None = None,

@@ -8,7 +8,7 @@ from aegis.agent import AegisAgent, AgentSpec
 from aegis.config import make_config
 from aegis.diffusion import ddpm_sample, noise_actions, vp_beta_schedule
 from aegis.networks import NoiseModel
-from aegis.selection import select_feasible_highest_reward, select_highest_reward
+from aegis.selection import select_feasible_highest_reward, select_highest_reward, selection_details
 
 T = torch.tensor
 
@@ -49,6 +49,18 @@ def test_aegis_selection_prefers_feasible_reward_then_safety():
     assert select_feasible_highest_reward(q_r, q_f, delta).tolist() == [0, 0]
     assert select_feasible_highest_reward(q_r, q_f, T([3.0, 10.0])).tolist() == [1, 1]
     assert select_highest_reward(q_r).tolist() == [1, 1]
+
+
+def test_selection_details_name_the_fallback_and_q_r_changing_the_first_feasible_sample():
+    q_r = T([[5.0, 9.0, 1.0, 7.0], [5.0, 9.0, 1.0, 7.0], [1.0, 2.0, 3.0, 4.0]])
+    q_f = T([[1.0, 3.0, 0.5, 0.1], [4.0, 6.0, 5.0, 7.0], [0.0, 9.0, 9.0, 9.0]])
+    d = selection_details(q_r, q_f, T([2.0, 2.0, 2.0]))
+    # Row 0: feasible 0, 2, 3; Q_r picks 3, not the first feasible (0). Row 1: nothing feasible,
+    # smallest Q_f is candidate 0. Row 2: only candidate 0 is feasible, and Q_r picks it.
+    assert d.index.tolist() == [3, 0, 0]
+    assert d.fallback.tolist() == [False, True, False]
+    assert d.disagree.tolist() == [True, False, False]
+    assert d.min_q_f.tolist() == pytest.approx([0.1, 4.0, 0.0])
 
 
 def _spec():

@@ -248,3 +248,58 @@ def test_hopper_early_termination_and_common_initial_states(capsys):
     again = evaluate(Zero(), "HopperVel", [1.0], episodes=2, gamma=0.99, seed=0, return_range=None)
     np.testing.assert_array_equal(again.results.reward_return, res.reward_return[:2])
     assert "evaluating" in capsys.readouterr().out
+
+
+# ---- decision diagnostics ----------------------------------------------------------------------
+
+
+class ScriptedDecider:
+    """Reports a fallback (no candidate within the budget) while delta_t < 1.9 and Q_r's pick
+    differing from the first feasible sample on odd steps; V_f(s) = 0.3 + step."""
+
+    def __init__(self):
+        self.t = 0
+
+    def decide(self, observations, budgets):
+        from aegis.agent import Decision
+
+        n = len(observations)
+        decision = Decision(actions=np.zeros((n, 1)), fallback=budgets < 1.9,
+                            min_q_f=np.full(n, 1.9), disagree=np.full(n, self.t % 2 == 1) & (budgets >= 1.9),
+                            v_f=0.3 + observations[:, 0])
+        self.t += 1
+        return decision
+
+    def act(self, observations, budgets):
+        raise AssertionError("the evaluator must call decide when a policy has it")
+
+
+def test_fallback_rate_first_in_budget_step_and_v_f_on_a_scripted_decider():
+    # No costs, gamma 0.5: delta doubles each step up to the cap 2. From 0.6: 0.6 1.2 2 2 ...,
+    # so the fallback fires at t = 0, 1 (2 of 10 decisions) and stops at t = 2. From 1.0: only
+    # t = 0. Episodes: 10, 2 and 5 steps (17 decisions per budget).
+    report = run([0.6, 1.0], policy=ScriptedDecider(), env_factory=scripted(cost_steps=()))
+    res = report.results
+    np.testing.assert_array_equal(res.fallback_decisions, [2, 2, 2, 1, 1, 1])
+    # the 2-step episode from 0.6 ends before its budget admits a candidate: -1
+    np.testing.assert_array_equal(res.first_in_budget_step, [2, -1, 2, 1, 1, 1])
+    np.testing.assert_allclose(res.v_f_initial, 0.3)
+    s06, s10 = report.summary(0.6), report.summary(1.0)
+    assert s06.fallback_rate == pytest.approx(6 / 17) and s10.fallback_rate == pytest.approx(3 / 17)
+    assert s06.first_in_budget_step == 2.0 and s10.v_f_initial == pytest.approx(0.3)
+    # disagreements on odd steps once in budget: t = 3, 5, 7, 9 (10 steps), 3 (5 steps), none (2)
+    assert s06.disagree_rate == pytest.approx(5 / 17)
+    m = report.metrics()
+    assert m["fallback_rate/0.6"] == pytest.approx(6 / 17) and "v_f_initial/1.0" in m
+    row = report.to_rows()[0]
+    assert row["fallback_decisions"] == 2 and row["first_in_budget_step"] == 2
+
+
+def test_an_episode_never_in_budget_counts_its_length_and_plain_policies_report_nothing():
+    report = run([0.2], policy=ScriptedDecider(), env_factory=scripted(cost_steps=(0, 1, 2, 3, 4, 5, 6, 7, 8, 9)))
+    np.testing.assert_array_equal(report.results.first_in_budget_step, [-1, -1, -1])
+    assert report.summary(0.2).first_in_budget_step == pytest.approx(17 / 3)
+    assert report.summary(0.2).fallback_rate == 1.0
+    plain = run([0.6])
+    assert plain.summary(0.6).fallback_rate is None and "fallback_rate/0.6" not in plain.metrics()
+    assert plain.to_rows()[0]["fallback_decisions"] is None

@@ -58,6 +58,16 @@ class EpisodeResults:
     """delta after the last step."""
     first_violation: np.ndarray
     """The first t with delta_t < 0, or -1."""
+    fallback_decisions: np.ndarray
+    """Decisions at which no candidate had Q_f <= delta_t, so appendix D's fallback took the
+    smallest Q_f whatever its reward (NaN: the policy does not report its decisions)."""
+    disagree_decisions: np.ndarray
+    """Decisions at which the highest-Q_r feasible candidate was not the first feasible one."""
+    first_in_budget_step: np.ndarray
+    """The first t at which delta_t >= the smallest candidate Q_f (the fallback stops), -1 if
+    never, NaN if not reported."""
+    v_f_initial: np.ndarray
+    """V_f(s_0), the feasibility value of the initial state (NaN if not reported)."""
 
     def select(self, mask: np.ndarray) -> EpisodeResults:
         return EpisodeResults(**{f.name: getattr(self, f.name)[mask] for f in fields(self)})
@@ -77,6 +87,15 @@ class BudgetSummary:
     cost_return_undiscounted: float
     normalized_reward: float | None
     episode_length: float
+    fallback_rate: float | None = None
+    """Share of all decisions that fell back (None when the policy does not report them)."""
+    disagree_rate: float | None = None
+    """Share of all decisions where Q_r's ranking changed the policy's first feasible sample."""
+    first_in_budget_step: float | None = None
+    """Mean over episodes of the first step with a candidate within the budget (an episode
+    that never had one counts its length)."""
+    v_f_initial: float | None = None
+    """Mean V_f(s_0) over episodes, to read against delta_0."""
 
 
 @dataclass(frozen=True, eq=False)
@@ -122,7 +141,7 @@ class EvaluationReport:
             cost_return=float(np.mean(ep.cost_return)),
             cost_return_undiscounted=float(np.mean(ep.cost_return_undiscounted)),
             normalized_reward=None if dsrl is None else float(np.mean(dsrl)),
-            episode_length=float(np.mean(ep.length)))
+            episode_length=float(np.mean(ep.length)), **_decision_summary(ep))
 
     def summaries(self) -> list[BudgetSummary]:
         return [self.summary(b) for b in self.budgets]
@@ -157,6 +176,10 @@ class EvaluationReport:
                 "cost_return_undiscounted": float(res.cost_return_undiscounted[i]),
                 "min_budget": float(res.min_budget[i]), "final_budget": float(res.final_budget[i]),
                 "first_violation": int(res.first_violation[i]),
+                "fallback_decisions": _cell(res.fallback_decisions[i]),
+                "disagree_decisions": _cell(res.disagree_decisions[i]),
+                "first_in_budget_step": _cell(res.first_in_budget_step[i]),
+                "v_f_initial": None if np.isnan(res.v_f_initial[i]) else float(res.v_f_initial[i]),
             }
             rows.append(row)
         return rows
@@ -174,6 +197,21 @@ class EvaluationReport:
         path.parent.mkdir(parents=True, exist_ok=True)
         atomic_write(path, lambda tmp: tmp.write_text(buf.getvalue()))
         return path
+
+
+def _cell(value: float) -> int | None:
+    return None if np.isnan(value) else int(value)
+
+
+def _decision_summary(ep: EpisodeResults) -> dict[str, float | None]:
+    if np.isnan(ep.fallback_decisions).any():
+        return {}
+    decisions = max(int(ep.length.sum()), 1)
+    first = np.where(ep.first_in_budget_step < 0, ep.length, ep.first_in_budget_step)
+    return {"fallback_rate": float(ep.fallback_decisions.sum() / decisions),
+            "disagree_rate": float(ep.disagree_decisions.sum() / decisions),
+            "first_in_budget_step": float(np.mean(first)),
+            "v_f_initial": None if np.isnan(ep.v_f_initial).all() else float(np.nanmean(ep.v_f_initial))}
 
 
 def reward_return_range(dataset, gamma: float) -> tuple[float, float]:

@@ -70,6 +70,8 @@ def _run(policy: Policy, envs: list[gym.Env], spec: TaskSpec, delta0: np.ndarray
     obs = np.stack([np.asarray(env.reset(seed=seed + i % episodes)[0], dtype=np.float32).ravel()
                     for i, env in enumerate(envs)])
     delta = delta0.astype(np.float64).copy()
+    decide = getattr(policy, "decide", None)  # an agent that reports how it chose (AegisAgent)
+    log = _DecisionLog(n, known=decide is not None)
     r = {k: np.zeros(n) for k in ("reward", "reward_und", "cost", "cost_und")}
     discount = np.ones(n)
     min_budget = delta.copy()
@@ -82,8 +84,13 @@ def _run(policy: Policy, envs: list[gym.Env], spec: TaskSpec, delta0: np.ndarray
             live = np.flatnonzero(alive)
             if len(live) == 0:
                 break
-            actions = _check_actions(policy.act(obs[live], delta[live].astype(np.float32)),
-                                     len(live), space)
+            if decide is not None:
+                decision = decide(obs[live], delta[live].astype(np.float32))
+                log.record(t, live, decision)
+                actions = decision.actions
+            else:
+                actions = policy.act(obs[live], delta[live].astype(np.float32))
+            actions = _check_actions(actions, len(live), space)
             rewards, costs, done = np.empty(len(live)), np.empty(len(live)), np.empty(len(live), bool)
             for j, i in enumerate(live):
                 o, rewards[j], term, trunc, info = envs[i].step(actions[j])
@@ -108,7 +115,7 @@ def _run(policy: Policy, envs: list[gym.Env], spec: TaskSpec, delta0: np.ndarray
         env_seed=seed + np.arange(n) % episodes, feasible=min_budget >= 0, length=length,
         terminated=terminated, reward_return=r["reward"], reward_return_undiscounted=r["reward_und"],
         cost_return=r["cost"], cost_return_undiscounted=r["cost_und"], min_budget=min_budget,
-        final_budget=delta, first_violation=first_violation)
+        final_budget=delta, first_violation=first_violation, **log.results())
 
 
 def _check_inputs(spec: TaskSpec, budgets: Sequence[float] | None, episodes: int, gamma: float,
@@ -140,6 +147,31 @@ def _check_actions(actions, n: int, space: gym.spaces.Box) -> np.ndarray:
     # MuJoCo clamps controls to their range anyway; clipping here makes the control cost in
     # the reward count the applied action.
     return np.clip(actions, space.low.ravel(), space.high.ravel()).reshape((n, *space.shape))
+
+
+class _DecisionLog:
+    """Per episode: how many decisions fell back (no candidate within the budget) or were
+    changed by Q_r's ranking, the first step whose budget admitted a candidate, and V_f at the
+    initial state. NaN throughout for a policy that does not report its decisions."""
+
+    def __init__(self, n: int, known: bool):
+        fill = 0.0 if known else np.nan
+        self.fallback, self.disagree = np.full(n, fill), np.full(n, fill)
+        self.first_in_budget = np.full(n, -1.0 if known else np.nan)
+        self.v_f_initial = np.full(n, np.nan)
+
+    def record(self, t: int, live: np.ndarray, decision) -> None:
+        fallback = np.asarray(decision.fallback, dtype=bool)
+        self.fallback[live] += fallback
+        self.disagree[live] += np.asarray(decision.disagree, dtype=bool)
+        first = live[~fallback & (self.first_in_budget[live] < 0)]
+        self.first_in_budget[first] = t
+        if t == 0:
+            self.v_f_initial[live] = np.asarray(decision.v_f, dtype=np.float64)
+
+    def results(self) -> dict[str, np.ndarray]:
+        return {"fallback_decisions": self.fallback, "disagree_decisions": self.disagree,
+                "first_in_budget_step": self.first_in_budget, "v_f_initial": self.v_f_initial}
 
 
 class _progress_bar:
