@@ -565,9 +565,9 @@ def _quote(value: str, what: str) -> str:
     return f"'{value}'"
 
 
-def read_job_runs(experiment: str, sweep: str = "", uri: str | None = None) -> list[JobRun]:
-    """The job runs (tag aegis.kind=job) of an experiment, optionally of one sweep."""
-    client, uri = open_client(uri)
+def search_job_runs(client, uri: str, experiment: str, sweep: str = "") -> list:
+    """The MLflow runs tagged aegis.kind=job of an experiment, optionally of one sweep; none is a
+    DataError naming the experiment (and the sweeps there)."""
     exp = find_experiment(client, experiment, uri)
     filt = "tags.`aegis.kind` = 'job'"
     if sweep:
@@ -580,6 +580,17 @@ def read_job_runs(experiment: str, sweep: str = "", uri: str | None = None) -> l
             raise DataError(f"experiment '{experiment}' has no job runs of sweep '{sweep}'; "
                             f"sweeps there: {', '.join(sweeps) or 'none'}")
         raise DataError(f"experiment '{experiment}' has no job runs (runs tagged aegis.kind=job)")
-    return [JobRun(r.info.run_id, r.info.run_name or r.info.run_id, r.info.status,
-                   r.info.start_time or 0, dict(r.data.params), dict(r.data.tags),
-                   dict(r.data.metrics)) for r in runs]
+    return runs
+
+
+def job_run(run) -> JobRun:
+    """A JobRun of an MLflow run, with each metric's latest value."""
+    return JobRun(run.info.run_id, run.info.run_name or run.info.run_id, run.info.status,
+                  run.info.start_time or 0, dict(run.data.params), dict(run.data.tags),
+                  dict(run.data.metrics))
+
+
+def read_job_runs(experiment: str, sweep: str = "", uri: str | None = None) -> list[JobRun]:
+    """The job runs (tag aegis.kind=job) of an experiment, optionally of one sweep."""
+    client, uri = open_client(uri)
+    return [job_run(r) for r in search_job_runs(client, uri, experiment, sweep)]

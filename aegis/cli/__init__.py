@@ -13,7 +13,8 @@ import sys
 from aegis.errors import AegisError, NonFiniteLossError
 
 # Module names under aegis.cli, in the order `aegis --help` lists them.
-COMMANDS: tuple[str, ...] = ("train", "evaluate", "data", "oracle", "sweep", "study", "table", "ui")
+COMMANDS: tuple[str, ...] = ("train", "evaluate", "data", "oracle", "sweep", "study", "table",
+                             "curves", "ui")
 
 
 class OneLineParser(argparse.ArgumentParser):

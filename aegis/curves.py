@@ -1,0 +1,389 @@
+"""Learning curves of a sweep's job runs from MLflow: per config (its seeds pooled) and per
+evaluation step, the mean over seeds with a 95% interval.
+
+Pure steps, testable without MLflow:
+    runs (CurveRun) --group_runs--> Group --build_curves--> Curves (points)
+        --render_csv / render_md / plot_curves--> CSV, markdown, PNG
+and two parts that talk to MLflow: `read_curve_runs` (runs with each metric's full history) and
+`log_on_parent` (the files as artifacts of the sweep's parent run).
+
+A group is every run whose params are equal once the seed is dropped; a config digest apart from
+the seed. The interval at one step is over the seeds' values there: with 3 or more, scipy's
+percentile bootstrap of their mean (fixed random_state, so a rerun gives the same numbers); with 2,
+their min and max; with 1, none. A NaN value (CRR with no feasible episode) is left out and n
+counts the values that entered the mean. RUNNING runs count too, flagged, so a sweep can be watched
+while it runs.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import math
+import statistics
+from collections import Counter, defaultdict
+from collections.abc import Iterable, Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from aegis.errors import ConfigError, DataError
+from aegis.tables import (GAP, JobRun, _number_or_text, _quote, canonical_number,
+                          find_experiment, job_run, metric_key, open_client, search_all_runs,
+                          search_job_runs)
+from aegis.tracking.runs import FINISHED, KIND, PARENT, RUNNING, SWEEP
+
+EVAL_METRICS = ("eval/fr", "eval/crr", "eval/cost_return_undiscounted", "eval/fallback_rate",
+                "eval/v_f_initial")
+"""Logged per initial budget, as `<name>/<delta0>`."""
+CALIB_METRICS = ("calib/q_f_gap_mean", "calib/q_f_gap_p90", "calib/q_r_gap_mean",
+                 "calib/q_r_gap_p90")
+"""Logged without a budget."""
+METRICS = EVAL_METRICS + CALIB_METRICS
+DEFAULT_BUDGET = 2.0
+CONFIDENCE = 0.95
+BOOTSTRAP_SEED = 0
+# The letters of the job names (HalfCheetahVel-a0.9-n8-s0), so labels read like the run names.
+SHORT_PARAM = {"alpha": "a", "penalty": "n"}
+ARTIFACT_DIR = "curves"
+
+
+@dataclass(frozen=True)
+class CurveRun(JobRun):
+    """A job run with the history of each metric it logged (`metrics` holds the latest values)."""
+
+    history: Mapping[str, Sequence[tuple[int, float]]] = field(default_factory=dict)
+    """Metric key -> (step, value) in the order logged; a step logged twice (a resumed job
+    re-evaluating its last step) keeps its later value."""
+
+
+@dataclass(frozen=True)
+class Group:
+    """The runs of one config, one per seed."""
+
+    label: str
+    task: str
+    params: tuple[tuple[str, str], ...]
+    """The config minus the seed: (param, canonical value), sorted."""
+    runs: tuple[CurveRun, ...]
+
+    @property
+    def running(self) -> tuple[CurveRun, ...]:
+        return tuple(r for r in self.runs if r.status == RUNNING)
+
+
+@dataclass(frozen=True)
+class Point:
+    """One CSV row: a group's mean over seeds of one metric at one step."""
+
+    group: str
+    metric: str
+    """The metric's key as logged: eval/fr/2.0, calib/q_f_gap_mean."""
+    step: int
+    mean: float | None
+    """None when no seed has a finite value at this step (n = 0)."""
+    low: float | None
+    high: float | None
+    """The interval; None with fewer than 2 values."""
+    n: int
+
+
+@dataclass(frozen=True)
+class Curves:
+    budget: float
+    metrics: tuple[str, ...]
+    """The keys that have at least one point, in METRICS order."""
+    groups: tuple[Group, ...]
+    points: tuple[Point, ...]
+    notes: tuple[str, ...] = ()
+    warnings: tuple[str, ...] = ()
+    title: str = ""
+
+    def curve(self, group: str, metric: str) -> list[Point]:
+        return [p for p in self.points if p.group == group and p.metric == metric]
+
+
+# ---- runs -> points -----------------------------------------------------------------------------
+
+def metric_keys(names: Sequence[str], budget: float = DEFAULT_BUDGET) -> dict[str, str]:
+    """name -> logged key: `eval/fr` -> `eval/fr/2.0`, a calib/ name unchanged."""
+    keys = {}
+    for name in names:
+        if name in EVAL_METRICS:
+            keys[name] = metric_key(name.removeprefix("eval/"), budget)
+        elif name in CALIB_METRICS:
+            keys[name] = name
+        else:
+            raise ConfigError(f"unknown metric '{name}'; metrics: {', '.join(METRICS)}")
+    return keys
+
+
+def group_runs(runs: Iterable[CurveRun]) -> tuple[list[Group], list[str]]:
+    """(groups, warnings): runs whose params are equal apart from the seed, one run per seed
+    (a FINISHED run over a RUNNING one, then the latest; two FINISHED ones are a warning)."""
+    by_seed: dict[tuple, dict[str, list[CurveRun]]] = defaultdict(lambda: defaultdict(list))
+    for r in runs:
+        by_seed[_config(r)][r.seed].append(r)
+    warnings, grouped = [], {}
+    for config, seeds in by_seed.items():
+        chosen = []
+        for seed, same in seeds.items():
+            pick = max(same, key=lambda r: (r.status == FINISHED, r.start_time))
+            done = [r for r in same if r.status == FINISHED]
+            if len(done) > 1:
+                warnings.append(f"{len(done)} FINISHED runs of one job ({pick.task}, seed {seed}): "
+                                + ", ".join(r.run_id for r in done)
+                                + f"; counted once (latest, {pick.run_id})")
+            chosen.append(pick)
+        grouped[config] = sorted(chosen, key=lambda r: _number_or_text(r.seed))
+    varying = _varying(list(grouped))
+    groups = [Group(_label(rs[0].task, dict(config), varying), rs[0].task, config, tuple(rs))
+              for config, rs in grouped.items()]
+    groups.sort(key=lambda g: (g.task, [_number_or_text(dict(g.params).get(k, ""))
+                                        for k in varying]))
+    return groups, warnings
+
+
+def _config(run: CurveRun) -> tuple[tuple[str, str], ...]:
+    return tuple(sorted((k, canonical_number(v)) for k, v in run.params.items() if k != "seed"))
+
+
+def _varying(configs: Sequence[tuple[tuple[str, str], ...]]) -> list[str]:
+    """The params (other than the task, which the label names anyway) that differ across groups."""
+    keys = sorted({k for c in configs for k, _ in c} - {"task"})
+    return [k for k in keys if len({dict(c).get(k, "") for c in configs}) > 1]
+
+
+def _label(task: str, params: Mapping[str, str], varying: Sequence[str]) -> str:
+    parts = [task] + [f"{SHORT_PARAM.get(k, k)}={params.get(k, GAP)}" for k in varying]
+    return " ".join(parts)
+
+
+def seed_interval(values: Sequence[float]) -> tuple[float | None, float | None]:
+    """The 95% interval of the mean of `values` (module docstring)."""
+    if len(values) < 2:
+        return None, None
+    if len(values) == 2:
+        return min(values), max(values)
+    import numpy as np
+    from scipy.stats import bootstrap
+
+    result = bootstrap((np.asarray(values, dtype=float),), np.mean, confidence_level=CONFIDENCE,
+                       method="percentile", random_state=BOOTSTRAP_SEED)
+    return float(result.confidence_interval.low), float(result.confidence_interval.high)
+
+
+def build_curves(runs: Iterable[CurveRun], names: Sequence[str] = METRICS,
+                 budget: float = DEFAULT_BUDGET, required: bool = False,
+                 title: str = "") -> Curves:
+    """Points per group, metric and step. A metric no run logged is left out; with `required`
+    (metrics the user named) that is a DataError."""
+    runs = list(runs)
+    if not runs:
+        raise DataError("no job runs to draw")
+    keys = metric_keys(names, budget)
+    groups, warnings = group_runs(runs)
+    points: list[Point] = []
+    for group in groups:
+        for key in keys.values():
+            per_seed = [_by_step(r.history[key]) for r in group.runs if r.history.get(key)]
+            for step in sorted({s for h in per_seed for s in h}):
+                values = [h[step] for h in per_seed if step in h and math.isfinite(h[step])]
+                low, high = seed_interval(values)
+                mean = statistics.fmean(values) if values else None
+                points.append(Point(group.label, key, step, mean, low, high, len(values)))
+    present = tuple(k for k in keys.values() if any(p.metric == k for p in points))
+    absent = [k for k in keys.values() if k not in present]
+    if not present or (required and absent):
+        which = "any of " if not present and len(absent) > 1 else ""
+        raise DataError(f"no {_counted(runs)} job run logged {which}{', '.join(absent)}"
+                        + _budgets_logged(runs, absent))
+    notes = []
+    if absent:
+        notes.append(f"not logged by any run (left out): {', '.join(absent)}")
+    running = [r.name for g in groups for r in g.running]
+    if running:
+        notes.append(f"RUNNING, so partial: {', '.join(running)}")
+    return Curves(float(budget), present, tuple(groups), tuple(points), tuple(notes),
+                  tuple(warnings), title)
+
+
+def _by_step(history: Sequence[tuple[int, float]]) -> dict[int, float]:
+    return {int(step): float(value) for step, value in history}
+
+
+def _counted(runs: Sequence[CurveRun]) -> str:
+    return "FINISHED or RUNNING" if any(r.status == RUNNING for r in runs) else "FINISHED"
+
+
+def _budgets_logged(runs: Sequence[CurveRun], absent: Sequence[str]) -> str:
+    """'; budgets logged: 4.0 (pick one with --budget)' when an absent eval metric exists at
+    another budget, since a wrong --budget is the likely cause."""
+    prefixes = tuple({a.rsplit("/", 1)[0] + "/" for a in absent if a.startswith("eval/")})
+    budgets = sorted({k.rsplit("/", 1)[1] for r in runs for k in r.metrics
+                      if prefixes and k.startswith(prefixes)}, key=_number_or_text)
+    return f"; budgets logged: {', '.join(budgets)} (pick one with --budget)" if budgets else ""
+
+
+# ---- points -> CSV, markdown, PNG ---------------------------------------------------------------
+
+def render_csv(curves: Curves) -> str:
+    """group, metric, step, mean, low, high, n; empty cells where a value does not exist."""
+    buf = io.StringIO()
+    w = csv.writer(buf, lineterminator="\n")
+    w.writerow(["group", "metric", "step", "mean", "low", "high", "n"])
+    for p in curves.points:
+        w.writerow([p.group, p.metric, p.step, _num(p.mean), _num(p.low), _num(p.high), p.n])
+    return buf.getvalue()
+
+
+def _num(x: float | None) -> str:
+    return "" if x is None else repr(float(x))
+
+
+def format_point(point: Point | None) -> str:
+    """`0.95 [0.90, 1.00] (3)`; one seed has no interval: `0.95 (1)`."""
+    if point is None or point.mean is None:
+        return GAP
+    if point.low is None:
+        return f"{point.mean:.2f} ({point.n})"
+    return f"{point.mean:.2f} [{point.low:.2f}, {point.high:.2f}] ({point.n})"
+
+
+def render_md(curves: Curves) -> str:
+    """One row per group at its last step; a metric whose last step is earlier says so (@step)."""
+    header = ["group", "seeds", "step", *curves.metrics]
+    rows = []
+    for g in curves.groups:
+        last = {k: c[-1] for k in curves.metrics if (c := curves.curve(g.label, k))}
+        step = max((p.step for p in last.values()), default=0)
+        cells = []
+        for k in curves.metrics:
+            p = last.get(k)
+            text = format_point(p)
+            cells.append(text + (f" @{p.step}" if p is not None and p.step != step else ""))
+        seeds = str(len(g.runs)) + (f" ({len(g.running)} running)" if g.running else "")
+        rows.append([g.label, seeds, str(step), *cells])
+    widths = [max(len(r[i]) for r in [header] + rows) for i in range(len(header))]
+
+    def line(cells):
+        return "| " + " | ".join(c.ljust(w) for c, w in zip(cells, widths)) + " |"
+
+    out = [curves.title, ""] if curves.title else []
+    out += [line(header), "|" + "|".join("-" * (w + 2) for w in widths) + "|"]
+    out += [line(r) for r in rows]
+    out += ["", f"Mean over seeds at each group's last evaluation step, {CONFIDENCE:.0%} interval "
+                "in brackets (bootstrap over seeds for 3 or more, min-max for 2), seed count in "
+                "parentheses."]
+    out += [f"- {n}" for n in curves.notes]
+    if curves.warnings:
+        out += ["", "Warnings:"] + [f"- {w}" for w in curves.warnings]
+    return "\n".join(out) + "\n"
+
+
+def plot_title(key: str, budget: float) -> str:
+    if key.startswith("eval/"):
+        return f"{key.rsplit('/', 1)[0]} at δ0 = {float(budget)!r}"
+    return f"{key} (no budget)"
+
+
+def plot_curves(curves: Curves, path: str | Path) -> Path:
+    """PNG: one panel per metric, step on x, one line per group with its interval shaded;
+    RUNNING groups dashed."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from aegis.atomic import atomic_write
+
+    n = len(curves.metrics)
+    cols = min(3, n)
+    rows = math.ceil(n / cols)
+    fig, axes = plt.subplots(rows, cols, figsize=(4.3 * cols + 2.5, 3.2 * rows), squeeze=False,
+                             layout="constrained")
+    colors = plt.get_cmap("tab10" if len(curves.groups) <= 10 else "tab20").colors
+    for ax, key in zip(axes.flat, curves.metrics):
+        for i, g in enumerate(curves.groups):
+            pts = curves.curve(g.label, key)
+            if not pts:
+                continue
+            color = colors[i % len(colors)]
+            steps = [p.step for p in pts]
+            nan = math.nan
+            ax.plot(steps, [nan if p.mean is None else p.mean for p in pts], color=color,
+                    linestyle="--" if g.running else "-", marker="." if len(pts) < 30 else None)
+            ax.fill_between(steps, [nan if p.low is None else p.low for p in pts],
+                            [nan if p.high is None else p.high for p in pts], color=color,
+                            alpha=0.2, linewidth=0)
+        ax.set_title(plot_title(key, curves.budget), fontsize="medium")
+        ax.set_xlabel("training step")
+    for ax in list(axes.flat)[n:]:
+        ax.set_axis_off()
+    handles = [plt.Line2D([], [], color=colors[i % len(colors)],
+                          linestyle="--" if g.running else "-",
+                          label=g.label + (" (running)" if g.running else ""))
+               for i, g in enumerate(curves.groups)]
+    fig.legend(handles=handles, loc="outside right upper", fontsize="small")
+    if curves.title:
+        fig.suptitle(curves.title)
+    path = Path(path)
+    atomic_write(path, lambda tmp: fig.savefig(tmp, format="png", dpi=110))
+    plt.close(fig)
+    return path
+
+
+# ---- MLflow ------------------------------------------------------------------------------------
+
+def read_curve_runs(experiment: str, keys: Iterable[str], sweep: str = "",
+                    finished_only: bool = False, uri: str | None = None) -> list[CurveRun]:
+    """The FINISHED (and, unless `finished_only`, RUNNING) job runs of an experiment, with the
+    history of each of `keys` they logged."""
+    client, uri = open_client(uri)
+    runs = search_job_runs(client, uri, experiment, sweep)
+    statuses = (FINISHED,) if finished_only else (FINISHED, RUNNING)
+    kept = [r for r in runs if r.info.status in statuses]
+    if not kept:
+        counts = Counter(r.info.status for r in runs)
+        raise DataError(f"experiment '{experiment}' has no {' or '.join(statuses)} job runs ("
+                        + ", ".join(f"{n} {s}" for s, n in sorted(counts.items())) + ")")
+    keys = list(keys)
+    out = []
+    for r in kept:
+        job = job_run(r)
+        # Only keys the run logged: a missing one would be a round trip for nothing.
+        history = {k: _history(client, r.info.run_id, k) for k in keys if k in r.data.metrics}
+        out.append(CurveRun(**job.__dict__, history=history))
+    return out
+
+
+def _history(client, run_id: str, key: str) -> tuple[tuple[int, float], ...]:
+    metrics = client.get_metric_history(run_id, key)
+    # Logged order, so a step logged twice keeps its later value in _by_step.
+    return tuple((m.step, m.value) for m in sorted(metrics, key=lambda m: (m.timestamp, m.step)))
+
+
+def pick_parent(runs: Iterable[JobRun], parents: Iterable) -> str | None:
+    """The sweep parent run (aegis.kind=sweep) of the latest launch that any of `runs` is a
+    child of; each launch of a sweep makes its own parent run."""
+    ids = {r.tags.get(PARENT) for r in runs}
+    candidates = [p for p in parents if p.info.run_id in ids]
+    if not candidates:
+        return None
+    return max(candidates, key=lambda p: p.info.start_time or 0).info.run_id
+
+
+def log_on_parent(experiment: str, runs: Sequence[JobRun], paths: Sequence[Path],
+                  sweep: str = "", uri: str | None = None) -> str | None:
+    """Log `paths` under curves/ on the sweep's parent run; its id, or None if there is none."""
+    from aegis.tracking.tracker import with_lock_retries
+
+    client, uri = open_client(uri)
+    exp = find_experiment(client, experiment, uri)
+    filt = f"tags.`{KIND}` = 'sweep'" + (f" and tags.`{SWEEP}` = {_quote(sweep, '--sweep')}"
+                                         if sweep else "")
+    parent = pick_parent(runs, search_all_runs(client, [exp.experiment_id], filt))
+    if parent is None:
+        return None
+    for path in paths:
+        with_lock_retries(lambda p=path: client.log_artifact(parent, str(p), ARTIFACT_DIR))
+    return parent

@@ -1,0 +1,237 @@
+"""`aegis curves`: points from hand-made runs (values worked out by hand), grouping by config
+without the seed, absent metrics, and a round trip through a real MLflow store with a parent run."""
+
+from __future__ import annotations
+
+import csv
+import io
+import math
+
+import numpy as np
+import pytest
+from scipy.stats import bootstrap
+
+from aegis.cli import main
+from aegis.curves import (BOOTSTRAP_SEED, CurveRun, build_curves, group_runs, metric_keys,
+                          render_md, seed_interval)
+from aegis.errors import ConfigError, DataError
+
+HC = "HalfCheetahVel"
+FR, CRR, GAP = "eval/fr/2.0", "eval/crr/2.0", "calib/q_f_gap_mean"
+
+
+def run(seed, history, alpha=0.5, penalty=8.0, status="FINISHED", start=0, task=HC, **params):
+    """A job run as the launcher tags it; `history` is {key: [(step, value), ...]}."""
+    name = f"{task}-a{alpha:g}-n{penalty:g}-s{seed}"
+    return CurveRun(
+        run_id=f"{name}-{status}-{start}", name=name, status=status, start_time=start,
+        params={"task": f"Offline{task}", "alpha": str(alpha), "penalty": str(penalty),
+                "seed": str(seed), "method": "aegis", **{k: str(v) for k, v in params.items()}},
+        tags={"aegis.kind": "job", "aegis.task": task},
+        metrics={k: h[-1][1] for k, h in history.items()}, history=history)
+
+
+def cells(curves, group, metric):
+    return {p.step: (p.mean, p.low, p.high, p.n) for p in curves.curve(group, metric)}
+
+
+def test_two_seeds_give_their_mean_and_min_max_and_one_seed_no_interval():
+    runs = [run(0, {FR: [(10, 0.2), (20, 0.6)]}), run(1, {FR: [(10, 0.4), (20, 1.0)]}),
+            # Seed 2 is behind: step 10 has three values, step 20 two.
+            run(2, {FR: [(10, 0.9)]}, status="RUNNING"),
+            run(0, {FR: [(10, 0.5)]}, alpha=0.9)]
+    curves = build_curves(runs, ["eval/fr"])
+    assert [g.label for g in curves.groups] == [f"{HC} a=0.5", f"{HC} a=0.9"]
+    at_05 = cells(curves, f"{HC} a=0.5", FR)
+    assert at_05[20] == (pytest.approx(0.8), 0.6, 1.0, 2)
+    assert at_05[10][0] == pytest.approx(0.5) and at_05[10][3] == 3
+    assert cells(curves, f"{HC} a=0.9", FR) == {10: (0.5, None, None, 1)}
+    assert curves.metrics == (FR,)
+    assert any(n == f"RUNNING, so partial: {HC}-a0.5-n8-s2" for n in curves.notes)
+    md = render_md(curves)
+    assert f"| {HC} a=0.5 | 3 (1 running) | 20   | 0.80 [0.60, 1.00] (2) |" in md
+    assert f"| {HC} a=0.9 | 1             | 10   | 0.50 (1)              |" in md
+
+
+def test_three_seeds_bootstrap_the_mean_reproducibly():
+    # Six irregular values: enough distinct resample means that another seed moves the endpoints.
+    values = [0.11, 0.52, 0.73, 0.97, 0.34, 0.08]
+    runs = [run(s, {FR: [(5, v)]}) for s, v in enumerate(values)]
+    [point] = build_curves(runs, ["eval/fr"]).points
+    assert point.mean == pytest.approx(0.4583333) and point.n == 6
+    assert min(values) <= point.low < point.mean < point.high <= max(values)
+    # The percentile bootstrap with the fixed seed, so a rerun gives the same endpoints.
+    expected = bootstrap((np.array(values),), np.mean, method="percentile",
+                         random_state=BOOTSTRAP_SEED).confidence_interval
+    assert (point.low, point.high) == (expected.low, expected.high)
+    assert build_curves(runs, ["eval/fr"]).points == (point,)
+    assert seed_interval(values) == (point.low, point.high)
+    other = bootstrap((np.array(values),), np.mean, method="percentile",
+                      random_state=BOOTSTRAP_SEED + 1).confidence_interval
+    assert (other.low, other.high) != (point.low, point.high)  # so the seed is what fixes them
+    assert seed_interval([0.3, 0.3, 0.3]) == (0.3, 0.3)
+
+
+def test_grouping_drops_only_the_seed():
+    runs = [run(0, {FR: [(1, 1.0)]}, tau_f="0.90"), run(1, {FR: [(1, 0.0)]}, tau_f="0.9"),
+            run(1, {FR: [(1, 0.5)]}, tau_f="0.7"), run(0, {FR: [(1, 0.2)]}, task="SwimmerVel",
+                                                      tau_f="0.9")]
+    groups, warnings = group_runs(runs)
+    # tau_f 0.90 and 0.9 are one value; seeds 0 and 1 pool; tau_f 0.7 and the other task do not.
+    assert [(g.label, [r.seed for r in g.runs]) for g in groups] == [
+        (f"{HC} tau_f=0.7", ["1"]), (f"{HC} tau_f=0.9", ["0", "1"]),
+        ("SwimmerVel tau_f=0.9", ["0"])]
+    assert warnings == []
+    assert all("seed" not in dict(g.params) for g in groups)
+    assert dict(groups[1].params)["alpha"] == "0.5"
+    curves = build_curves(runs, ["eval/fr"])
+    assert cells(curves, f"{HC} tau_f=0.9", FR) == {1: (0.5, 0.0, 1.0, 2)}
+
+
+def test_a_rerun_counts_once_and_a_finished_run_beats_a_running_one():
+    runs = [run(0, {FR: [(1, 0.1)]}, start=1), run(0, {FR: [(1, 0.3)]}, start=2),
+            run(1, {FR: [(1, 0.9)]}, start=3), run(1, {FR: [(1, 0.5)]}, status="RUNNING", start=4)]
+    curves = build_curves(runs, ["eval/fr"])
+    # seed 0: the later FINISHED run (0.3); seed 1: the FINISHED run (0.9) over the newer RUNNING
+    # one.
+    assert cells(curves, HC, FR) == {1: (pytest.approx(0.6), 0.3, 0.9, 2)}
+    [warning] = curves.warnings
+    assert warning.startswith(f"2 FINISHED runs of one job ({HC}, seed 0)")
+    assert not curves.groups[0].running
+
+
+def test_missing_metrics_are_absent_and_nan_is_left_out_of_n():
+    old = run(0, {FR: [(10, 1.0)], CRR: [(10, math.nan)]})  # an older run: no calib metrics
+    new = run(1, {FR: [(10, 0.5)], CRR: [(10, 0.4)], GAP: [(10, 0.3), (10, 0.2)]})
+    curves = build_curves([old, new])
+    assert curves.metrics == (FR, CRR, GAP)
+    assert cells(curves, HC, CRR) == {10: (0.4, None, None, 1)}
+    # A step logged twice (a resumed job's re-evaluation) keeps its later value, from one seed.
+    assert cells(curves, HC, GAP) == {10: (0.2, None, None, 1)}
+    assert {p.metric for p in curves.points} == {FR, CRR, GAP}
+    assert curves.notes[0].startswith(
+        "not logged by any run (left out): eval/cost_return_undiscounted/2.0,")
+    # Asked for by name, a metric no run logged is an error; a wrong budget names the logged ones.
+    with pytest.raises(DataError, match=r"^no FINISHED job run logged calib/q_r_gap_p90$"):
+        build_curves([old, new], ["eval/fr", "calib/q_r_gap_p90"], required=True)
+    with pytest.raises(DataError, match=r"logged eval/fr/4.0; budgets logged: 2.0 \(pick one"):
+        build_curves([old, new], ["eval/fr"], budget=4.0, required=True)
+
+
+def test_metric_names_map_to_logged_keys_and_an_unknown_one_is_named():
+    assert metric_keys(["eval/fr", "calib/q_f_gap_p90"], 4) == {
+        "eval/fr": "eval/fr/4.0", "calib/q_f_gap_p90": "calib/q_f_gap_p90"}
+    with pytest.raises(ConfigError, match=r"^unknown metric 'eval/frr'; metrics: eval/fr, "):
+        metric_keys(["eval/frr"])
+
+
+# ---- through MLflow -----------------------------------------------------------------------------
+
+def make_store(uri: str, artifacts) -> str:
+    """Experiment 'grid': a sweep parent; alpha 0.5 with seeds 0, 1 FINISHED and seed 2 RUNNING,
+    seed 3 FAILED; alpha 0.9 with seed 0. Experiment 'empty' has no runs, 'orphans' one job run
+    with no parent. Returns the parent id."""
+    from mlflow.tracking import MlflowClient
+
+    client = MlflowClient(tracking_uri=uri)
+    eid = client.create_experiment("grid", artifact_location=artifacts.as_uri())
+    parent = client.create_run(eid, run_name="grid",
+                               tags={"aegis.kind": "sweep", "aegis.sweep": "grid"})
+    jobs = [(0.5, 0, "FINISHED", [0.2, 0.6]), (0.5, 1, "FINISHED", [0.4, 1.0]),
+            (0.5, 2, "RUNNING", [0.9]), (0.5, 3, "FAILED", [0.0]), (0.9, 0, "FINISHED", [0.3, 0.7])]
+    for alpha, seed, status, frs in jobs:
+        run_ = client.create_run(eid, run_name=f"{HC}-a{alpha}-n8-s{seed}", tags={
+            "mlflow.parentRunId": parent.info.run_id, "aegis.kind": "job", "aegis.sweep": "grid",
+            "aegis.task": HC, "aegis.config_digest": f"{alpha}-{seed}"})
+        rid = run_.info.run_id
+        for key, value in {"task": "OfflineHalfCheetahVelocityGymnasium-v1", "alpha": alpha,
+                           "penalty": 8.0, "seed": seed}.items():
+            client.log_param(rid, key, value)
+        for i, fr in enumerate(frs):
+            client.log_metric(rid, FR, fr, step=100 * (i + 1))
+            client.log_metric(rid, GAP, 0.1 * seed, step=100 * (i + 1))
+        if status != "RUNNING":
+            client.set_terminated(rid, status)
+    client.create_experiment("empty")
+    orphans = client.create_experiment("orphans", artifact_location=artifacts.as_uri())
+    orphan = client.create_run(orphans, run_name=f"{HC}-a0.5-n8-s0", tags={"aegis.kind": "job"})
+    client.log_param(orphan.info.run_id, "seed", 0)
+    client.log_metric(orphan.info.run_id, FR, 0.5, step=100)
+    client.set_terminated(orphan.info.run_id)
+    return parent.info.run_id
+
+
+@pytest.fixture(scope="module")
+def store(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("store")
+    uri = f"sqlite:///{tmp / 'mlflow.db'}"
+    return uri, make_store(uri, tmp / "artifacts")
+
+
+def test_curves_from_mlflow_write_csv_png_and_log_them_on_the_parent(store, tmp_path, monkeypatch,
+                                                                     capsys):
+    from mlflow.tracking import MlflowClient
+
+    uri, parent = store
+    monkeypatch.setenv("MLFLOW_TRACKING_URI", uri)
+    assert main(["curves", "--experiment", "grid", "--out", str(tmp_path / "out")]) == 0
+    out = capsys.readouterr().out
+    rows = list(csv.DictReader(io.StringIO((tmp_path / "out" / "curves.csv").read_text())))
+    assert list(rows[0]) == ["group", "metric", "step", "mean", "low", "high", "n"]
+    by_key = {(r["group"], r["metric"], r["step"]): r for r in rows}
+    # alpha 0.5, step 100: seeds 0, 1 and the RUNNING seed 2 (0.2, 0.4, 0.9); the FAILED seed 3
+    # does not count. Step 200: seeds 0 and 1 only, so min-max.
+    first = by_key[(f"{HC} a=0.5", FR, "100")]
+    assert float(first["mean"]) == pytest.approx(0.5) and first["n"] == "3"
+    assert 0.2 <= float(first["low"]) < 0.5 < float(first["high"]) <= 0.9
+    assert by_key[(f"{HC} a=0.5", FR, "200")] == {
+        "group": f"{HC} a=0.5", "metric": FR, "step": "200", "mean": "0.8", "low": "0.6",
+        "high": "1.0", "n": "2"}
+    assert by_key[(f"{HC} a=0.9", FR, "200")]["mean"] == "0.7"
+    assert by_key[(f"{HC} a=0.9", FR, "200")]["low"] == ""
+    assert {r["metric"] for r in rows} == {FR, GAP}  # nothing else was logged
+    assert (tmp_path / "out" / "curves.png").read_bytes().startswith(b"\x89PNG")
+    assert f"| {HC} a=0.5 | 3 (1 running) | 200  |" in out
+    assert f"logged both on the sweep's parent run {parent} (artifacts curves/)" in out
+    logged = {a.path for a in MlflowClient(tracking_uri=uri).list_artifacts(parent, "curves")}
+    assert logged == {"curves/curves.csv", "curves/curves.png"}
+
+
+def test_finished_only_no_log_and_no_parent(store, tmp_path, monkeypatch, capsys):
+    uri, _ = store
+    monkeypatch.setenv("MLFLOW_TRACKING_URI", uri)
+    assert main(["curves", "--experiment", "grid", "--finished-only", "--no-log",
+                 "--metric", "eval/fr", "--out", str(tmp_path)]) == 0
+    out = capsys.readouterr().out
+    rows = list(csv.DictReader(io.StringIO((tmp_path / "curves.csv").read_text())))
+    step_100 = next(r for r in rows if r["group"] == f"{HC} a=0.5" and r["step"] == "100")
+    assert (step_100["mean"], step_100["low"], step_100["high"], step_100["n"]) == (
+        "0.30000000000000004", "0.2", "0.4", "2")
+    assert {r["metric"] for r in rows} == {FR}
+    assert "running" not in out and "logged" not in out
+    # Job runs without a sweep parent: the files are written, logging is skipped with a note.
+    assert main(["curves", "--experiment", "orphans", "--out", str(tmp_path / "orphans")]) == 0
+    assert ("not logged: the runs have no sweep parent run (aegis.kind=sweep) in the experiment"
+            in capsys.readouterr().out)
+    assert (tmp_path / "orphans" / "curves.png").is_file()
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["--experiment", "nope"],
+     "aegis curves: error: no MLflow experiment 'nope' at {uri}; experiments there: Default, "
+     "empty, grid, orphans"),
+    (["--experiment", "empty"],
+     "aegis curves: error: experiment 'empty' has no job runs (runs tagged aegis.kind=job)"),
+    (["--experiment", "grid", "--metric", "eval/frr"],
+     "aegis curves: error: unknown metric 'eval/frr'; metrics: eval/fr, eval/crr, "
+     "eval/cost_return_undiscounted, eval/fallback_rate, eval/v_f_initial, calib/q_f_gap_mean, "
+     "calib/q_f_gap_p90, calib/q_r_gap_mean, calib/q_r_gap_p90"),
+    (["--experiment", "grid", "--metric", "eval/crr"],
+     "aegis curves: error: no FINISHED or RUNNING job run logged eval/crr/2.0"),
+])
+def test_cli_errors_are_one_line_exit_2(store, tmp_path, monkeypatch, capsys, argv, message):
+    uri, _ = store
+    monkeypatch.setenv("MLFLOW_TRACKING_URI", uri)
+    assert main(["curves", *argv, "--out", str(tmp_path)]) == 2
+    assert capsys.readouterr().err == message.format(uri=uri) + "\n"
+    assert not (tmp_path / "curves.csv").exists()
