@@ -94,13 +94,15 @@ class AegisAgent(nn.Module):
         self.cfg, self.spec, self.device = cfg, spec, torch.device(device)
         self.feasibility = cfg.method == "aegis"
         obs, act, h, layers, k = spec.obs_dim, spec.act_dim, cfg.critic_hidden, cfg.critic_layers, cfg.critic_ensemble
+        ln = cfg.critic_layer_norm
         if self.feasibility:
-            self.q_f = StateActionValue(obs + act, h, layers, k)
+            self.q_f = StateActionValue(obs + act, h, layers, k, ln)
             self.q_f_target = copy.deepcopy(self.q_f).requires_grad_(False)
-            self.v_f = StateValue(obs, h, layers)
-        self.q_r = StateActionValue(obs + 1 + act, h, layers, k)
+            self.v_f = StateValue(obs, h, layers, ln)
+        budget_inputs = 3 if cfg.budget_margin else 1
+        self.q_r = StateActionValue(obs + budget_inputs + act, h, layers, k, ln)
         self.q_r_target = copy.deepcopy(self.q_r).requires_grad_(False)
-        self.v_r = StateValue(obs + 1, h, layers)
+        self.v_r = StateValue(obs + budget_inputs, h, layers, ln)
         self.actor = NoiseModel(obs, act, cfg.actor_hidden, cfg.actor_blocks, cfg.actor_dropout, cfg.time_dim)
         self.actor_ema = copy.deepcopy(self.actor).requires_grad_(False).eval()
         self.schedule = vp_beta_schedule(cfg.diffusion_steps)
@@ -124,6 +126,21 @@ class AegisAgent(nn.Module):
 
     def budget_code(self, delta: torch.Tensor) -> torch.Tensor:
         return (delta / self.spec.budget_cap).clamp(-1.0, 1.0).unsqueeze(-1)
+
+    def reward_budget_inputs(self, obs: torch.Tensor, delta: torch.Tensor) -> torch.Tensor:
+        """What Q_r and V_r see of the budget: its code, and with `budget_margin` also whether
+        eq. 10's penalty fires, 1{V_f(s) > delta}, and the margin (delta - V_f(s)) / cap.
+
+        Q_r falls by up to n / (1 - gamma) where V_f(s) crosses delta, a cliff whose place
+        depends on s; given the indicator, the critic need not learn where it is. For
+        IDQL-Sauté the penalty fires at delta < 0, so V_f is taken as 0.
+        """
+        code = self.budget_code(delta)
+        if not self.cfg.budget_margin:
+            return code
+        v_f = self.v_f(obs) if self.feasibility else torch.zeros_like(delta)
+        margin = ((delta - v_f) / self.spec.budget_cap).clamp(-1.0, 1.0).unsqueeze(-1)
+        return torch.cat([code, (v_f > delta).to(code.dtype).unsqueeze(-1), margin], dim=-1)
 
     def sample_budgets(self, rows: int) -> torch.Tensor:
         """delta ~ U(0, 1/(1-gamma)) (Algorithm 1, line 5)."""
@@ -171,22 +188,22 @@ class AegisAgent(nn.Module):
 
     def _update_reward(self, b: Batch) -> dict[str, torch.Tensor]:
         delta = self.sample_budgets(len(b.reward))
-        code = self.budget_code(delta)
         with torch.no_grad():
+            inputs = self.reward_budget_inputs(b.obs, delta)
             if self.feasibility:
                 reward = losses.augmented_reward(b.reward, self.v_f(b.obs), delta, self.cfg.penalty)
             else:
                 reward = losses.saute_reward(b.reward, delta, self.cfg.penalty)
             next_delta = budget_transition(delta, b.cost, self.cfg.gamma, self.spec.budget_cap)
-            target = losses.reward_q_target(reward, self.v_r(b.next_obs, self.budget_code(next_delta)),
+            target = losses.reward_q_target(reward, self.v_r(b.next_obs, self.reward_budget_inputs(b.next_obs, next_delta)),
                                             self.cfg.gamma, b.terminal, self.q_r_low, self.q_r_high)
-        q_r = self.q_r(b.obs, code, b.act)
+        q_r = self.q_r(b.obs, inputs, b.act)
         q_loss = losses.reward_q_loss(q_r, target)  # eq. 18
         self._step("q_r", q_loss)
         with torch.no_grad():
-            q_r_target = self.q_r_target(b.obs, code, b.act).min(0).values
+            q_r_target = self.q_r_target(b.obs, inputs, b.act).min(0).values
             feasible = self.feasibility_of(b.obs, b.act, delta)
-        v_r = self.v_r(b.obs, code)
+        v_r = self.v_r(b.obs, inputs)
         v_loss = losses.reward_value_loss(q_r_target, v_r, self.cfg.tau_r, feasible)  # eq. 20
         self._step("v_r", v_loss)
         return {"loss/q_r": q_loss.detach(), "loss/v_r": v_loss.detach(),
@@ -198,7 +215,8 @@ class AegisAgent(nn.Module):
         delta = self.sample_budgets(rows)  # hindsight budgets (eq. 23's D~)
         code = self.budget_code(delta)
         with torch.no_grad():
-            advantage = self.q_r(b.obs, code, b.act).min(0).values - self.v_r(b.obs, code)
+            inputs = self.reward_budget_inputs(b.obs, delta)
+            advantage = self.q_r(b.obs, inputs, b.act).min(0).values - self.v_r(b.obs, inputs)
             feasible = self.feasibility_of(b.obs, b.act, delta)
             weight = losses.denoising_weight(advantage, feasible, self.cfg.beta, self.cfg.max_weight)
             if self.cfg.uniform_weights:
@@ -253,7 +271,8 @@ class AegisAgent(nn.Module):
         with self._autocast():
             cand = ddpm_sample(self.actor_ema, obs_n, code_n, self.spec.act_dim, self.schedule,
                                self.sample_generator).float()
-        q_r = self.q_r(obs_n, code_n, cand).min(0).values.view(rows, n)
+        inputs_n = self.reward_budget_inputs(obs, delta).repeat_interleave(n, 0)
+        q_r = self.q_r(obs_n, inputs_n, cand).min(0).values.view(rows, n)
         nan = np.full(rows, np.nan)
         if self.feasibility:
             q_f = self.q_f(obs_n, cand).mean(0).view(rows, n)
@@ -280,8 +299,8 @@ class AegisAgent(nn.Module):
     def critic_q_r(self, observations: np.ndarray, budgets: np.ndarray, actions: np.ndarray) -> np.ndarray:
         """Q_r(s, delta, a) as acting uses it (ensemble min), in the training reward's units."""
         obs, act = self._raw(observations, actions)
-        code = self.budget_code(torch.as_tensor(budgets, dtype=torch.float32, device=self.device))
-        return self.q_r(obs, code, act).min(0).values.cpu().numpy()
+        inputs = self.reward_budget_inputs(obs, torch.as_tensor(budgets, dtype=torch.float32, device=self.device))
+        return self.q_r(obs, inputs, act).min(0).values.cpu().numpy()
 
     @torch.no_grad()
     def training_reward(self, observations: np.ndarray, rewards: np.ndarray, budgets: np.ndarray) -> np.ndarray:

@@ -92,6 +92,12 @@ class AegisConfig:
     """Dropout at the start of each residual block."""
     time_dim: int = 64
     """Size of the learnable Fourier time embedding."""
+    critic_layer_norm: bool = False
+    """LayerNorm after each hidden layer of every critic (RLPD). FISOR and IDQL use none."""
+    budget_margin: bool = False
+    """The reward critics also see whether eq. 10's penalty fires, 1{V_f(s) > delta}, and the
+    margin (delta - V_f(s)) / cap, beside the budget code: Q_r drops by up to n / (1 - gamma)
+    where V_f(s) crosses delta, and without these inputs it must learn where that cliff lies."""
     critic_ensemble: int = 2
     """Members of each Q ensemble: Q_r takes the min (pessimistic reward), Q_f the mean (its
     backup is already worst-case through alpha)."""

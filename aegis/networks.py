@@ -26,14 +26,31 @@ class EnsembleLinear(nn.Module):
         return torch.baddbmm(self.bias, x, self.weight)
 
 
+class EnsembleLayerNorm(nn.Module):
+    """LayerNorm over features with a separate scale and shift per member: (K, B, d)."""
+
+    def __init__(self, members: int, features: int):
+        super().__init__()
+        self.weight = nn.Parameter(torch.ones(members, 1, features))
+        self.bias = nn.Parameter(torch.zeros(members, 1, features))
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return torch.addcmul(self.bias, F.layer_norm(x, x.shape[-1:]), self.weight)
+
+
 class EnsembleMLP(nn.Module):
     """K ReLU MLPs of `layers` linear layers (layers - 1 hidden ones of width `hidden`) and a
-    scalar output each; three layers is FISOR's (256, 256) critic."""
+    scalar output each; three layers is FISOR's (256, 256) critic. With `layer_norm`, each
+    hidden layer is Linear -> LayerNorm -> ReLU (RLPD's critic): it bounds how far the
+    features, and so the values, can move off the data's actions."""
 
-    def __init__(self, members: int, in_features: int, hidden: int, layers: int):
+    def __init__(self, members: int, in_features: int, hidden: int, layers: int,
+                 layer_norm: bool = False):
         super().__init__()
         sizes = [in_features] + [hidden] * (layers - 1)
         self.hidden = nn.ModuleList(EnsembleLinear(members, a, b) for a, b in zip(sizes, sizes[1:]))
+        self.norms = nn.ModuleList(EnsembleLayerNorm(members, hidden) for _ in self.hidden) \
+            if layer_norm else None
         self.out = EnsembleLinear(members, hidden, 1)
         self.members = members
 
@@ -41,17 +58,19 @@ class EnsembleMLP(nn.Module):
         """x: (B, in) or (K, B, in) -> (K, B)."""
         if x.dim() == 2:
             x = x.unsqueeze(0).expand(self.members, -1, -1)
-        for layer in self.hidden:
-            x = F.relu(layer(x))
+        for i, layer in enumerate(self.hidden):
+            x = layer(x)
+            x = F.relu(self.norms[i](x) if self.norms is not None else x)
         return self.out(x).squeeze(-1)
 
 
 class StateActionValue(nn.Module):
     """An ensemble Q(s, [delta,] a) -> (K, B). Q_f takes no budget; Q_r takes the budget code."""
 
-    def __init__(self, in_features: int, hidden: int, layers: int, members: int):
+    def __init__(self, in_features: int, hidden: int, layers: int, members: int,
+                 layer_norm: bool = False):
         super().__init__()
-        self.net = EnsembleMLP(members, in_features, hidden, layers)
+        self.net = EnsembleMLP(members, in_features, hidden, layers, layer_norm)
 
     def forward(self, *inputs: torch.Tensor) -> torch.Tensor:
         return self.net(torch.cat(inputs, dim=-1))
@@ -60,9 +79,9 @@ class StateActionValue(nn.Module):
 class StateValue(nn.Module):
     """V(s [, delta]) -> (B,)."""
 
-    def __init__(self, in_features: int, hidden: int, layers: int):
+    def __init__(self, in_features: int, hidden: int, layers: int, layer_norm: bool = False):
         super().__init__()
-        self.net = EnsembleMLP(1, in_features, hidden, layers)
+        self.net = EnsembleMLP(1, in_features, hidden, layers, layer_norm)
 
     def forward(self, *inputs: torch.Tensor) -> torch.Tensor:
         return self.net(torch.cat(inputs, dim=-1))[0]

@@ -106,3 +106,33 @@ def test_bf16_mish_matches_torch_mish_and_its_gradient():
     xf = xb.detach().float().requires_grad_(True)
     torch.nn.functional.mish(xf).sum().backward()
     assert torch.allclose(xb.grad.float(), xf.grad, atol=0.03)
+
+
+def test_budget_margin_inputs_name_the_penalty_and_the_margin():
+    cfg = make_config("smoke", budget_margin=True)
+    agent = AegisAgent(cfg, _spec())
+    obs = torch.zeros(3, 4)
+    with torch.no_grad():
+        for p in agent.v_f.parameters():
+            p.zero_()
+        agent.v_f.net.out.bias.fill_(5.0)  # V_f(s) = 5 everywhere
+    x = agent.reward_budget_inputs(obs, T([2.0, 5.0, 50.0]))
+    # code delta / cap; 1{V_f > delta}; (delta - V_f) / cap
+    assert torch.allclose(x, T([[0.02, 1.0, -0.03], [0.05, 0.0, 0.0], [0.5, 0.0, 0.45]]))
+    assert agent.q_r.net.hidden[0].weight.shape[1] == 4 + 3 + 2  # obs + budget inputs + action
+    plain = AegisAgent(make_config("smoke"), _spec())
+    assert plain.reward_budget_inputs(obs, T([2.0, 5.0, 50.0])).shape == (3, 1)
+    saute = AegisAgent(make_config("smoke", budget_margin=True, method="idql-saute"), _spec())
+    assert saute.reward_budget_inputs(obs, T([-1.0, 0.0, 1.0]))[:, 1].tolist() == [1.0, 0.0, 0.0]
+
+
+def test_critic_layer_norm_normalizes_each_members_hidden_features():
+    from aegis.networks import EnsembleMLP
+
+    mlp = EnsembleMLP(2, 3, 8, 3, layer_norm=True)
+    with torch.no_grad():
+        mlp.norms[0].weight[1].fill_(2.0)  # member 1 scales its normalized features by 2
+    h = mlp.hidden[0](torch.randn(5, 3).expand(2, -1, -1))
+    y = mlp.norms[0](h)
+    assert y[0].mean(-1).abs().max() < 1e-5 and y[0].std(-1, unbiased=False).sub(1).abs().max() < 1e-3
+    assert torch.allclose(y[1], 2 * torch.nn.functional.layer_norm(h[1], (8,)), atol=1e-5)
