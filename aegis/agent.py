@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import contextlib
 import copy
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -125,7 +126,15 @@ class AegisAgent(nn.Module):
     # ---- helpers ---------------------------------------------------------------------------
 
     def budget_code(self, delta: torch.Tensor) -> torch.Tensor:
-        return (delta / self.spec.budget_cap).clamp(-1.0, 1.0).unsqueeze(-1)
+        """The budget as the networks see it, in [-1, 1]: delta / cap ('linear'), or
+        sign(delta) log(1 + |delta|) / log(1 + cap) ('log', which spreads the small budgets
+        where evaluation starts and where V_f varies: delta = 2 and 5 are 0.24 and 0.39
+        apart from 0.02 and 0.05)."""
+        if self.cfg.budget_encoding == "log":
+            code = torch.sign(delta) * torch.log1p(delta.abs()) / math.log1p(self.spec.budget_cap)
+        else:
+            code = delta / self.spec.budget_cap
+        return code.clamp(-1.0, 1.0).unsqueeze(-1)
 
     def reward_budget_inputs(self, obs: torch.Tensor, delta: torch.Tensor) -> torch.Tensor:
         """What Q_r and V_r see of the budget: its code, and with `budget_margin` also whether

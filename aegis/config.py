@@ -22,6 +22,7 @@ from aegis.errors import ConfigError
 METHODS = ("aegis", "idql-saute")
 PRECISIONS = ("fp32", "bf16")
 REWARD_NORMALIZATIONS = ("returns", "none")
+BUDGET_ENCODINGS = ("linear", "log")
 
 
 @dataclass(frozen=True)
@@ -94,6 +95,10 @@ class AegisConfig:
     """Size of the learnable Fourier time embedding."""
     critic_layer_norm: bool = False
     """LayerNorm after each hidden layer of every critic (RLPD). FISOR and IDQL use none."""
+    budget_encoding: str = "linear"
+    """How every network sees the budget: 'linear' delta / cap (appendix D leaves it open), or
+    'log' sign(delta) log(1 + |delta|) / log(1 + cap), finer at the small budgets evaluation
+    starts from."""
     budget_margin: bool = False
     """The reward critics also see whether eq. 10's penalty fires, 1{V_f(s) > delta}, and the
     margin (delta - V_f(s)) / cap, beside the budget code: Q_r drops by up to n / (1 - gamma)
@@ -162,7 +167,7 @@ _AT_LEAST_ONE = ("num_candidates", "diffusion_steps", "critic_batch_size", "acto
                  "time_dim", "critic_ensemble", "eval_episodes", "log_every")
 _NON_NEGATIVE = ("penalty", "beta", "eval_every", "checkpoint_every", "actor_dropout")
 _CHOICES = {"method": METHODS, "precision": PRECISIONS,
-            "reward_normalization": REWARD_NORMALIZATIONS}
+            "reward_normalization": REWARD_NORMALIZATIONS, "budget_encoding": BUDGET_ENCODINGS}
 
 
 def validate(cfg: AegisConfig) -> None:

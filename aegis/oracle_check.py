@@ -64,7 +64,7 @@ def compare_to_oracle(agent: AegisAgent, mdp: FiniteMDP) -> OracleComparison:
     v_f = agent.v_f(states)
     budgets = torch.linspace(0.0, agent.spec.budget_cap, BUDGET_GRID, device=agent.device)
     s_rep = states.repeat_interleave(BUDGET_GRID, 0)
-    v_r = agent.v_r(s_rep, agent.budget_code(budgets.repeat(S))).view(S, BUDGET_GRID)
+    v_r = agent.v_r(s_rep, agent.reward_budget_inputs(s_rep, budgets.repeat(S))).view(S, BUDGET_GRID)
     exact = solve_feasibility(mdp.P, mdp.C, cfg.gamma, cfg.alpha)
     implicit = solve_feasibility(mdp.P, mdp.C, cfg.gamma, cfg.alpha,
                                  value=implicit_value(mdp.behavior(), 1.0 - cfg.tau_f))

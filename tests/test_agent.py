@@ -1,6 +1,8 @@
 """Diffusion schedule, action selection (appendix D) and the AEGIS / IDQL-Sauté switch."""
 
 import numpy as np
+import math
+
 import pytest
 import torch
 
@@ -136,3 +138,12 @@ def test_critic_layer_norm_normalizes_each_members_hidden_features():
     y = mlp.norms[0](h)
     assert y[0].mean(-1).abs().max() < 1e-5 and y[0].std(-1, unbiased=False).sub(1).abs().max() < 1e-3
     assert torch.allclose(y[1], 2 * torch.nn.functional.layer_norm(h[1], (8,)), atol=1e-5)
+
+
+def test_log_budget_encoding_spreads_small_budgets():
+    lin = AegisAgent(make_config("smoke"), _spec())
+    log = AegisAgent(make_config("smoke", budget_encoding="log"), _spec())
+    d = T([2.0, 5.0, 100.0, -3.0, 500.0])
+    assert torch.allclose(lin.budget_code(d)[:, 0], T([0.02, 0.05, 1.0, -0.03, 1.0]))
+    expected = [math.log(3) / math.log(101), math.log(6) / math.log(101), 1.0, -math.log(4) / math.log(101), 1.0]
+    assert torch.allclose(log.budget_code(d)[:, 0], T(expected))
