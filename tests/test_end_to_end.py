@@ -46,6 +46,8 @@ def test_smoke_train_then_eval(tmp_path, data_dir):
     metrics = json.loads((out / "metrics.json").read_text())
     assert 0.0 <= metrics["eval/fr/2.0"] <= 1.0
     assert metrics["eval/cost_return_undiscounted/2.0"] >= 0.0
+    assert 0.0 <= metrics["eval/fallback_rate/2.0"] <= 1.0 and "eval/v_f_initial/2.0" in metrics
+    assert metrics["calib/transitions"] == 0.0  # 200-step episodes: no 300 steps left, no figures
     rows = list(csv.DictReader(open(out / "eval.csv")))
     assert len(rows) == 2 and {r["budget"] for r in rows} == {"2.0"}
     assert (out / "budgets.png").read_bytes()[:4] == b"\x89PNG"
@@ -67,6 +69,14 @@ def test_smoke_train_then_eval(tmp_path, data_dir):
     rows = list(csv.DictReader(open(evald / "eval.csv")))
     assert sorted(r["budget"] for r in rows) == ["1.0", "4.0"]
     assert (evald / "budgets.png").read_bytes()[:4] == b"\x89PNG"
+
+    # One candidate: the policy's own sample, which Q_r can never overrule.
+    res = _aegis("eval", str(out / "checkpoint.pt"), "--episodes", "1", "--candidates", "1",
+                 "--out", str(evald), env=env)
+    assert res.returncode == 0, res.stderr
+    assert {r["disagree_decisions"] for r in csv.DictReader(open(evald / "eval.csv"))} == {"0"}
+    res = _aegis("eval", str(out / "checkpoint.pt"), "--candidates", "0", env=env)
+    assert res.returncode == 2 and res.stderr.strip() == "aegis eval: error: --candidates must be >= 1, got 0"
 
 
 def test_missing_dataset_and_bad_checkpoint_are_one_line_errors(tmp_path):

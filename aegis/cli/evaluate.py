@@ -18,6 +18,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="initial budgets (default: 20 / (L (1 - gamma)))")
     p.add_argument("--episodes", type=int, default=10, help="episodes per budget (default 10)")
     p.add_argument("--seed", type=int, default=None, help="evaluation seed (default: the run's)")
+    p.add_argument("--candidates", type=int, default=None, metavar="N",
+                   help="action candidates per decision (default: the run's num_candidates); "
+                        "N = 1 acts with the diffusion policy's own sample")
     p.add_argument("--dataset", default=None,
                    help="DSRL file whose return range normalizes CRR (default: the run's data)")
     p.add_argument("--out", type=Path, default=None,
@@ -37,7 +40,11 @@ def handle(args: argparse.Namespace) -> int:
 
     if args.episodes < 1:
         raise ConfigError(f"--episodes must be >= 1, got {args.episodes}")
+    if args.candidates is not None and args.candidates < 1:
+        raise ConfigError(f"--candidates must be >= 1, got {args.candidates}")
     cfg, agent = load_agent(args.checkpoint, args.device)
+    if args.candidates is not None:
+        agent.cfg = cfg = cfg.replace(num_candidates=args.candidates)
     if is_toy(cfg.task):
         raise ConfigError(f"'{args.checkpoint}' was trained on the toy task {cfg.task}; "
                           "aegis eval needs a MuJoCo task")
