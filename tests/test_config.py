@@ -103,3 +103,16 @@ def test_cli_help():
     assert res.returncode == 0
     assert "--alpha" in res.stdout and "Expectile level alpha" in res.stdout
     assert "--preset" in res.stdout
+
+
+def test_a_closed_pipe_ends_the_cli_quietly(tmp_path):
+    # `aegis sweep FILE --dry-run | head`: the reader leaves before the listing is written.
+    sweep = tmp_path / "s.toml"
+    sweep.write_text('name = "pipe"\n[base]\npreset = "smoke"\ntask = "toy-two-state"\n'
+                     '[axes]\nseed = [0, 1, 2, 3, 4, 5, 6, 7]\n')
+    proc = subprocess.Popen([sys.executable, "-m", "aegis", "sweep", str(sweep), "--dry-run",
+                             "--out", str(tmp_path / "runs")],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, cwd=tmp_path)
+    proc.stdout.close()
+    err = proc.stderr.read().decode()
+    assert proc.wait(timeout=120) == 141 and err == ""
