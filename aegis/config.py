@@ -211,9 +211,10 @@ PRESETS: dict[str, dict[str, Any]] = {
     # Exactly Table 2 (../shared/reference/hyperparameters.csv).
     "paper": {},
     # Sized by measurement for a 2-core CPU: about 10-15 minutes a HalfCheetah job with one
-    # thread. 5000 steps, not more: on HalfCheetah CRR fell with longer training at this scale
-    # (FR 1.0 throughout; CRR 0.24 at 5k, 0.14 at 10k, -0.01 at 15k steps, one seed) as V_f's
-    # over-estimate grew and the policy grew more cautious.
+    # thread. 5000 steps, not more: on HalfCheetah CRR falls with longer training at this scale
+    # (FR 1.0 throughout; CRR 0.24 at 5k, 0.14 at 10k, -0.01 at 15k steps, one seed). The
+    # stopping point dodges that decline rather than sitting on a plateau; why it happens is in
+    # docs/curves/issue8.md (issue 8, open).
     "cpu": dict(steps=5_000, actor_batch_size=512, critic_batch_size=256, num_candidates=32,
                 precision="bf16", eval_every=2_500, eval_episodes=10, log_every=250,
                 checkpoint_every=2_500),
