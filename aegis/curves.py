@@ -293,6 +293,7 @@ def plot_curves(curves: Curves, path: str | Path) -> Path:
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    from matplotlib.ticker import FuncFormatter, MaxNLocator
 
     from aegis.atomic import atomic_write
 
@@ -317,6 +318,9 @@ def plot_curves(curves: Curves, path: str | Path) -> Path:
                             alpha=0.2, linewidth=0)
         ax.set_title(plot_title(key, curves.budget), fontsize="medium")
         ax.set_xlabel("training step")
+        # Few, short tick labels: step counts like 12500 run into each other at full length.
+        ax.xaxis.set_major_locator(MaxNLocator(5, integer=True))
+        ax.xaxis.set_major_formatter(FuncFormatter(_step_label))
     for ax in list(axes.flat)[n:]:
         ax.set_axis_off()
     handles = [plt.Line2D([], [], color=colors[i % len(colors)],
@@ -387,3 +391,12 @@ def log_on_parent(experiment: str, runs: Sequence[JobRun], paths: Sequence[Path]
     for path in paths:
         with_lock_retries(lambda p=path: client.log_artifact(parent, str(p), ARTIFACT_DIR))
     return parent
+
+
+def _step_label(step: float, _pos=None) -> str:
+    """12500 -> '12.5k', 1000000 -> '1M', 500 -> '500'."""
+    if abs(step) >= 1e6:
+        return f"{step / 1e6:g}M"
+    if abs(step) >= 1e3:
+        return f"{step / 1e3:g}k"
+    return f"{step:g}"

@@ -235,3 +235,9 @@ def test_cli_errors_are_one_line_exit_2(store, tmp_path, monkeypatch, capsys, ar
     assert main(["curves", *argv, "--out", str(tmp_path)]) == 2
     assert capsys.readouterr().err == message.format(uri=uri) + "\n"
     assert not (tmp_path / "curves.csv").exists()
+
+
+def test_step_tick_labels_are_short():
+    from aegis.curves import _step_label
+
+    assert [_step_label(x) for x in (500, 2500, 12500, 1_000_000, 0)] == ["500", "2.5k", "12.5k", "1M", "0"]
