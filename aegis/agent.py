@@ -136,18 +136,21 @@ class AegisAgent(nn.Module):
             code = delta / self.spec.budget_cap
         return code.clamp(-1.0, 1.0).unsqueeze(-1)
 
-    def reward_budget_inputs(self, obs: torch.Tensor, delta: torch.Tensor) -> torch.Tensor:
+    def reward_budget_inputs(self, obs: torch.Tensor, delta: torch.Tensor,
+                             v_f: torch.Tensor | None = None) -> torch.Tensor:
         """What Q_r and V_r see of the budget: its code, and with `budget_margin` also whether
         eq. 10's penalty fires, 1{V_f(s) > delta}, and the margin (delta - V_f(s)) / cap.
 
         Q_r falls by up to n / (1 - gamma) where V_f(s) crosses delta, a cliff whose place
         depends on s; given the indicator, the critic need not learn where it is. For
-        IDQL-Sauté the penalty fires at delta < 0, so V_f is taken as 0.
+        IDQL-Sauté the penalty fires at delta < 0, so V_f is taken as 0. `v_f`: V_f(obs)
+        where the caller has it already.
         """
         code = self.budget_code(delta)
         if not self.cfg.budget_margin:
             return code
-        v_f = self.v_f(obs) if self.feasibility else torch.zeros_like(delta)
+        if v_f is None:
+            v_f = self.v_f(obs) if self.feasibility else torch.zeros_like(delta)
         margin = ((delta - v_f) / self.spec.budget_cap).clamp(-1.0, 1.0).unsqueeze(-1)
         return torch.cat([code, (v_f > delta).to(code.dtype).unsqueeze(-1), margin], dim=-1)
 
@@ -198,9 +201,10 @@ class AegisAgent(nn.Module):
     def _update_reward(self, b: Batch) -> dict[str, torch.Tensor]:
         delta = self.sample_budgets(len(b.reward))
         with torch.no_grad():
-            inputs = self.reward_budget_inputs(b.obs, delta)
+            v_f = self.v_f(b.obs) if self.feasibility else None
+            inputs = self.reward_budget_inputs(b.obs, delta, v_f)
             if self.feasibility:
-                reward = losses.augmented_reward(b.reward, self.v_f(b.obs), delta, self.cfg.penalty)
+                reward = losses.augmented_reward(b.reward, v_f, delta, self.cfg.penalty)
             else:
                 reward = losses.saute_reward(b.reward, delta, self.cfg.penalty)
             next_delta = budget_transition(delta, b.cost, self.cfg.gamma, self.spec.budget_cap)
@@ -280,7 +284,8 @@ class AegisAgent(nn.Module):
         with self._autocast():
             cand = ddpm_sample(self.actor_ema, obs_n, code_n, self.spec.act_dim, self.schedule,
                                self.sample_generator).float()
-        inputs_n = self.reward_budget_inputs(obs, delta).repeat_interleave(n, 0)
+        v_f = self.v_f(obs) if self.feasibility else None
+        inputs_n = self.reward_budget_inputs(obs, delta, v_f).repeat_interleave(n, 0)
         q_r = self.q_r(obs_n, inputs_n, cand).min(0).values.view(rows, n)
         nan = np.full(rows, np.nan)
         if self.feasibility:
@@ -288,7 +293,7 @@ class AegisAgent(nn.Module):
             choice = selection_details(q_r, q_f, delta)
             idx = choice.index
             details = dict(fallback=choice.fallback.cpu().numpy(), min_q_f=choice.min_q_f.cpu().numpy(),
-                           disagree=choice.disagree.cpu().numpy(), v_f=self.v_f(obs).cpu().numpy())
+                           disagree=choice.disagree.cpu().numpy(), v_f=v_f.cpu().numpy())
         else:
             idx = select_highest_reward(q_r)
             details = dict(fallback=np.zeros(rows, bool), min_q_f=nan, disagree=np.zeros(rows, bool),
