@@ -27,9 +27,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from aegis.errors import ConfigError, DataError
-from aegis.tables import (GAP, JobRun, _number_or_text, _quote, canonical_number,
-                          find_experiment, job_run, metric_key, open_client, search_all_runs,
-                          search_job_runs)
+from aegis.tables import (GAP, JobRun, _num, _number_or_text, _quote, canonical_number,
+                          find_experiment, job_run, markdown_table, metric_key, open_client,
+                          search_all_runs, search_job_runs)
 from aegis.tracking.runs import FINISHED, KIND, PARENT, RUNNING, SWEEP
 
 EVAL_METRICS = ("eval/fr", "eval/crr", "eval/cost_return_undiscounted", "eval/fallback_rate",
@@ -236,10 +236,6 @@ def render_csv(curves: Curves) -> str:
     return buf.getvalue()
 
 
-def _num(x: float | None) -> str:
-    return "" if x is None else repr(float(x))
-
-
 def format_point(point: Point | None) -> str:
     """`0.95 [0.90, 1.00] (3)`; one seed has no interval: `0.95 (1)`."""
     if point is None or point.mean is None:
@@ -263,14 +259,8 @@ def render_md(curves: Curves) -> str:
             cells.append(text + (f" @{p.step}" if p is not None and p.step != step else ""))
         seeds = str(len(g.runs)) + (f" ({len(g.running)} running)" if g.running else "")
         rows.append([g.label, seeds, str(step), *cells])
-    widths = [max(len(r[i]) for r in [header] + rows) for i in range(len(header))]
-
-    def line(cells):
-        return "| " + " | ".join(c.ljust(w) for c, w in zip(cells, widths)) + " |"
-
     out = [curves.title, ""] if curves.title else []
-    out += [line(header), "|" + "|".join("-" * (w + 2) for w in widths) + "|"]
-    out += [line(r) for r in rows]
+    out += markdown_table(header, rows)
     out += ["", f"Mean over seeds at each group's last evaluation step, {CONFIDENCE:.0%} interval "
                 "in brackets (bootstrap over seeds for 3 or more, min-max for 2), seed count in "
                 "parentheses."]

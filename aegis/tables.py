@@ -400,19 +400,23 @@ def render_md(table: ResultTable) -> str:
                          for m in ("FR", "CRR")]
     rows = [[t] + [x for lv in table.levels for x in cell_texts(table, t, lv)] for t in table.tasks]
     rows.append([AVERAGE] + [x for lv in table.levels for x in average_texts(table, lv)])
-    widths = [max(len(r[i]) for r in [header] + rows) for i in range(len(header))]
+    out = []
+    if table.title:
+        out += [table.title, ""]
+    out += markdown_table(header, rows)
+    out += [""] + legend(table)
+    out += _notes_block(table, prefix="- ")
+    return "\n".join(out) + "\n"
+
+
+def markdown_table(header: Sequence[str], rows: Sequence[Sequence[str]]) -> list[str]:
+    """A markdown table's lines, each column padded to its widest cell."""
+    widths = [max(len(r[i]) for r in [header, *rows]) for i in range(len(header))]
 
     def line(cells):
         return "| " + " | ".join(c.ljust(w) for c, w in zip(cells, widths)) + " |"
 
-    out = []
-    if table.title:
-        out += [table.title, ""]
-    out += [line(header), "|" + "|".join("-" * (w + 2) for w in widths) + "|"]
-    out += [line(r) for r in rows]
-    out += [""] + legend(table)
-    out += _notes_block(table, prefix="- ")
-    return "\n".join(out) + "\n"
+    return [line(header), "|" + "|".join("-" * (w + 2) for w in widths) + "|", *map(line, rows)]
 
 
 def render_latex(table: ResultTable) -> str:
