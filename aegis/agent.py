@@ -122,6 +122,10 @@ class AegisAgent(nn.Module):
         self._autocast = (lambda: torch.autocast(self.device.type, dtype=torch.bfloat16)) \
             if cfg.precision == "bf16" else contextlib.nullcontext
         self.sample_generator = torch.Generator(device=self.device).manual_seed(cfg.seed)
+        self.eager_losses = {"reward": self._reward_losses, "actor": self._actor_loss}
+        if self.feasibility:
+            self.eager_losses["feasibility"] = self._feasibility_losses
+        self.loss_blocks = dict(self.eager_losses)
 
     # ---- helpers ---------------------------------------------------------------------------
 
@@ -164,41 +168,66 @@ class AegisAgent(nn.Module):
             return torch.ones_like(delta, dtype=torch.bool)
         return losses.feasible_action(self.q_f(obs, act).mean(0), self.v_f(obs), delta)
 
-    def _step(self, name: str, loss: torch.Tensor) -> None:
-        opt = self.optimizers[name]
-        opt.zero_grad(set_to_none=True)
+    def _step(self, names: tuple[str, ...], loss: torch.Tensor) -> None:
+        """One gradient step of each named network on `loss`. The losses summed into it touch
+        disjoint parameters (their targets are computed without gradients), so one backward
+        pass gives each network the gradient of its own loss."""
+        for name in names:
+            self.optimizers[name].zero_grad(set_to_none=True)
         loss.backward()
-        opt.step()
+        for name in names:
+            self.optimizers[name].step()
 
     # ---- Algorithm 1 -----------------------------------------------------------------------
 
     def update(self, critic_batch: Batch, actor_batch: Batch | None = None) -> dict[str, torch.Tensor]:
-        """One iteration of Algorithm 1; returns detached scalar metrics."""
+        """One iteration of Algorithm 1; returns detached scalar metrics.
+
+        Each block's losses are pure functions of the networks and the batch (`self.loss_blocks`,
+        which `compile_step` may swap for compiled ones); the optimizer steps stay eager. The
+        blocks run in Algorithm 1's order: the reward block reads the stepped Q_f and V_f, the
+        actor block the stepped Q_r and V_r.
+        """
         metrics: dict[str, torch.Tensor] = {}
         if self.feasibility:
-            metrics |= self._update_feasibility(critic_batch)
-        metrics |= self._update_reward(critic_batch)
+            q_loss, v_loss, m = self.loss_blocks["feasibility"](critic_batch)
+            self._step(("q_f", "v_f"), q_loss + v_loss)
+            metrics |= m
+        q_loss, v_loss, m = self.loss_blocks["reward"](critic_batch)
+        self._step(("q_r", "v_r"), q_loss + v_loss)
+        metrics |= m
         if self.cfg.train_actor and actor_batch is not None:
-            metrics |= self._update_actor(actor_batch)
+            loss, m = self.loss_blocks["actor"](actor_batch)
+            self._step(("actor",), loss)
+            metrics |= m
         self._update_targets()
         return metrics
 
-    def _update_feasibility(self, b: Batch) -> dict[str, torch.Tensor]:
+    def compile_step(self, compiler=None) -> None:
+        """Swap the three loss blocks for compiled ones (`aegis.compilation`), each falling back
+        to eager, with one warning, if compiling fails. `compiler`: fn -> compiled fn."""
+        from aegis.compilation import FallbackCompiled
+
+        self.loss_blocks = {name: FallbackCompiled(fn, f"training step ({name} losses)", compiler)
+                       for name, fn in self.eager_losses.items()}
+
+    @property
+    def step_compiled(self) -> bool:
+        return any(getattr(fn, "active", False) for fn in self.loss_blocks.values())
+
+    def _feasibility_losses(self, b: Batch):
         with torch.no_grad():
             target = losses.feasibility_q_target(b.cost, self.v_f(b.next_obs), self.cfg.gamma,
                                                  b.terminal, self.spec.budget_cap)
+            q_f_target = self.q_f_target(b.obs, b.act).mean(0)
         q_f = self.q_f(b.obs, b.act)
         q_loss = losses.feasibility_q_loss(q_f, target, self.cfg.alpha)  # eq. 12
-        self._step("q_f", q_loss)
-        with torch.no_grad():
-            q_f_target = self.q_f_target(b.obs, b.act).mean(0)
         v_f = self.v_f(b.obs)
         v_loss = losses.feasibility_value_loss(q_f_target, v_f, self.cfg.tau_f)  # eq. 15
-        self._step("v_f", v_loss)
-        return {"loss/q_f": q_loss.detach(), "loss/v_f": v_loss.detach(),
-                "critic/q_f": q_f.detach().mean(), "critic/v_f": v_f.detach().mean()}
+        return q_loss, v_loss, {"loss/q_f": q_loss.detach(), "loss/v_f": v_loss.detach(),
+                                "critic/q_f": q_f.detach().mean(), "critic/v_f": v_f.detach().mean()}
 
-    def _update_reward(self, b: Batch) -> dict[str, torch.Tensor]:
+    def _reward_losses(self, b: Batch):
         delta = self.sample_budgets(len(b.reward))
         with torch.no_grad():
             v_f = self.v_f(b.obs) if self.feasibility else None
@@ -210,20 +239,17 @@ class AegisAgent(nn.Module):
             next_delta = budget_transition(delta, b.cost, self.cfg.gamma, self.spec.budget_cap)
             target = losses.reward_q_target(reward, self.v_r(b.next_obs, self.reward_budget_inputs(b.next_obs, next_delta)),
                                             self.cfg.gamma, b.terminal, self.q_r_low, self.q_r_high)
-        q_r = self.q_r(b.obs, inputs, b.act)
-        q_loss = losses.reward_q_loss(q_r, target)  # eq. 18
-        self._step("q_r", q_loss)
-        with torch.no_grad():
             q_r_target = self.q_r_target(b.obs, inputs, b.act).min(0).values
             feasible = self.feasibility_of(b.obs, b.act, delta)
+        q_r = self.q_r(b.obs, inputs, b.act)
+        q_loss = losses.reward_q_loss(q_r, target)  # eq. 18
         v_r = self.v_r(b.obs, inputs)
         v_loss = losses.reward_value_loss(q_r_target, v_r, self.cfg.tau_r, feasible)  # eq. 20
-        self._step("v_r", v_loss)
-        return {"loss/q_r": q_loss.detach(), "loss/v_r": v_loss.detach(),
-                "critic/q_r": q_r.detach().mean(), "critic/v_r": v_r.detach().mean(),
-                "critic/penalty_frac": (reward < b.reward).float().mean()}
+        return q_loss, v_loss, {"loss/q_r": q_loss.detach(), "loss/v_r": v_loss.detach(),
+                                "critic/q_r": q_r.detach().mean(), "critic/v_r": v_r.detach().mean(),
+                                "critic/penalty_frac": (reward < b.reward).float().mean()}
 
-    def _update_actor(self, b: Batch) -> dict[str, torch.Tensor]:
+    def _actor_loss(self, b: Batch):
         rows = len(b.reward)
         delta = self.sample_budgets(rows)  # hindsight budgets (eq. 23's D~)
         code = self.budget_code(delta)
@@ -239,12 +265,11 @@ class AegisAgent(nn.Module):
         with self._autocast():
             eps_pred = self.actor(noise_actions(b.act, k, eps, self.schedule), b.obs, code, k)
         loss = losses.weighted_denoising_loss(eps, eps_pred.float(), weight)  # eq. 23
-        self._step("actor", loss)
-        return {"loss/actor": loss.detach(),
-                "actor/ess_frac": losses.effective_sample_fraction(weight),
-                "actor/clip_frac": (weight >= self.cfg.max_weight * (1 - 1e-6)).float().mean(),
-                "actor/feasible_frac": feasible.float().mean(),
-                "actor/advantage": advantage.mean()}
+        return loss, {"loss/actor": loss.detach(),
+                      "actor/ess_frac": losses.effective_sample_fraction(weight),
+                      "actor/clip_frac": (weight >= self.cfg.max_weight * (1 - 1e-6)).float().mean(),
+                      "actor/feasible_frac": feasible.float().mean(),
+                      "actor/advantage": advantage.mean()}
 
     def _update_targets(self) -> None:
         polyak_update(self.q_r_target, self.q_r, self.cfg.target_tau)

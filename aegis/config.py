@@ -21,6 +21,7 @@ from aegis.errors import ConfigError
 
 METHODS = ("aegis", "idql-saute")
 PRECISIONS = ("fp32", "bf16")
+COMPILE_SETTINGS = ("auto", "on", "off")
 REWARD_NORMALIZATIONS = ("returns", "none")
 BUDGET_ENCODINGS = ("linear", "log")
 
@@ -125,6 +126,10 @@ class AegisConfig:
     """Train the diffusion policy (toy tasks need only the critics)."""
     precision: str = "fp32"
     """'fp32', or 'bf16' autocast for the noise model's matmuls (AMX on CPU)."""
+    compile: str = "auto"
+    """torch.compile the training step: 'on', 'off', or 'auto' (on when compiling is under 2%
+    of the run's expected time, see `aegis.compilation`). How the step runs, not what it
+    computes, so it is left out of the config's digest: a run may resume compiled or not."""
 
     # ---- evaluation and logging -------------------------------------------------------------
     eval_every: int = 0
@@ -157,16 +162,18 @@ class AegisConfig:
 
     def digest(self) -> str:
         """A short hash of every field: equal digests mean the same experiment."""
-        blob = json.dumps(self.to_dict(), sort_keys=True, separators=(",", ":"))
+        values = {k: v for k, v in self.to_dict().items() if k not in _NOT_IN_DIGEST}
+        blob = json.dumps(values, sort_keys=True, separators=(",", ":"))
         return hashlib.sha256(blob.encode()).hexdigest()[:16]
 
 
+_NOT_IN_DIGEST = ("compile",)
 _UNIT = ("alpha", "tau_f", "tau_r", "gamma")
 _AT_LEAST_ONE = ("num_candidates", "diffusion_steps", "critic_batch_size", "actor_batch_size",
                  "steps", "critic_hidden", "actor_hidden", "actor_blocks",
                  "time_dim", "critic_ensemble", "eval_episodes", "log_every")
 _NON_NEGATIVE = ("penalty", "beta", "eval_every", "checkpoint_every", "actor_dropout")
-_CHOICES = {"method": METHODS, "precision": PRECISIONS,
+_CHOICES = {"method": METHODS, "precision": PRECISIONS, "compile": COMPILE_SETTINGS,
             "reward_normalization": REWARD_NORMALIZATIONS, "budget_encoding": BUDGET_ENCODINGS}
 
 

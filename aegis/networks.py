@@ -141,6 +141,8 @@ class _ExpMish(torch.autograd.Function):
 
 
 def mish(x: torch.Tensor) -> torch.Tensor:
+    if torch.compiler.is_compiling():  # inductor fuses torch's own mish into its neighbours
+        return F.mish(x)
     if x.dtype == torch.bfloat16 and x.device.type == "cpu":
         _KERNELS.compile()
         return _ExpMish.apply(x)

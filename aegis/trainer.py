@@ -6,6 +6,7 @@ The loop knows nothing of evaluation, tracking or tuning; those attach as hooks
 
 from __future__ import annotations
 
+import logging
 import math
 import time
 from collections.abc import Sequence
@@ -17,11 +18,14 @@ import torch
 
 from aegis.agent import AegisAgent, AgentSpec
 from aegis.checkpoint import load_checkpoint, save_checkpoint
+from aegis.compilation import PROBE_STEPS, should_compile
 from aegis.config import AegisConfig, config_from_dict
 from aegis.data.dataset import OfflineDataset
 from aegis.errors import NonFiniteLossError
 from aegis.hooks import Hook
 from aegis.replay import TransitionTensors
+
+log = logging.getLogger(__name__)
 
 
 def make_spec(cfg: AegisConfig, data: OfflineDataset, action_low, action_high,
@@ -75,6 +79,8 @@ class Trainer:
         self.agent = AegisAgent(cfg, spec, self.device)
         self.step = 0
         self.latest: dict[str, float] = {}
+        self.compile_reason = ""
+        """Why the step runs compiled or eager (`aegis.compilation`), once decided."""
 
     @classmethod
     def resume(cls, checkpoint_path: str | Path, data: OfflineDataset, hooks: Sequence[Hook] = (),
@@ -110,8 +116,10 @@ class Trainer:
         for hook in self.hooks:
             hook.on_train_start(self)
         start, first = time.perf_counter(), self.step
+        plan = _CompilePlan(self, first)
         with _progress(self.progress, cfg.steps, self.step, cfg.task) as advance:
             while self.step < cfg.steps:
+                plan.before_step()
                 self.step += 1
                 critic = self.data.sample(cfg.critic_batch_size)
                 actor = self.data.sample(cfg.actor_batch_size) if cfg.train_actor else None
@@ -120,7 +128,8 @@ class Trainer:
                 if self.step % cfg.log_every == 0 or self.step == cfg.steps:
                     rate = (self.step - first) / max(time.perf_counter() - start, 1e-9)
                     self.publish(self.step, {**{k: float(v) for k, v in metrics.items()},
-                                             "train/steps_per_second": rate})
+                                             "train/steps_per_second": rate,
+                                             "train/compiled": float(self.agent.step_compiled)})
                 for hook in self.hooks:
                     hook.after_step(self, self.step)
                 if self.checkpoint_path and cfg.checkpoint_every and self.step % cfg.checkpoint_every == 0:
@@ -133,6 +142,38 @@ class Trainer:
             hook.on_train_end(self)
         done = self.step - first
         return TrainResult(self.step, seconds, done / seconds if seconds > 0 else 0.0, dict(self.latest))
+
+
+class _CompilePlan:
+    """When the step gets compiled: at once for 'on', never for 'off'; for 'auto', after timing
+    PROBE_STEPS eager steps (two warm-up steps first), by `should_compile`'s rule."""
+
+    def __init__(self, trainer: Trainer, first: int):
+        self.trainer, self.first = trainer, first
+        self.decided = trainer.cfg.compile != "auto"
+        self.timer = 0.0
+        if trainer.cfg.compile == "on":
+            self._apply(*should_compile("on", None, trainer.device.type))
+        elif trainer.cfg.compile == "off":
+            self._apply(False, "compile = 'off'")
+
+    def before_step(self) -> None:
+        if self.decided:
+            return
+        done = self.trainer.step - self.first
+        if done == 2:
+            self.timer = time.perf_counter()
+        elif done == 2 + PROBE_STEPS or self.trainer.step >= self.trainer.cfg.steps - 1:
+            per_step = (time.perf_counter() - self.timer) / PROBE_STEPS if done > 2 else None
+            left = per_step * (self.trainer.cfg.steps - self.trainer.step) if per_step else None
+            self._apply(*should_compile("auto", left, self.trainer.device.type))
+
+    def _apply(self, compile_now: bool, why: str) -> None:
+        self.decided = True
+        if compile_now:
+            self.trainer.agent.compile_step()
+        log.info("training step: %s", why)
+        self.trainer.compile_reason = why
 
 
 def _check_finite(metrics: dict[str, torch.Tensor], step: int) -> None:

@@ -1,0 +1,109 @@
+"""The compiled training step: same losses as eager, an eager fallback that says why, and the
+'auto' rule."""
+
+import warnings
+
+import pytest
+import torch
+
+from aegis.compilation import AUTO_SHARE, COMPILE_SECONDS, FallbackCompiled, should_compile
+from aegis.config import make_config
+from aegis.data.dataset import OfflineDataset
+from aegis.trainer import Trainer, make_spec
+from conftest import synthetic_arrays
+
+
+def _trainer(**kw):
+    data = OfflineDataset.from_arrays(synthetic_arrays(lengths=(40, 30, 50), obs_dim=5, act_dim=2, seed=0))
+    cfg = make_config("smoke", task="OfflineHalfCheetahVelocityGymnasium-v1", **kw)
+    return Trainer(cfg, data, make_spec(cfg, data, -1.0, 1.0))
+
+
+def _losses(trainer, steps=3):
+    torch.manual_seed(7)
+    rows = []
+    for _ in range(steps):
+        m = trainer.agent.update(trainer.data.sample(64), trainer.data.sample(64))
+        rows.append({k: float(v) for k, v in m.items() if k.startswith("loss/")})
+    return rows
+
+
+def test_compiled_step_gives_the_eager_losses(monkeypatch):
+    # Inductor draws its own random numbers; with fallback_random it draws torch's, so the two
+    # paths see the same budgets, diffusion steps and noise. Dropout off: its masks come from a
+    # different kernel either way.
+    import torch._inductor.config as inductor_config
+
+    monkeypatch.setattr(inductor_config, "fallback_random", True)
+    eager = _losses(_trainer(actor_dropout=0.0, compile="off"))
+    compiled_trainer = _trainer(actor_dropout=0.0, compile="on")
+    compiled_trainer.agent.compile_step()
+    compiled = _losses(compiled_trainer)
+    assert compiled_trainer.agent.step_compiled
+    for e, c in zip(eager, compiled):
+        assert c.keys() == e.keys()
+        for key in e:  # fp32 throughout; fused kernels reorder sums, so not bit for bit
+            assert c[key] == pytest.approx(e[key], rel=1e-4, abs=1e-6), key
+
+
+def _broken_compiler(fn):
+    def compiled(*args):
+        raise RuntimeError("InductorError: no C++ compiler found\nsecond line")
+    return compiled
+
+
+def test_a_failing_compiler_falls_back_to_eager_with_one_warning():
+    eager = _losses(_trainer(compile="off"))
+    trainer = _trainer(compile="on")
+    trainer.agent.compile_step(_broken_compiler)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        fallen = _losses(trainer)
+    messages = [str(w.message) for w in caught if issubclass(w.category, RuntimeWarning)]
+    # one warning per loss block, once each, with the first line of the reason
+    assert len(messages) == 3
+    assert all("runs eager: compiling it failed (RuntimeError: InductorError: no C++ compiler found)"
+               in m for m in messages)
+    assert not trainer.agent.step_compiled
+    assert fallen == eager  # the failed calls were redone eagerly, drawing the same numbers
+
+
+def test_an_error_the_eager_call_repeats_propagates():
+    def bad(x):
+        raise ValueError(f"bad input {x}")
+
+    wrapped = FallbackCompiled(bad, "test", compiler=lambda fn: fn)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # a fallback warning would fail the test
+        with pytest.raises(ValueError, match="bad input 3"):
+            wrapped(3)
+
+
+def test_auto_compiles_only_when_it_is_under_two_percent_of_the_run():
+    cost = COMPILE_SECONDS["cpu"]
+    on, why = should_compile("auto", cost / AUTO_SHARE * 1.5, "cpu")
+    assert on and "1.3% of the" in why and "under 2%" in why
+    off, why = should_compile("auto", cost / AUTO_SHARE / 2, "cpu")
+    assert not off and "4.0% of the" in why and "over 2%" in why
+    assert should_compile("on", None, "cpu") == (True, "compile = 'on'")
+    assert should_compile("off", 1e9, "cpu") == (False, "compile = 'off'")
+    assert should_compile("auto", 0.0, "cpu")[0] is False
+
+
+def test_a_short_run_decides_eager_and_says_why():
+    trainer = _trainer(steps=40, log_every=40)
+    result = trainer.run()
+    assert result.metrics["train/compiled"] == 0.0
+    assert trainer.compile_reason.startswith("compile = 'auto' -> off: compiling (~")
+
+
+def test_compile_is_not_part_of_the_experiment_digest():
+    assert make_config("cpu", compile="on").digest() == make_config("cpu", compile="off").digest()
+    assert make_config("cpu", compile="on").digest() != make_config("cpu", seed=1).digest()
+
+
+def test_a_bad_compile_setting_names_the_field():
+    from aegis.errors import ConfigError
+
+    with pytest.raises(ConfigError, match="config field 'compile' must be one of auto, on, off, got 'yes'"):
+        make_config("cpu", compile="yes")
