@@ -126,6 +126,9 @@ class AegisAgent(nn.Module):
         if self.feasibility:
             self.eager_losses["feasibility"] = self._feasibility_losses
         self.loss_blocks = dict(self.eager_losses)
+        self.compiled_sampler = None
+        """The EMA noise model's compiled forward, once `compile_acting` ran (not a submodule,
+        so checkpoints do not change)."""
 
     # ---- helpers ---------------------------------------------------------------------------
 
@@ -210,6 +213,14 @@ class AegisAgent(nn.Module):
 
         self.loss_blocks = {name: FallbackCompiled(fn, f"training step ({name} losses)", compiler)
                        for name, fn in self.eager_losses.items()}
+
+    def compile_acting(self, compiler=None) -> None:
+        """Compile the EMA noise model's forward for `decide` (shapes dynamic: the number of
+        live episodes changes as episodes end), falling back to eager like `compile_step`."""
+        from aegis.compilation import FallbackCompiled, compile_dynamic
+
+        self.compiled_sampler = FallbackCompiled(self.actor_ema, "acting (noise model)",
+                                              compiler or compile_dynamic)
 
     @property
     def step_compiled(self) -> bool:
@@ -307,7 +318,7 @@ class AegisAgent(nn.Module):
         obs_n = obs.repeat_interleave(n, 0)
         code_n = self.budget_code(delta).repeat_interleave(n, 0)
         with self._autocast():
-            cand = ddpm_sample(self.actor_ema, obs_n, code_n, self.spec.act_dim, self.schedule,
+            cand = ddpm_sample(self.compiled_sampler or self.actor_ema, obs_n, code_n, self.spec.act_dim, self.schedule,
                                self.sample_generator).float()
         v_f = self.v_f(obs) if self.feasibility else None
         inputs_n = self.reward_budget_inputs(obs, delta, v_f).repeat_interleave(n, 0)

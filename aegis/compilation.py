@@ -82,3 +82,8 @@ class FallbackCompiled:
 
 def _torch_compile(fn: Callable) -> Callable:
     return torch.compile(fn, dynamic=False)
+
+
+def compile_dynamic(fn: Callable) -> Callable:
+    """For acting, where the batch is (live episodes) x N rows and episodes end at different steps."""
+    return torch.compile(fn, dynamic=True)

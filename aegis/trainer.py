@@ -172,6 +172,7 @@ class _CompilePlan:
         self.decided = True
         if compile_now:
             self.trainer.agent.compile_step()
+            self.trainer.agent.compile_acting()  # the in-run evaluations
         log.info("training step: %s", why)
         self.trainer.compile_reason = why
 

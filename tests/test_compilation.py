@@ -107,3 +107,22 @@ def test_a_bad_compile_setting_names_the_field():
 
     with pytest.raises(ConfigError, match="config field 'compile' must be one of auto, on, off, got 'yes'"):
         make_config("cpu", compile="yes")
+
+
+def test_compiled_acting_gives_the_eager_actions_and_keeps_the_checkpoint_keys():
+    import numpy as np
+
+    agent = _trainer(compile="on").agent.eval()
+    keys = set(agent.state_dict())
+    obs = np.random.default_rng(0).normal(size=(6, 5)).astype(np.float32)
+    budgets = np.full(6, 2.0, np.float32)
+    agent.sample_generator.manual_seed(3)
+    eager = agent.act(obs, budgets)
+    agent.compile_acting()
+    agent.sample_generator.manual_seed(3)
+    compiled = agent.act(obs, budgets)
+    np.testing.assert_allclose(compiled, eager, rtol=1e-4, atol=1e-5)
+    assert agent.compiled_sampler.active
+    # fewer live episodes: the dynamic graph serves them without falling back
+    assert agent.act(obs[:4], budgets[:4]).shape == (4, 2) and agent.compiled_sampler.active
+    assert set(agent.state_dict()) == keys

@@ -39,6 +39,9 @@ def main(argv: list[str] | None = None) -> int:
     from aegis.cli.study import normalize_argv
 
     args = build_parser().parse_args(normalize_argv(sys.argv[1:] if argv is None else list(argv)))
+    from aegis.logs import log_to_stderr
+
+    log_to_stderr()
     try:
         return int(args.func(args) or 0)
     except AegisError as err:

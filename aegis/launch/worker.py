@@ -16,6 +16,8 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
+from aegis.logs import log_to_stderr
+
 THREAD_VARS = ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS")
 PARENT_ENV = "AEGIS_PARENT_PID"
 """Set by the local backend: the worker dies when this process does."""
@@ -144,6 +146,7 @@ def run_redirected(spec_path: str) -> dict[str, Any]:
     """Entry point for submitit (Slurm): output goes to the job's job.log like a local worker's."""
     started = time.perf_counter()
     redirect_output(Path(spec_path).parent / "job.log")
+    log_to_stderr()
     _announce(JobSpec.read(Path(spec_path)), "(submitit)")
     return run_spec(Path(spec_path), started)
 
@@ -161,6 +164,7 @@ def main(argv: list[str] | None = None) -> int:
         print("usage: python -m aegis.launch.worker JOB_DIR/job.json", file=sys.stderr)
         return 2
     start_worker_process()
+    log_to_stderr()
     spec = JobSpec.read(Path(argv[0]))
     _announce(spec)
     result = run_spec(Path(argv[0]), started)

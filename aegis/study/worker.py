@@ -19,6 +19,8 @@ import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
+from aegis.logs import log_to_stderr
+
 MAX_CONSECUTIVE_FAILURES = 3
 WAIT_SECONDS = 1.0
 
@@ -148,6 +150,7 @@ def run_redirected(spec_path: str) -> dict:
     from aegis.launch.worker import redirect_output
 
     redirect_output(Path(spec_path).parent / "job.log")
+    log_to_stderr()
     return run_spec(Path(spec_path))
 
 
@@ -157,8 +160,8 @@ def main(argv: list[str] | None = None) -> int:
         print("usage: python -m aegis.study.worker WORKER_DIR/job.json", file=sys.stderr)
         return 2
     from aegis.launch.worker import start_worker_process
-
     start_worker_process()
+    log_to_stderr()
     print(f"aegis study worker pid {os.getpid()}: {argv[0]}", flush=True)
     result = run_spec(Path(argv[0]))
     print(f"aegis study worker: done, {result['trials']}", flush=True)
