@@ -119,9 +119,11 @@ class AegisAgent(nn.Module):
         self._obs_std = torch.tensor(spec.obs_std or (1.0,) * obs, dtype=torch.float32, device=self.device)
         self._low = torch.tensor(spec.action_low, dtype=torch.float32, device=self.device)
         self._high = torch.tensor(spec.action_high, dtype=torch.float32, device=self.device)
+        self.bf16 = cfg.precision == "bf16"
         self._autocast = (lambda: torch.autocast(self.device.type, dtype=torch.bfloat16)) \
-            if cfg.precision == "bf16" else contextlib.nullcontext
+            if self.bf16 else contextlib.nullcontext
         self.sample_generator = torch.Generator(device=self.device).manual_seed(cfg.seed)
+        self._check_generator = torch.Generator(device=self.device).manual_seed(cfg.seed)
         self.eager_losses = {"reward": self._reward_losses, "actor": self._actor_loss}
         if self.feasibility:
             self.eager_losses["feasibility"] = self._feasibility_losses
@@ -171,6 +173,39 @@ class AegisAgent(nn.Module):
             return torch.ones_like(delta, dtype=torch.bool)
         return losses.feasible_action(self.q_f(obs, act).mean(0), self.v_f(obs), delta)
 
+    @torch.no_grad()
+    def denoising_weights(self, obs: torch.Tensor, act: torch.Tensor, delta: torch.Tensor,
+                          bf16_mask: bool = False, bf16_advantage: bool = False):
+        """(feasible, advantage, weight) of eq. 24 for dataset rows at budgets delta: the mask
+        1{Q_f <= max(delta, V_f)}, A = Q_r - V_r and w = exp(beta A) on feasible rows.
+        `bf16_mask` / `bf16_advantage` run the Q_f, V_f / Q_r, V_r forwards under bf16
+        autocast (`aegis.precision_check` measures what each changes)."""
+        with self._critic_autocast(bf16_advantage):
+            inputs = self.reward_budget_inputs(obs, delta)
+            advantage = (self.q_r(obs, inputs, act).min(0).values - self.v_r(obs, inputs)).float()
+        with self._critic_autocast(bf16_mask):
+            feasible = self.feasibility_of(obs, act, delta)
+        weight = losses.denoising_weight(advantage, feasible, self.cfg.beta, self.cfg.max_weight)
+        if self.cfg.uniform_weights:
+            weight = torch.ones_like(weight)
+        return feasible, advantage, weight
+
+    @torch.no_grad()
+    def precision_figures(self, b: Batch) -> dict[str, float]:
+        """What bf16 changes in the actor's mask on this batch (logged with the losses when the
+        actor's mask runs in bf16): the share of rows whose decision flips."""
+        if not (self.bf16 and self.feasibility):
+            return {}
+        # its own generator, so logging more or less often never changes the training draws
+        delta = torch.rand(len(b.reward), generator=self._check_generator, device=self.device) * self.spec.budget_cap
+        exact = self.feasibility_of(b.obs, b.act, delta)
+        with self._critic_autocast(True):
+            cheap = self.feasibility_of(b.obs, b.act, delta)
+        return {"check/bf16_mask_flips": float((exact != cheap).float().mean())}
+
+    def _critic_autocast(self, bf16: bool):
+        return torch.autocast(self.device.type, dtype=torch.bfloat16) if bf16 else contextlib.nullcontext()
+
     def _step(self, names: tuple[str, ...], loss: torch.Tensor) -> None:
         """One gradient step of each named network on `loss`. The losses summed into it touch
         disjoint parameters (their targets are computed without gradients), so one backward
@@ -219,7 +254,7 @@ class AegisAgent(nn.Module):
         live episodes changes as episodes end), falling back to eager like `compile_step`."""
         from aegis.compilation import FallbackCompiled, compile_dynamic
 
-        self.compiled_sampler = FallbackCompiled(self.actor_ema, "acting (noise model)",
+        self.compiled_sampler = FallbackCompiled(self.actor_ema.forward, "acting (noise model)",
                                               compiler or compile_dynamic)
 
     @property
@@ -264,13 +299,9 @@ class AegisAgent(nn.Module):
         rows = len(b.reward)
         delta = self.sample_budgets(rows)  # hindsight budgets (eq. 23's D~)
         code = self.budget_code(delta)
-        with torch.no_grad():
-            inputs = self.reward_budget_inputs(b.obs, delta)
-            advantage = self.q_r(b.obs, inputs, b.act).min(0).values - self.v_r(b.obs, inputs)
-            feasible = self.feasibility_of(b.obs, b.act, delta)
-            weight = losses.denoising_weight(advantage, feasible, self.cfg.beta, self.cfg.max_weight)
-            if self.cfg.uniform_weights:
-                weight = torch.ones_like(weight)
+        # bf16 for the mask's critics only: on trained HalfCheetah critics no mask decision of
+        # 40,960 rows flipped, while bf16 Q_r, V_r moved 8-9% of the weight (precision_check).
+        feasible, advantage, weight = self.denoising_weights(b.obs, b.act, delta, bf16_mask=self.bf16)
         k = torch.randint(1, self.schedule.steps + 1, (rows,), device=self.device)
         eps = torch.randn_like(b.act)
         with self._autocast():

@@ -127,7 +127,8 @@ class Trainer:
                 _check_finite(metrics, self.step)
                 if self.step % cfg.log_every == 0 or self.step == cfg.steps:
                     rate = (self.step - first) / max(time.perf_counter() - start, 1e-9)
-                    self.publish(self.step, {**{k: float(v) for k, v in metrics.items()},
+                    checks = self.agent.precision_figures(actor) if actor is not None else {}
+                    self.publish(self.step, {**{k: float(v) for k, v in metrics.items()}, **checks,
                                              "train/steps_per_second": rate,
                                              "train/compiled": float(self.agent.step_compiled)})
                 for hook in self.hooks:

@@ -126,3 +126,38 @@ def test_compiled_acting_gives_the_eager_actions_and_keeps_the_checkpoint_keys()
     # fewer live episodes: the dynamic graph serves them without falling back
     assert agent.act(obs[:4], budgets[:4]).shape == (4, 2) and agent.compiled_sampler.active
     assert set(agent.state_dict()) == keys
+
+
+def test_bf16_mask_flips_are_logged_and_do_not_touch_the_training_draws():
+    trainer = _trainer(precision="bf16", compile="off")
+    batch = trainer.data.sample(64)
+    state = torch.get_rng_state()
+    figures = trainer.agent.precision_figures(batch)
+    assert torch.equal(state, torch.get_rng_state())
+    assert set(figures) == {"check/bf16_mask_flips"} and 0.0 <= figures["check/bf16_mask_flips"] <= 1.0
+    assert _trainer(precision="fp32").agent.precision_figures(batch) == {}
+
+
+def test_the_flip_figures_on_hand_made_paths():
+    from types import SimpleNamespace
+
+    from aegis.precision_check import denoising_weight_flips
+
+    t = torch.tensor
+    exact = (t([True, True, False, False]), t([1.0, -1.0, 2.0, -2.0]), t([1.0, 1.0, 2.0, 0.0]))
+    paths = {(False, False): exact,
+             (True, False): (t([True, False, False, False]),) + exact[1:],  # one mask flips
+             (False, True): (exact[0], t([1.0, 1.0, 2.0, -2.0]), t([1.0, 3.0, 4.0, 0.0]))}
+
+    class Fake:
+        cfg = SimpleNamespace(max_weight=4.0)
+
+        def denoising_weights(self, obs, act, delta, bf16_mask=False, bf16_advantage=False):
+            return paths[(bf16_mask, bf16_advantage)]
+
+    got = denoising_weight_flips(Fake(), None, None, None)
+    assert got["mask_flip"] == 0.25 and got["sign_flip"] == 0.25 and got["clip_flip"] == 0.25
+    # normalized weights (.25, .25, .5, 0) against (.125, .375, .5, 0): an eighth of the mass moves
+    assert got["weight_moved"] == pytest.approx(0.125)
+    # |w16 / w32 - 1| over w32 > 0: 0, 2, 1 -> median 1
+    assert got["weight_rel_p50"] == pytest.approx(1.0)
