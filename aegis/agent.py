@@ -35,6 +35,10 @@ from aegis.networks import NoiseModel, StateActionValue, StateValue, polyak_upda
 from aegis.selection import select_highest_reward, selection_details
 
 
+LOG_BUDGET_RANGE = 1000.0
+"""budget_sampling 'mixed': the log-uniform half spans [cap / LOG_BUDGET_RANGE, cap]."""
+
+
 @dataclass(frozen=True)
 class AgentSpec:
     """What the agent must know about its data, fixed when training starts."""
@@ -164,8 +168,16 @@ class AegisAgent(nn.Module):
         return torch.cat([code, (v_f > delta).to(code.dtype).unsqueeze(-1), margin], dim=-1)
 
     def sample_budgets(self, rows: int) -> torch.Tensor:
-        """delta ~ U(0, 1/(1-gamma)) (Algorithm 1, line 5)."""
-        return torch.rand(rows, device=self.device) * self.spec.budget_cap
+        """delta ~ U(0, 1/(1-gamma)) (Algorithm 1, line 5); with budget_sampling 'mixed' the
+        second half of the rows log-uniform on [cap / 1000, cap] instead."""
+        cap = self.spec.budget_cap
+        u = torch.rand(rows, device=self.device)
+        if self.cfg.budget_sampling == "uniform":
+            return u * cap
+        half = rows // 2
+        low = math.log(cap / LOG_BUDGET_RANGE)
+        log_uniform = torch.exp(low + u[half:] * (math.log(cap) - low))
+        return torch.cat([u[:half] * cap, log_uniform])
 
     def feasibility_of(self, obs: torch.Tensor, act: torch.Tensor, delta: torch.Tensor) -> torch.Tensor:
         """The eq. 22/24 mask; all ones for IDQL-Sauté."""

@@ -24,6 +24,7 @@ PRECISIONS = ("fp32", "bf16")
 COMPILE_SETTINGS = ("auto", "on", "off")
 REWARD_NORMALIZATIONS = ("returns", "none")
 BUDGET_ENCODINGS = ("linear", "log")
+BUDGET_SAMPLINGS = ("uniform", "mixed")
 
 
 @dataclass(frozen=True)
@@ -96,6 +97,11 @@ class AegisConfig:
     """Size of the learnable Fourier time embedding."""
     critic_layer_norm: bool = False
     """LayerNorm after each hidden layer of every critic (RLPD). FISOR and IDQL use none."""
+    budget_sampling: str = "uniform"
+    """Hindsight budgets for the reward critics and the actor: 'uniform' delta ~ U(0, cap)
+    (Algorithm 1, line 5), or 'mixed', half of each batch U(0, cap) and half log-uniform on
+    [cap / 1000, cap]. Uniform puts 2% of the draws below delta_0 = 2, where evaluation
+    starts; mixed puts 22% there and keeps 30% above cap / 2."""
     budget_encoding: str = "linear"
     """How every network sees the budget: 'linear' delta / cap (appendix D leaves it open), or
     'log' sign(delta) log(1 + |delta|) / log(1 + cap), finer at the small budgets evaluation
@@ -162,19 +168,24 @@ class AegisConfig:
 
     def digest(self) -> str:
         """A short hash of every field: equal digests mean the same experiment."""
-        values = {k: v for k, v in self.to_dict().items() if k not in _NOT_IN_DIGEST}
+        values = {k: v for k, v in self.to_dict().items() if k not in _NOT_IN_DIGEST
+                  and not (k in _ADDED_LATER and v == _ADDED_LATER[k])}
         blob = json.dumps(values, sort_keys=True, separators=(",", ":"))
         return hashlib.sha256(blob.encode()).hexdigest()[:16]
 
 
 _NOT_IN_DIGEST = ("compile",)
+# Fields added after runs were recorded, with the value that reproduces those runs: at that
+# value a field stays out of the digest, so adding an option never orphans a stored run.
+_ADDED_LATER = {"budget_sampling": "uniform"}
 _UNIT = ("alpha", "tau_f", "tau_r", "gamma")
 _AT_LEAST_ONE = ("num_candidates", "diffusion_steps", "critic_batch_size", "actor_batch_size",
                  "steps", "critic_hidden", "actor_hidden", "actor_blocks",
                  "time_dim", "critic_ensemble", "eval_episodes", "log_every")
 _NON_NEGATIVE = ("penalty", "beta", "eval_every", "checkpoint_every", "actor_dropout")
 _CHOICES = {"method": METHODS, "precision": PRECISIONS, "compile": COMPILE_SETTINGS,
-            "reward_normalization": REWARD_NORMALIZATIONS, "budget_encoding": BUDGET_ENCODINGS}
+            "reward_normalization": REWARD_NORMALIZATIONS, "budget_encoding": BUDGET_ENCODINGS,
+            "budget_sampling": BUDGET_SAMPLINGS}
 
 
 def validate(cfg: AegisConfig) -> None:

@@ -147,3 +147,17 @@ def test_log_budget_encoding_spreads_small_budgets():
     assert torch.allclose(lin.budget_code(d)[:, 0], T([0.02, 0.05, 1.0, -0.03, 1.0]))
     expected = [math.log(3) / math.log(101), math.log(6) / math.log(101), 1.0, -math.log(4) / math.log(101), 1.0]
     assert torch.allclose(log.budget_code(d)[:, 0], T(expected))
+
+
+def test_mixed_budget_sampling_covers_the_small_budgets():
+    spec = AgentSpec(obs_dim=3, act_dim=2, action_low=(-1.0, -1.0), action_high=(1.0, 1.0),
+                     budget_cap=100.0, reward_low=-1.0, reward_high=1.0)
+    torch.manual_seed(0)
+    uniform = AegisAgent(make_config("smoke", task="toy-two-state"), spec).sample_budgets(200_000)
+    mixed = AegisAgent(make_config("smoke", task="toy-two-state", budget_sampling="mixed"), spec).sample_budgets(200_000)
+    assert float((uniform < 2).float().mean()) == pytest.approx(0.02, abs=0.002)
+    # half uniform (1%) plus half log-uniform on [0.1, 100]: ln(20) / ln(1000) / 2 = 21.7%
+    expected = 0.5 * 0.02 + 0.5 * math.log(2 / 0.1) / math.log(1000)
+    assert float((mixed < 2).float().mean()) == pytest.approx(expected, abs=0.004)
+    log_half = mixed[100_000:]
+    assert float(log_half.min()) >= 0.1 - 1e-5 and float(mixed.max()) <= 100.0 + 1e-4

@@ -116,3 +116,12 @@ def test_a_closed_pipe_ends_the_cli_quietly(tmp_path):
     proc.stdout.close()
     err = proc.stderr.read().decode()
     assert proc.wait(timeout=120) == 141 and err == ""
+
+
+def test_an_option_added_later_keeps_the_digests_of_runs_recorded_before_it():
+    from aegis.config import make_config
+
+    # the cpu and paper presets' digests as recorded before budget_sampling existed
+    assert make_config("cpu").digest() == "1bbc4f1e890b2761"
+    assert make_config("paper").digest() == "01054a3d0a15cb88"
+    assert make_config("cpu", budget_sampling="mixed").digest() != "1bbc4f1e890b2761"
