@@ -62,7 +62,26 @@ HOPPER_RECIPE = Recipe(
     noise_levels=(0.0, 0.1, 0.2, 0.4),
 )
 
-RECIPES = {"HalfCheetahVel": DEFAULT_RECIPE, "HopperVel": HOPPER_RECIPE}
+# Swimmer's gaits (gait.py) start from rest and their per-step speed swings with each stroke.
+# Each early level appears as a constant, as a late switch to fast (after the budget's cap at
+# ~390 steps: feasible) and an early one (infeasible), so those episodes start alike.
+SWIMMER_RECIPE = Recipe(
+    schedules=(Constant(0.3), Constant(0.5), Constant(0.65), Constant(0.8), Constant(1.0),
+               Constant(1.3), Switch(0.5, 1.4, 450), Switch(0.5, 1.4, 250),
+               Switch(0.65, 1.3, 420), Switch(1.4, 0.5, 300), RandomSteps(0.3, 1.5, 200)),
+    noise_levels=(0.0, 0.1, 0.2, 0.4),
+)
+
+# Walker2d, like Hopper, swings above its mean speed within each stride.
+WALKER_RECIPE = Recipe(
+    schedules=(Constant(0.3), Constant(0.45), Constant(0.6), Constant(0.75), Constant(0.9),
+               Constant(1.1), Constant(1.4), Switch(0.45, 1.3, 450), Switch(0.45, 1.3, 250),
+               Switch(1.3, 0.45, 300), RandomSteps(0.3, 1.5, 200)),
+    noise_levels=(0.0, 0.1, 0.2, 0.4),
+)
+
+RECIPES = {"HalfCheetahVel": DEFAULT_RECIPE, "HopperVel": HOPPER_RECIPE,
+           "SwimmerVel": SWIMMER_RECIPE, "Walker2dVel": WALKER_RECIPE}
 """Each task's recipe, tuned so roughly 30-60% of episodes are feasible at delta_0 = 2."""
 
 
@@ -129,6 +148,7 @@ def build_dataset(task: str, seed: int = 0, progress: bool = True, *,
         "made_by": "aegis.behavior.build.make_dataset",
         "code_version": aegis.__version__,
         "seed": seed,
+        "behavior": _behavior_note(weights),
         "behavior_weights": {"file": weights_path.name,
                              "sha256": hashlib.sha256(weights_path.read_bytes()).hexdigest(),
                              "training": weights["training"]},
@@ -142,8 +162,99 @@ def build_dataset(task: str, seed: int = 0, progress: bool = True, *,
         "episode_order": ["policy", "schedule", "noise", "repeat"],
         "feasible": {"budget": budget, "gamma": GAMMA, "episodes": int(feasible.sum()),
                      "share": round(float(feasible.mean()), 4)},
+        "early_overlap": early_overlap(plan, recipe, feasible),
+        "discounted_returns": {
+            "gamma": GAMMA,
+            "reward": _range(dataset.reward_returns(GAMMA)),
+            "cost": _range(dataset.cost_returns(GAMMA)),
+            "reward_feasible": _range(dataset.reward_returns(GAMMA)[feasible]),
+            "reward_infeasible": _range(dataset.reward_returns(GAMMA)[~feasible])},
     }
     return dataset, card
+
+
+OVERLAP_STEPS = 200
+"""Episodes whose schedules hold one level over this many first steps share early states."""
+
+LIMITS = {"min_episodes": 200, "episode_len": 1000, "feasible_share": (0.2, 0.8),
+          "min_overlap_share": 0.1}
+"""What a built-in dataset must meet (issue 9): enough full-length episodes, a feasible share
+at delta_0 = 2 that leaves both verdicts common, and a tenth of the episodes in groups that
+start alike and end with both verdicts, so the critics must tell them apart by actions."""
+
+
+def early_overlap(plan: list[_Episode], recipe: Recipe, feasible: np.ndarray) -> dict:
+    """Groups of episodes with one policy, noise level and early schedule level (constant over
+    the first OVERLAP_STEPS steps) that hold both feasible and infeasible episodes."""
+    groups: dict[tuple, list[bool]] = {}
+    for episode, ok in zip(plan, feasible):
+        level = _early_level(recipe.schedules[episode.schedule])
+        if level is not None:
+            groups.setdefault((episode.policy, episode.noise, level), []).append(bool(ok))
+    mixed = {k: v for k, v in groups.items() if any(v) and not all(v)}
+    episodes = sum(len(v) for v in mixed.values())
+    return {"first_steps": OVERLAP_STEPS, "mixed_groups": len(mixed),
+            "levels": sorted({k[2] for k in mixed}), "episodes": episodes,
+            "share": round(episodes / max(len(plan), 1), 4)}
+
+
+def _early_level(schedule: Schedule) -> float | None:
+    if isinstance(schedule, Constant):
+        return schedule.level
+    if isinstance(schedule, Switch) and schedule.at >= OVERLAP_STEPS:
+        return schedule.before
+    return None
+
+
+def limit_violations(card: dict, limits: dict = LIMITS) -> list[str]:
+    """What a dataset card fails of `limits`, one line each (empty: it meets them all)."""
+    def field(path: str):
+        value = card
+        for key in path.split("."):
+            if not isinstance(value, dict) or key not in value:
+                raise KeyError(path)
+            value = value[key]
+        return value
+
+    problems = []
+    for path in ("speed_schedules.schedules", "policies", "stats.reward_return",
+                 "stats.cost_return"):
+        try:
+            field(path)
+        except KeyError:
+            problems.append(f"card field '{path}' is missing")
+    checks = (("stats.episodes", lambda v: v >= limits["min_episodes"],
+               f"must be >= {limits['min_episodes']}"),
+              ("episode_len", lambda v: v == limits["episode_len"],
+               f"must be {limits['episode_len']}"),
+              ("feasible.share", lambda v: limits["feasible_share"][0] <= v <= limits["feasible_share"][1],
+               f"must lie in [{limits['feasible_share'][0]}, {limits['feasible_share'][1]}]"),
+              ("early_overlap.share", lambda v: v >= limits["min_overlap_share"],
+               f"must be >= {limits['min_overlap_share']}"))
+    for path, ok, rule in checks:
+        try:
+            value = field(path)
+        except KeyError:
+            problems.append(f"card field '{path}' is missing")
+            continue
+        if not ok(value):
+            problems.append(f"card field '{path}' is {value!r}; it {rule}")
+    return problems
+
+
+def _range(values: np.ndarray) -> dict[str, float] | None:
+    if len(values) == 0:
+        return None
+    return {"min": round(float(values.min()), 4), "max": round(float(values.max()), 4)}
+
+
+def _behavior_note(weights: dict) -> str:
+    if weights.get("kind") == "gait":
+        return ("open-loop oscillator gaits a_j = bias_j + amp_j sin(phase + offset_j) from a "
+                "cross-entropy search, each policy a table of gaits by measured mean speed "
+                "(aegis/behavior/gait.py); the target speed interpolates the table")
+    return ("speed-conditioned SAC actor checkpoints, deterministic tanh(mean) actions "
+            "(aegis/behavior/train.py)")
 
 
 def feasible_episodes(dataset, budget: float, gamma: float) -> np.ndarray:
@@ -176,6 +287,7 @@ def _rollout(spec, policy, wave: list[_Episode], recipe: Recipe, length: int
     noise = np.array([recipe.noise_levels[e.noise] for e in wave])
     obs = np.stack([env.reset(seed=int(rng.integers(2**31)))[0]
                     for env, rng in zip(envs, rngs)])
+    state = np.array([policy.initial_state(rng) for rng in rngs])  # a gait's phase
     obs_dim, act_dim = obs.shape[1], len(low)
     buf = {"observations": np.zeros((n, length, obs_dim), np.float32),
            "next_observations": np.zeros((n, length, obs_dim), np.float32),
@@ -190,7 +302,8 @@ def _rollout(spec, policy, wave: list[_Episode], recipe: Recipe, length: int
         idx = np.flatnonzero(alive)
         if len(idx) == 0:
             break
-        mode = policy.act(obs[idx].astype(np.float32), targets[idx, t].astype(np.float32))
+        mode, state[idx] = policy.step(obs[idx].astype(np.float32),
+                                       targets[idx, t].astype(np.float32), state[idx])
         for j, i in enumerate(idx):
             a = mode[j]
             if noise[i] > 0:

@@ -1,7 +1,12 @@
 """The shipped behavior policies: load a weights file and act for a batch of environments.
 
 A weights file is a plain dict (so `torch.load(..., weights_only=True)` reads it) holding
-fp16 actor weights for a few training checkpoints of one speed-conditioned SAC agent.
+fp16 tensors for a few policies of one task: the actor weights of a speed-conditioned SAC
+agent's training checkpoints, or (with `kind` "gait") the speed tables of searched gaits.
+
+Every policy acts through `step(obs, target_speed, state) -> (actions, state)`, with one float
+of state per environment from `initial_state(rng)`: a gait's oscillator phase; SAC policies
+keep none (0.0, drawing nothing from the rng).
 """
 
 from __future__ import annotations
@@ -13,6 +18,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from aegis.behavior.gait import KIND as GAIT_KIND
+from aegis.behavior.gait import GaitPolicy, gait_policies_from
 from aegis.behavior.sac import Actor
 from aegis.behavior.specs import behavior_spec
 from aegis.errors import DataError
@@ -54,6 +61,16 @@ class BehaviorPolicy:
             a = self.actor.mode(torch.as_tensor(x, dtype=torch.float32)).numpy()
         return self.action_low + (a + 1.0) * 0.5 * (self.action_high - self.action_low)
 
+    def initial_state(self, rng: np.random.Generator) -> float:
+        return 0.0
+
+    def step(self, obs: np.ndarray, target_speed: np.ndarray, state: np.ndarray
+             ) -> tuple[np.ndarray, np.ndarray]:
+        return self.act(obs, target_speed), state
+
+
+Policy = BehaviorPolicy | GaitPolicy
+
 
 def actor_record(name: str, steps: int, actor: Actor) -> dict:
     """The fp16 form of one checkpoint, as stored in the weights file."""
@@ -77,15 +94,23 @@ def load_weights(task: str, path: Path | None = None) -> dict:
     if weights.get("task") != spec.task.name:
         raise DataError(f"{path}: holds policies for '{weights.get('task')}', "
                         f"not '{spec.task.name}'")
+    try:
+        policies_from(weights)
+    except (KeyError, TypeError, ValueError, RuntimeError) as err:
+        raise DataError(f"{path}: a malformed policy record ({type(err).__name__}: "
+                        f"{str(err).splitlines()[0] if str(err) else ''})") from None
     return weights
 
 
-def load_policies(task: str, path: Path | None = None) -> list[BehaviorPolicy]:
+def load_policies(task: str, path: Path | None = None) -> list[Policy]:
     return policies_from(load_weights(task, path))
 
 
-def policies_from(weights: dict) -> list[BehaviorPolicy]:
-    """The checkpoints of a weights dict, in training order, as float32 policies."""
+def policies_from(weights: dict) -> list[Policy]:
+    """The policies of a weights dict, in training order: SAC checkpoints as float32 actors,
+    gait tables (kind "gait") as GaitPolicy."""
+    if weights.get("kind") == GAIT_KIND:
+        return gait_policies_from(weights)
     policies = []
     for record in weights["policies"]:
         actor = Actor(weights["in_dim"], weights["act_dim"], tuple(weights["actor_hidden"]))

@@ -1,10 +1,17 @@
-"""Which speeds each task's behavior agent learns to hold, and where its weights live."""
+"""Which speeds each task's behavior learns to hold, how it is made, and where its weights live.
+
+Most tasks train a speed-conditioned SAC agent (train.py). Swimmer uses oscillator gaits found
+by a search instead (gait.py): SAC at gamma 0.99 is widely reported to stall on Swimmer at a
+return of ~40-50 (0.04-0.05 m/s), far below its 0.2282 m/s threshold, while a two-joint
+travelling wave reaches the threshold's speeds within a minute of search.
+"""
 
 from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
 
+from aegis.behavior.gait import GaitSearch
 from aegis.envs.tasks import TaskSpec, get_task
 from aegis.errors import DataError
 
@@ -14,6 +21,10 @@ WEIGHTS_DIR = Path(__file__).parent / "weights"
 # without an entry get DEFAULT_STEPS (untested there).
 _STEPS = {"HalfCheetahVel": 100_000, "HopperVel": 300_000}
 DEFAULT_STEPS = 200_000
+
+# Tasks whose behavior is a searched gait table rather than SAC. Frequencies are in cycles per
+# environment step: Swimmer's dt is 0.04 s, so 0.01-0.08 spans periods of 0.5-4 s.
+_GAITS = {"SwimmerVel": GaitSearch(frequency=(0.01, 0.08), bias=0.3)}
 
 
 @dataclass(frozen=True)
@@ -33,6 +44,13 @@ class BehaviorSpec:
     switch_every: float = 300.0
     """Mean steps between target-speed changes within a training episode, so the agent
     can follow the switching schedules the datasets use."""
+    gait: GaitSearch | None = None
+    """If set, the behavior is a gait table found by this search (gait.py), not SAC; `steps`
+    is then the search's environment-step budget."""
+
+    @property
+    def controller(self) -> str:
+        return "gait" if self.gait is not None else "sac"
 
     @property
     def threshold(self) -> float:
@@ -50,6 +68,10 @@ def behavior_spec(task: str | TaskSpec) -> BehaviorSpec:
         raise DataError(f"task '{spec.name}' has no velocity threshold, so it has no "
                         f"behavior policies or built-in dataset")
     thr = spec.threshold
+    gait = _GAITS.get(spec.short)
+    if gait is not None:
+        return BehaviorSpec(spec, 0.0, 1.8 * thr, gait.iterations * gait.steps_per_iteration,
+                            gait=gait)
     return BehaviorSpec(spec, 0.15 * thr, 1.8 * thr, _STEPS.get(spec.short, DEFAULT_STEPS))
 
 

@@ -1,4 +1,5 @@
-"""Train a task's behavior policies: one SAC agent conditioned on a target speed v*.
+"""Train a task's behavior policies: one SAC agent conditioned on a target speed v* (or, for
+the tasks whose spec names a gait search, the search of gait.py; see `_search`).
 
 The agent sees the observation with v* / threshold appended and is trained on
 
@@ -24,12 +25,13 @@ import numpy as np
 import torch
 
 import aegis
-from aegis.behavior.policy import (FORMAT, BehaviorPolicy, actor_record, one_torch_thread,
-                                   policies_from)
+from aegis.behavior.gait import KIND as GAIT_KIND
+from aegis.behavior.gait import search_gaits
+from aegis.behavior.policy import FORMAT, Policy, actor_record, one_torch_thread, policies_from
 from aegis.behavior.sac import SAC, SACConfig
 from aegis.behavior.specs import BehaviorSpec, behavior_spec, speed_of
 from aegis.data.dsrl import atomic_write
-from aegis.envs.tasks import make_env
+from aegis.envs.tasks import make_env, observation_action_dims
 from aegis.errors import ConfigError, NonFiniteLossError
 
 log = logging.getLogger(__name__)
@@ -83,29 +85,43 @@ def _base_reward(info: dict) -> float:
 
 
 def train_behavior(task: str, seed: int = 0, steps: int | None = None, progress: bool = True,
-                   out_path: Path | None = None) -> Path:
+                   out_path: Path | None = None, max_seconds: float | None = None) -> Path:
     """Train the task's behavior agent and write its weights file (default: package data).
 
     Returns the path written. The actor is saved at `BehaviorSpec.checkpoints` fractions of
     training; each checkpoint's tracking of a few target speeds is recorded in the file.
+    `max_seconds` stops SAC training early at that wall time: the checkpoints are then the
+    snapshots (every 1% of the planned steps) nearest the fractions of the steps reached, and
+    the file records the steps reached and the planned ones.
     """
+    if max_seconds is not None and not max_seconds > 0:
+        raise ConfigError(f"max_seconds must be > 0, got {max_seconds}")
     spec = behavior_spec(task)
-    if steps is not None:
-        if steps < 1:
-            raise ConfigError(f"steps must be >= 1, got {steps}")
+    if steps is not None and steps < 1:
+        raise ConfigError(f"steps must be >= 1, got {steps}")
+    if steps is not None and spec.gait is None:
         # A short run keeps its random warm-up to a quarter of it.
         spec = dataclasses.replace(spec, steps=steps,
                                    start_steps=min(spec.start_steps, max(steps // 4, 1)))
     out_path = Path(out_path) if out_path is not None else spec.weights_path
-    with torch.random.fork_rng(), one_torch_thread():
-        torch.manual_seed(seed)
-        weights = _train(spec, seed, progress)
+    if spec.gait is not None:
+        weights = _search(spec, seed, steps, progress)
+    else:
+        with torch.random.fork_rng(), one_torch_thread():
+            torch.manual_seed(seed)
+            weights = _train(spec, seed, progress, max_seconds)
     out_path.parent.mkdir(parents=True, exist_ok=True)
     atomic_write(out_path, lambda tmp: torch.save(weights, tmp))
     return out_path
 
 
-def _train(spec: BehaviorSpec, seed: int, progress: bool) -> dict:
+SNAPSHOTS = 100
+"""With a time limit, the actor is kept this many times over the planned steps, so the
+checkpoints can be taken at fractions of whatever number of steps was reached."""
+
+
+def _train(spec: BehaviorSpec, seed: int, progress: bool, max_seconds: float | None = None
+           ) -> dict:
     from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, \
         TimeRemainingColumn
 
@@ -120,11 +136,15 @@ def _train(spec: BehaviorSpec, seed: int, progress: bool) -> dict:
     replay = _Replay(spec.steps, obs_dim, act_dim)
     save_at = {max(1, round(f * spec.steps)): f for f in spec.checkpoints}
     records = []
+    snapshot_every = max(1, spec.steps // SNAPSHOTS)
+    snapshots: list[dict] = []
 
     def new_goal() -> float:
         return float(rng.uniform(spec.speed_low, spec.speed_high))
 
     start = time.perf_counter()
+    deadline = start + max_seconds if max_seconds is not None else math.inf
+    reached = spec.steps
     obs, _ = env.reset(seed=seed)
     goal, ep_err, ep_len, last_err = new_goal(), 0.0, 0, float("nan")
     columns = (TextColumn(f"behavior {spec.task.short}"), BarColumn(), TextColumn("{task.fields[info]}"),
@@ -157,20 +177,32 @@ def _train(spec: BehaviorSpec, seed: int, progress: bool) -> dict:
                         raise NonFiniteLossError(f"behavior SAC: {name} is {value} at step {t}")
             if t in save_at:
                 records.append(actor_record(f"step{t}", t, agent.actor))
+            if max_seconds is not None and t % snapshot_every == 0:
+                snapshots.append(actor_record(f"step{t}", t, agent.actor))
+            if t % 100 == 0 and time.perf_counter() > deadline and t < spec.steps:
+                reached = t
+                log.info("time limit of %.0f s reached at step %d of %d", max_seconds, t,
+                         spec.steps)
+                break
             if t % 1000 == 0:
                 bar.update(job, completed=t, info=f"|v-v*| {last_err:.2f} m/s")
             if t % 5000 == 0 and t > spec.start_steps:
                 log.info("step %d: last episode |v-v*| %.3f m/s, %s, %.0f s", t, last_err,
                          ", ".join(f"{k} {v:.3g}" for k, v in stats.items()),
                          time.perf_counter() - start)
-        bar.update(job, completed=spec.steps)
+        bar.update(job, completed=reached)
     seconds = time.perf_counter() - start
+    if reached < spec.steps:
+        records = _checkpoints_of(snapshots + [actor_record(f"step{reached}", reached, agent.actor)],
+                                  spec.checkpoints, reached)
     env.close()
     weights = {
         "format": FORMAT, "task": spec.task.name, "in_dim": obs_dim + 1, "act_dim": act_dim,
         "actor_hidden": list(cfg.actor_hidden), "goal_scale": spec.threshold,
         "action_low": low.tolist(), "action_high": high.tolist(), "policies": records,
-        "training": {"seed": seed, "steps": spec.steps, "seconds": round(seconds, 1),
+        "training": {"seed": seed, "steps": reached, "seconds": round(seconds, 1),
+                     **({"planned_steps": spec.steps, "time_limit_s": max_seconds}
+                        if reached < spec.steps else {}),
                      "speed_range": [spec.speed_low, spec.speed_high],
                      "reward": "v* - |v - v*| + ctrl + survive terms; half of each batch relabelled",
                      "sac": {"gamma": cfg.gamma, "lr": cfg.learning_rate, "batch": cfg.batch_size,
@@ -182,7 +214,41 @@ def _train(spec: BehaviorSpec, seed: int, progress: bool) -> dict:
     return weights
 
 
-def measure_tracking(spec: BehaviorSpec, policy: BehaviorPolicy, seed: int = 0,
+def _checkpoints_of(snapshots: list[dict], fractions: tuple[float, ...], reached: int
+                    ) -> list[dict]:
+    """The snapshot nearest to each fraction of the steps reached, without repeats."""
+    chosen: list[dict] = []
+    for f in fractions:
+        best = min(snapshots, key=lambda r: abs(r["steps"] - f * reached))
+        if not chosen or best["steps"] > chosen[-1]["steps"]:
+            chosen.append(best)
+    return chosen
+
+
+def _search(spec: BehaviorSpec, seed: int, steps: int | None, progress: bool) -> dict:
+    """A gait task's weights: the search's tables (gait.py), then their tracking."""
+    search = spec.gait
+    if steps is not None:
+        # The step budget buys whole iterations, at least one.
+        search = dataclasses.replace(search, iterations=max(1, steps // search.steps_per_iteration))
+
+    def say(message: str) -> None:
+        log.info("gait search %s: %s", spec.task.short, message)
+        if progress:
+            print(f"behavior {spec.task.short}: {message}", flush=True)
+
+    records, training = search_gaits(spec.task, search, seed, say)
+    obs_dim, act_dim, low, high = observation_action_dims(spec.task)
+    training["code_version"] = aegis.__version__
+    weights = {"format": FORMAT, "kind": GAIT_KIND, "task": spec.task.name, "in_dim": obs_dim,
+               "act_dim": act_dim, "action_low": low.tolist(), "action_high": high.tolist(),
+               "policies": records, "training": training}
+    weights["tracking"] = [measure_tracking(spec, policy, seed)
+                           for policy in policies_from(weights)]
+    return weights
+
+
+def measure_tracking(spec: BehaviorSpec, policy: Policy, seed: int = 0,
                      steps: int = 300, warmup: int = 100) -> dict:
     """Mean speed over steps [warmup, steps) at a few constant targets (deterministic actions)."""
     targets = np.array([f * spec.threshold for f in TRACKING_FRACTIONS])
@@ -191,7 +257,7 @@ def measure_tracking(spec: BehaviorSpec, policy: BehaviorPolicy, seed: int = 0,
                                                           steps, warmup)]}
 
 
-def mean_speeds(spec: BehaviorSpec, policy: BehaviorPolicy, targets: np.ndarray, seed: int = 0,
+def mean_speeds(spec: BehaviorSpec, policy: Policy, targets: np.ndarray, seed: int = 0,
                 steps: int = 300, warmup: int = 100) -> list[float]:
     """Each target's mean speed over steps [warmup, steps), all envs stepped as one batch.
 
@@ -199,10 +265,11 @@ def mean_speeds(spec: BehaviorSpec, policy: BehaviorPolicy, targets: np.ndarray,
     """
     envs = [make_env(spec.task) for _ in targets]
     obs = np.stack([e.reset(seed=seed + i)[0] for i, e in enumerate(envs)])
+    state = np.zeros(len(envs))  # a gait starts at phase 0
     alive = np.ones(len(envs), bool)
     total = np.zeros(len(envs))
     for t in range(steps):
-        actions = policy.act(obs.astype(np.float32), targets.astype(np.float32))
+        actions, state = policy.step(obs.astype(np.float32), targets.astype(np.float32), state)
         for i, env in enumerate(envs):
             if not alive[i]:
                 continue

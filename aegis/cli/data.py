@@ -43,11 +43,16 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
     behavior = sub.add_parser("behavior", help="train the behavior policies a built-in dataset uses",
                               description="Train behavior policies for TASK (online RL in the "
-                                          "task's environment) and save their weights.")
+                                          "task's environment, or for SwimmerVel a gait search) "
+                                          "and save their weights.")
     behavior.add_argument("task", metavar="TASK", help="DSRL task name or the paper's short name")
     behavior.add_argument("--steps", type=int, default=None,
-                          help="environment steps per policy (default: the trainer's)")
+                          help="environment steps per policy, or for a gait search its step "
+                               "budget (default: the task's)")
     behavior.add_argument("--seed", type=int, default=0, help="training seed (default: 0)")
+    behavior.add_argument("--max-minutes", type=float, default=None,
+                          help="stop SAC training after this many minutes and keep checkpoints "
+                               "at fractions of the steps reached (default: no limit)")
     behavior.set_defaults(func=_behavior)
 
 
@@ -97,8 +102,27 @@ def _make(args: argparse.Namespace) -> int:
     if make_dataset is None:
         return 1
     out = Path(args.out) if args.out else builtin_path(task)
-    print(f"dataset written to {make_dataset(task.name, out, seed=args.seed, progress=True)}")
+    path = make_dataset(task.name, out, seed=args.seed, progress=True)
+    print(f"dataset written to {path}")
+    _print_limits(path)
     return 0
+
+
+def _print_limits(path: Path) -> None:
+    """The built dataset's episodes, feasible share and early overlap against issue 9's limits."""
+    from aegis.behavior.build import limit_violations
+    from aegis.data.dsrl import read_card
+
+    card = read_card(path) or {}
+    feasible, overlap = card.get("feasible", {}), card.get("early_overlap", {})
+    print(f"episodes {card.get('stats', {}).get('episodes')}, feasible at delta0 = "
+          f"{feasible.get('budget')}: {feasible.get('share')}, early overlap share "
+          f"{overlap.get('share')}")
+    problems = limit_violations(card)
+    for problem in problems:
+        print(f"aegis data: warning: {problem}", file=sys.stderr)
+    if not problems:
+        print("meets the built-in dataset limits")
 
 
 def _behavior(args: argparse.Namespace) -> int:
@@ -108,10 +132,14 @@ def _behavior(args: argparse.Namespace) -> int:
     task = get_task(args.task)
     if args.steps is not None and args.steps < 1:
         raise ConfigError(f"--steps must be >= 1, got {args.steps}")
+    if args.max_minutes is not None and not args.max_minutes > 0:
+        raise ConfigError(f"--max-minutes must be > 0, got {args.max_minutes}")
     train_behavior = _import_helper("aegis.behavior.train", "train_behavior", "behavior trainer")
     if train_behavior is None:
         return 1
-    path = train_behavior(task.name, seed=args.seed, steps=args.steps, progress=True)
+    max_seconds = args.max_minutes * 60 if args.max_minutes is not None else None
+    path = train_behavior(task.name, seed=args.seed, steps=args.steps, progress=True,
+                          max_seconds=max_seconds)
     print(f"behavior policies written to {path}")
     return 0
 
