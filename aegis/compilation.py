@@ -80,10 +80,17 @@ class FallbackCompiled:
         return out
 
 
+# Random draws inside a compiled graph stay torch's own ops on torch's generator: the compiled
+# step then draws exactly the eager step's numbers (so the two can be compared, and a resumed
+# run continues the same stream), and inductor's per-element RNG on CPU was slower than the
+# bulk draws of `networks.BulkDropout`.
+_OPTIONS = {"fallback_random": True}
+
+
 def _torch_compile(fn: Callable) -> Callable:
-    return torch.compile(fn, dynamic=False)
+    return torch.compile(fn, dynamic=False, options=_OPTIONS)
 
 
 def compile_dynamic(fn: Callable) -> Callable:
     """For acting, where the batch is (live episodes) x N rows and episodes end at different steps."""
-    return torch.compile(fn, dynamic=True)
+    return torch.compile(fn, dynamic=True, options=_OPTIONS)

@@ -100,8 +100,8 @@ def _kind(name: str) -> str:
         return "matmul"
     if "adam" in low or "_foreach" in low:
         return "optimizer"
-    if "cpp_fused" in low or "triton" in low or "compiled" in low:
-        return "fused pointwise (inductor)"
+    if "compiledfxgraph" in low or "cpp_fused" in low or "triton" in low:
+        return "inductor kernels (fused pointwise)"
     if any(k in low for k in ("mish", "dropout", "bernoulli", "layer_norm", "native_layer_norm", "_to_copy", "copy_", "exp", "mul", "add", "sub", "div", "where", "clamp", "relu", "tanh", "softplus", "rand")):
         return "pointwise (eager)"
     return "other"
@@ -128,7 +128,7 @@ def breakdown(trainer: Trainer, steps: int) -> tuple[dict[str, float], dict[str,
     for ev in prof.key_averages():
         if ev.key.startswith("block: "):
             by_block[ev.key[len("block: "):]] = ev.cpu_time_total / 1e3 / steps
-        elif ev.key.startswith(("aten::", "cpp_", "Torch-Compiled", "mkldnn", "Optimizer")) or "Adam" in ev.key:
+        elif ev.key.startswith(("aten::", "cpp_", "## Call CompiledFxGraph", "mkldnn", "Optimizer")) or "Adam" in ev.key:
             by_kind[_kind(ev.key)] += ev.self_cpu_time_total / 1e3 / steps
     if "update" in by_block:  # the update's own time outside the three loss blocks: backward and steps
         by_block["backward + optimizer steps + targets"] = by_block.pop("update") - sum(

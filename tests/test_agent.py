@@ -161,3 +161,21 @@ def test_mixed_budget_sampling_covers_the_small_budgets():
     assert float((mixed < 2).float().mean()) == pytest.approx(expected, abs=0.004)
     log_half = mixed[100_000:]
     assert float(log_half.min()) >= 0.1 - 1e-5 and float(mixed.max()) <= 100.0 + 1e-4
+
+
+def test_bulk_dropout_keeps_the_rate_scales_and_draws_fresh_masks():
+    from aegis.networks import BulkDropout
+
+    drop = BulkDropout(0.1)
+    assert drop.p == pytest.approx(6554 / 65536)  # the rate applied, within 2^-17 of 0.1
+    x = torch.ones(400, 1000)
+    torch.manual_seed(0)
+    a, b = drop(x), drop(x)
+    assert torch.unique(a).tolist() == [0.0, pytest.approx(1 / (1 - drop.p))]
+    assert float((a == 0).float().mean()) == pytest.approx(0.1, abs=0.003)
+    assert float(a.mean()) == pytest.approx(1.0, abs=0.01)  # unbiased
+    assert float(((a == 0) & (b == 0)).float().mean()) == pytest.approx(0.01, abs=0.002)  # independent
+    drop.eval()
+    assert torch.equal(drop(x), x)
+    with pytest.raises(ValueError, match="dropout rate must lie in"):
+        BulkDropout(1.0)

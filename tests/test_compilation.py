@@ -28,15 +28,11 @@ def _losses(trainer, steps=3):
     return rows
 
 
-def test_compiled_step_gives_the_eager_losses(monkeypatch):
-    # Inductor draws its own random numbers; with fallback_random it draws torch's, so the two
-    # paths see the same budgets, diffusion steps and noise. Dropout off: its masks come from a
-    # different kernel either way.
-    import torch._inductor.config as inductor_config
-
-    monkeypatch.setattr(inductor_config, "fallback_random", True)
-    eager = _losses(_trainer(actor_dropout=0.0, compile="off"))
-    compiled_trainer = _trainer(actor_dropout=0.0, compile="on")
+def test_compiled_step_gives_the_eager_losses():
+    # The compiled step draws torch's own random numbers (fallback_random, and the dropout
+    # mask is eager), so both paths see the same budgets, diffusion steps, noise and masks.
+    eager = _losses(_trainer(compile="off"))
+    compiled_trainer = _trainer(compile="on")
     compiled_trainer.agent.compile_step()
     compiled = _losses(compiled_trainer)
     assert compiled_trainer.agent.step_compiled
