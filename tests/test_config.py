@@ -103,6 +103,7 @@ def test_cli_help():
     assert res.returncode == 0
     assert "--alpha" in res.stdout and "Expectile level alpha" in res.stdout
     assert "--preset" in res.stdout
+    assert "under 2% of the" in res.stdout  # a docstring's % reaches the help as it reads
 
 
 def test_a_closed_pipe_ends_the_cli_quietly(tmp_path):

@@ -18,7 +18,7 @@ def add_config_arguments(parser: argparse.ArgumentParser) -> None:
         flag = "--" + f.name.replace("_", "-")
         aliases = [flag] if "_" not in f.name else [flag, "--" + f.name]
         group.add_argument(*aliases, dest=f"cfg_{f.name}", default=None, metavar="VALUE",
-                           help=docs.get(f.name, ""))
+                           help=docs.get(f.name, "").replace("%", "%%"))  # argparse formats help
 
 
 def config_from_args(args: argparse.Namespace) -> AegisConfig:
