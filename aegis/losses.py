@@ -6,6 +6,8 @@ optional ensemble axis in front). Nothing here holds state.
 
 from __future__ import annotations
 
+import math
+
 import torch
 
 # Clip on the exp-advantage weight of eq. 24 (the same bound CORL's IQL uses); the config's
@@ -103,8 +105,7 @@ def denoising_weight(advantage: torch.Tensor, feasible: torch.Tensor, beta: floa
     The exponential is clipped at `max_weight` (and computed after clipping its argument, so
     it never overflows).
     """
-    log_max = torch.log(torch.tensor(max_weight, dtype=advantage.dtype))
-    w = torch.exp(torch.clamp(beta * advantage, max=log_max))
+    w = torch.exp(torch.clamp(beta * advantage, max=math.log(max_weight)))
     return torch.where(feasible, w, torch.zeros_like(w))
 
 

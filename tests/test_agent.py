@@ -179,3 +179,29 @@ def test_bulk_dropout_keeps_the_rate_scales_and_draws_fresh_masks():
     assert torch.equal(drop(x), x)
     with pytest.raises(ValueError, match="dropout rate must lie in"):
         BulkDropout(1.0)
+
+
+@pytest.mark.parametrize("method", ["aegis", "idql-saute"])
+def test_every_tensor_the_learner_makes_is_on_the_agent_device(method):
+    """The CUDA path without a GPU: with torch's default device set to 'meta', any tensor made
+    without `device=` lands on meta and the first op that meets the agent's CPU tensors fails,
+    as a CPU tensor would on CUDA."""
+    from aegis.agent import Batch
+
+    cfg = make_config("smoke", task="OfflineHalfCheetahVelocityGymnasium-v1", precision="bf16",
+                      method=method, budget_margin=True, budget_sampling="mixed", budget_encoding="log")
+    spec = AgentSpec(obs_dim=5, act_dim=2, action_low=(-1.0,) * 2, action_high=(1.0,) * 2,
+                     budget_cap=100.0, reward_low=-1.0, reward_high=1.0)
+    agent = AegisAgent(cfg, spec, device="cpu")
+    b = Batch(torch.randn(8, 5), torch.randn(8, 2), torch.randn(8), torch.rand(8), torch.randn(8, 5), torch.zeros(8))
+    obs, act, budgets = np.zeros((3, 5), np.float32), np.zeros((3, 2), np.float32), np.full(3, 2.0, np.float32)
+    with torch.device("meta"):
+        metrics = agent.update(b, b)
+        agent.precision_figures(b)
+        decision = agent.decide(obs, budgets)
+        agent.critic_q_r(obs, budgets, act)
+        agent.training_reward(obs, np.zeros(3, np.float32), budgets)
+        if method == "aegis":
+            agent.critic_q_f(obs, act)
+    assert {v.device.type for v in metrics.values()} == {"cpu"}
+    assert decision.actions.shape == (3, 2)

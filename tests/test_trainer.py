@@ -106,3 +106,11 @@ def test_reward_normalization_uses_episode_return_range():
     assert spec.budget_cap == pytest.approx(100.0)
     raw = make_spec(_cfg(reward_normalization="none"), data, -1.0, 1.0)
     assert raw.reward_scale == 1.0 and raw.reward_low == 1.0
+
+
+def test_the_training_loop_makes_its_tensors_on_the_trainer_device():
+    # see test_agent's device test: tensors made without device= would land on meta and fail
+    trainer = Trainer(_cfg(steps=30), _data(), make_spec(_cfg(), _data(), -1.0, 1.0))
+    with torch.device("meta"):
+        result = trainer.run()
+    assert result.step == 30 and np.isfinite(result.metrics["loss/q_r"])
