@@ -322,6 +322,33 @@ def test_editing_the_base_config_gives_the_job_a_new_directory(tmp_path):
     assert job_dir_of(tmp_path, first) != job_dir_of(tmp_path, second)
 
 
+def test_overrides_run_their_jobs_and_a_rerun_with_the_same_overrides_skips_them(mlflow_uri,
+                                                                                 tmp_path):
+    path = toy_sweep(tmp_path, "ovr", seeds=(0,), steps=30)
+    overrides = ["steps=20", "seed=0,1"]
+    sweep = load_sweep(path, overrides)
+    command = f"aegis sweep {path} steps=20 seed=0,1"
+    opts = LaunchOptions.from_sweep(sweep, out=tmp_path / "runs", command=command)
+    report = run_sweep(sweep, opts, live=False)
+    assert [o.outcome for o in report.outcomes] == [Outcome.FINISHED] * 2
+    client, runs = job_runs(mlflow_uri, "ovr")
+    assert sorted((r.data.params["seed"], r.data.params["steps"]) for r in runs) == [
+        ("0", "20"), ("1", "20")]
+    assert {r.data.tags[R.DIGEST] for r in runs} == {j.digest for j in sweep.jobs}
+    parent = client.get_run(report.parent_run_id).data.tags
+    assert parent[R.OVERRIDES] == "steps=20 seed=0,1" and parent[R.COMMAND] == command
+    assert R.OVERRIDES not in runs[0].data.tags  # the job runs carry their config, not the CLI
+
+    again = run_sweep(load_sweep(path, overrides), opts, live=False)
+    assert [o.outcome for o in again.outcomes] == [Outcome.SKIPPED] * 2
+    assert again.parent_run_id == ""
+    # Without the overrides the file's own job (30 steps) is another config: it runs.
+    plain = run_sweep(load_sweep(path), LaunchOptions.from_sweep(load_sweep(path),
+                                                                 out=tmp_path / "runs"), live=False)
+    assert [o.outcome for o in plain.outcomes] == [Outcome.FINISHED]
+    assert len(job_runs(mlflow_uri, "ovr")[1]) == 3
+
+
 def fake_worker(tmp_path: Path, body: str) -> str:
     """A stand-in for `python` that runs a shell body instead of the worker."""
     path = tmp_path / "fake-python"

@@ -175,6 +175,28 @@ def test_multi_objective_study_reports_a_pareto_front(tmp_path, mlflow_uri, chee
     assert sorted(p.name for p in report.plots) == ["history.png", "importance.png", "pareto.png"]
 
 
+def test_overrides_reach_the_workers_trials_and_a_resume_must_repeat_them(
+        tmp_path, mlflow_uri, cheetah_dataset):
+    from aegis.errors import ConfigError
+
+    path = study_file(tmp_path, cheetah_dataset, name="ov", trials=1)
+    overrides = ["steps=6", "log_every=3"]
+    opts = StudyOptions(workers=1, command=f"aegis study {path} steps=6 log_every=3")
+    result = run_study(load_study(path, overrides), opts, live=False)
+    assert result.exit_code == 0 and result.done == 1
+    client, runs, parents = trial_runs("ov")
+    # The worker process read the file itself: the overrides came with its spec.
+    assert [(r.data.params["steps"], r.data.params["log_every"]) for r in runs] == [("6", "3")]
+    assert sorted(m.step for m in client.get_metric_history(runs[0].info.run_id, "loss/q_f")) == [3, 6]
+    tags = parents[0].data.tags
+    assert tags["aegis.overrides"] == "steps=6 log_every=3" and tags["aegis.command"] == opts.command
+    with pytest.raises(ConfigError, match="was started with overrides steps=6 log_every=3, this "
+                                          "start gives steps=8"):
+        run_study(load_study(path, ["steps=8"]), StudyOptions(workers=1, trials=2), live=False)
+    again = run_study(load_study(path, overrides), StudyOptions(workers=1), live=False)
+    assert again.done == 1 and len(stored(mlflow_uri, "ov").trials) == 1
+
+
 def test_a_worker_killed_mid_trial_fails_that_trial_and_the_count_completes(
         tmp_path, mlflow_uri, cheetah_dataset, monkeypatch):
     monkeypatch.setenv("AEGIS_TEST_FAULT", "kt-trial1-s0:kill")

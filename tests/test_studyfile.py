@@ -168,3 +168,28 @@ def test_a_storage_password_is_never_shown(tmp_path):
         open_storage(url).get_all_studies()
     assert "s3cret-pw" not in str(info.value)
     assert "postgresql://aegis:***@127.0.0.1:1/optuna" in str(info.value)
+
+
+# ---- overrides on the command line --------------------------------------------------------------
+
+def test_an_override_sets_a_base_field_of_every_trial(tmp_path):
+    path = write(tmp_path, GOOD)
+    study = load_study(path, ["steps=20000", "penalty=4"])
+    assert study.overrides == ("steps=20000", "penalty=4")
+    cfg = study.config({"alpha": 0.7}, seed=0)
+    assert (cfg.steps, cfg.penalty, cfg.alpha) == (20000, 4.0, 0.7)
+    assert load_study(path).config({"alpha": 0.7}, seed=0).steps != 20000
+
+
+@pytest.mark.parametrize("override, expected", [
+    ("steps=1,2", "override 'steps=1,2': a study takes one value per field"),
+    ("alpha=0.6", "override 'alpha=0.6': 'alpha' is tuned by [space.alpha]"),
+    ("stepz=1", "override 'stepz=1': unknown config field 'stepz'; valid fields: task, "),
+    ("steps=-1", "override 'steps=-1': config field 'steps' must be >= 1"),
+    ("train_actor=maybe", "override 'train_actor=maybe': config field 'train_actor' must be"),
+])
+def test_a_bad_study_override_is_one_line_naming_it(tmp_path, override, expected):
+    path = write(tmp_path, GOOD)
+    with pytest.raises(StudyFileError) as info:
+        load_study(path, [override])
+    assert str(info.value).startswith(f"{path}: {expected}") and "\n" not in str(info.value)

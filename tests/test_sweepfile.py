@@ -278,3 +278,83 @@ def test_uniform_weight_control_pairs_the_same_job_with_and_without_weights():
         assert (a.uniform_weights, b.uniform_weights) == (False, True)
         assert a.to_dict() | {"uniform_weights": True} == b.to_dict()
         assert a.steps == 5000 and a.seed == seed
+
+
+# ---- overrides on the command line --------------------------------------------------------------
+
+def test_an_override_sets_a_base_field_and_enters_every_jobs_digest(tmp_path):
+    path = write(tmp_path, GOOD)
+    plain, longer = load_sweep(path), load_sweep(path, ["steps=20000"])
+    assert longer.overrides == ("steps=20000",)
+    assert [j.key for j in longer.jobs] == [j.key for j in plain.jobs]
+    assert {j.config.steps for j in longer.jobs} == {20000}
+    assert {j.config.steps for j in plain.jobs} == {make_config("smoke").steps}
+    assert not {j.digest for j in longer.jobs} & {j.digest for j in plain.jobs}
+    # An override equal to the file's value is the same config, so the same digest.
+    same = load_sweep(path, [f"steps={make_config('smoke').steps}"])
+    assert [j.digest for j in same.jobs] == [j.digest for j in plain.jobs]
+
+
+def test_a_comma_list_replaces_an_axis_or_makes_a_new_one(tmp_path):
+    path = write(tmp_path, GOOD)
+    sweep = load_sweep(path, ["seed=5,6", "alpha=0.7", "critic_layers=2,3"])
+    assert dict(sweep.base)["alpha"] == 0.7
+    dims = [tuple(k for k, _ in d) for d in sweep.dimensions]
+    assert dims == [("seed",), ("critic_layers",), ("method", "penalty")]  # [axes], then [[zip]]
+    assert len(sweep.jobs) == 2 * 2 * 2
+    assert {(j.config.seed, j.config.critic_layers, j.config.alpha) for j in sweep.jobs} == {
+        (s, c, 0.7) for s in (5, 6) for c in (2, 3)}
+    assert "HalfCheetahVel-a0.7-n8-s5-critic_layers=2" in {j.key for j in sweep.jobs}
+
+
+def test_an_override_of_a_zipped_field_keeps_its_group(tmp_path):
+    path = write(tmp_path, GOOD)
+    sweep = load_sweep(path, ["penalty=4,50"])
+    assert {(j.config.method, j.config.penalty) for j in sweep.jobs} == {
+        ("aegis", 4.0), ("idql-saute", 50.0)}
+    with pytest.raises(SweepFileError, match="zip group 1 has lists of unequal length"):
+        load_sweep(path, ["penalty=4,50,60"])
+
+
+def test_list_fields_take_brackets_and_preset_can_be_replaced(tmp_path):
+    path = write(tmp_path, GOOD)
+    sweep = load_sweep(path, ["eval_budgets=[1,2,4]", "preset=toy", "task=toy-two-state",
+                              "method=aegis"])
+    assert {j.config.eval_budgets for j in sweep.jobs} == {(1.0, 2.0, 4.0)}
+    assert sweep.preset == "toy"
+    axis = load_sweep(path, ["eval_budgets=[1,2],[4]"])
+    assert {j.config.eval_budgets for j in axis.jobs} == {(1.0, 2.0), (4.0,)}
+
+
+@pytest.mark.parametrize("override, message", [
+    ("stepz=3", "override 'stepz=3': unknown config field 'stepz'; valid fields: task, "),
+    ("alpha=2", "override 'alpha=2': config field 'alpha' must lie in"),
+    ("alpha=0.5,x", "override 'alpha=0.5,x': config field 'alpha' must be a number, got 'x'"),
+    ("steps=-3", "override 'steps=-3': config field 'steps' must be >= 1"),
+    ("seed", "override 'seed': expected KEY=VALUE"),
+    ("seed=", "override 'seed=': an empty value"),
+    ("seed=1,1", "override 'seed=1,1': lists a value twice"),
+    ("preset=fast", "override 'preset=fast': the preset must be one of"),
+])
+def test_a_bad_override_is_one_line_naming_the_file_and_the_override(tmp_path, override, message):
+    path = write(tmp_path, GOOD)
+    with pytest.raises(SweepFileError) as info:
+        load_sweep(path, [override])
+    assert str(info.value).startswith(f"{path}: {message}") and "\n" not in str(info.value)
+
+
+def test_cli_takes_overrides_after_the_file_and_reports_a_bad_one_in_one_line(tmp_path, capsys,
+                                                                              monkeypatch):
+    from aegis.cli import main
+
+    monkeypatch.setenv("MLFLOW_TRACKING_URI", f"sqlite:///{tmp_path / 'none.db'}")
+    path = write(tmp_path, GOOD)
+    assert main(["sweep", str(path), "seed=0", "alpha=0.5,0.7,0.9", "--dry-run"]) == 0
+    out = capsys.readouterr().out
+    assert "overrides: seed=0 alpha=0.5,0.7,0.9" in out and "6 jobs" in out
+    assert "HalfCheetahVel-a0.7-n100-s0-idql-saute" in out
+    assert main(["sweep", str(path), "alhpa=0.5", "--dry-run"]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith(f"aegis sweep: error: {path}: override 'alhpa=0.5': unknown config "
+                          "field 'alhpa'") and err.count("\n") == 1
+    assert not (tmp_path / "none.db").exists()

@@ -37,11 +37,18 @@ def register(sub: argparse._SubParsersAction) -> None:
                     "processes pulling trials from one Optuna storage: by default a "
                     "JournalFileBackend file next to the MLflow store (optuna-journal.log beside "
                     "mlflow.db); any RDB URL works, with heartbeats. Each trial is an MLflow child "
-                    "run of the study's parent run.",
+                    "run of the study's parent run. Overrides after FILE set base fields without "
+                    "editing the file, as in a sweep (KEY=VALUE, one value each: a study's search "
+                    "space stays in the file); they enter every trial's config, the parent run "
+                    "records them (tag aegis.overrides), and a resume must give the same ones.",
         epilog="Exit status: 0 when the study holds the asked trials, 1 when workers stopped "
                "short, 2 for bad input, 128+N when stopped by signal N. "
-               "Example: aegis study sweeps/study-aegis-cpu.toml --workers 2 --trials 8")
+               "Example: aegis study sweeps/study-aegis-cpu.toml steps=10000 --workers 2 --trials 8 "
+               "(overrides come right after FILE)")
     run.add_argument("file", type=Path, metavar="FILE", help="the study file (TOML)")
+    run.add_argument("overrides", nargs="*", metavar="KEY=VALUE",
+                     help="a base field in place of the file's; a bad key or value is the same "
+                          "one-line error as in the file")
     run.add_argument("--workers", type=int, default=None,
                      help="parallel worker processes (default: the file's run.workers, else 1)")
     run.add_argument("--trials", type=int, default=None,
@@ -80,10 +87,12 @@ def handle_run(args: argparse.Namespace) -> int:
     from aegis.study.runner import StudyOptions, run_study
     from aegis.study.studyfile import load_study
 
-    study = load_study(args.file)
+    from aegis.cli.sweep import command_line
+
+    study = load_study(args.file, args.overrides)
     opts = StudyOptions(workers=args.workers, trials=args.trials, storage=args.storage,
                         threads=args.threads, out=args.out, experiment=args.experiment,
-                        device=args.device)
+                        device=args.device, command=command_line())
     backend = None
     if args.backend == "slurm":
         from aegis.launch.slurm import SlurmBackend

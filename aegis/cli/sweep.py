@@ -14,14 +14,27 @@ def register(sub: argparse._SubParsersAction) -> None:
                     "as a product) as parallel worker processes. Each job is an MLflow child run "
                     "of the sweep's parent run, in the experiment named by the file. Rerunning "
                     "skips jobs that have a FINISHED run of the same config and reruns failed "
-                    "or killed ones. The store is MLFLOW_TRACKING_URI, else ./mlflow.db.",
+                    "or killed ones. The store is MLFLOW_TRACKING_URI, else ./mlflow.db. "
+                    "Overrides after FILE change the sweep without editing it, as in Hydra's "
+                    "multirun: KEY=VALUE sets a base field (or fixes an axis to one value), "
+                    "KEY=V1,V2,... makes KEY an axis (replacing the file's); a list-valued field "
+                    "takes brackets (eval_budgets=[1,2,4]); preset=NAME swaps the preset. "
+                    "Overridden values are config values, so they enter each job's config digest "
+                    "(a rerun with the same overrides skips its FINISHED jobs); the parent run "
+                    "records the command line and the overrides as tags aegis.command and "
+                    "aegis.overrides.",
         epilog="The file format is described in aegis/launch/sweepfile.py; sweeps/ has examples "
                "(table1-baseline.toml varies method and penalty together with a [[zip]] group). "
                "Job directories are <out>/<job>/<config digest>/ with job.log, result.json and "
                "the job's files. Exit status: 0 when every job finished, 1 when any failed, "
                "2 for bad input, 128+N when stopped by signal N. "
-               "Example: aegis sweep sweeps/smoke.toml --workers 2 --only seed=0")
+               "Examples: aegis sweep sweeps/smoke.toml --workers 2 --only seed=0; "
+               "aegis sweep sweeps/table4-alpha-cpu.toml steps=20000 seed=0,1,2 alpha=0.5,0.9 "
+               "--workers 2 (overrides come right after FILE)")
     p.add_argument("file", type=Path, metavar="FILE", help="the sweep file (TOML)")
+    p.add_argument("overrides", nargs="*", metavar="KEY=VALUE",
+                   help="a base field (KEY=VALUE) or an axis (KEY=V1,V2,...) in place of the "
+                        "file's; a bad key or value is the same one-line error as in the file")
     p.add_argument("--workers", type=int, default=None,
                    help="jobs at a time (default: the file's run.workers, else 1)")
     p.add_argument("--threads", type=int, default=None,
@@ -51,11 +64,11 @@ def handle(args: argparse.Namespace) -> int:
     from aegis.launch.launcher import LaunchOptions, plan, run_sweep
     from aegis.launch.sweepfile import load_sweep
 
-    sweep = load_sweep(args.file)
+    sweep = load_sweep(args.file, args.overrides)
     opts = LaunchOptions.from_sweep(
         sweep, workers=args.workers, threads=args.threads, retries=args.retries,
         timeout=args.timeout, only=tuple(args.only), experiment=args.experiment, out=args.out,
-        device=args.device)
+        device=args.device, command=command_line())
     if args.dry_run:
         print_plan(plan(sweep, opts), sweep, opts)
         return 0
@@ -71,8 +84,17 @@ def handle(args: argparse.Namespace) -> int:
     return report.exit_code
 
 
+def command_line() -> str:
+    """The command line of this process, as a shell would take it back."""
+    import shlex
+
+    return shlex.join([Path(sys.argv[0]).name, *sys.argv[1:]])
+
+
 def print_plan(the_plan, sweep, opts) -> None:
     """One line per job (plain text: easy to grep): what a launch would do with it."""
+    if sweep.overrides:
+        print(f"overrides: {' '.join(sweep.overrides)}")
     print(f"sweep {sweep.name}: {len(the_plan.jobs)} jobs, experiment "
           f"{opts.experiment_of(sweep)}, job directories under {opts.out_of(sweep)}")
     width = max((len(j.key) for j in the_plan.jobs), default=0)

@@ -55,6 +55,8 @@ class LaunchOptions:
     """Root of the job directories; default runs/<sweep name>."""
     device: str = "auto"
     poll_seconds: float = 0.2
+    command: str = ""
+    """The command line that started the launch (recorded on the parent run)."""
 
     @classmethod
     def from_sweep(cls, sweep: Sweep, **overrides: Any) -> LaunchOptions:
@@ -204,8 +206,9 @@ def run_sweep(sweep: Sweep, opts: LaunchOptions, backend: Backend | None = None,
             display = SweepDisplay(sweep.name, len(todo), live, console)
             tags = {R.LAUNCHER_HOST: me.host, R.LAUNCHER_PID: str(me.pid),
                     R.LAUNCHER_STARTED: me.started}
-            report.parent_run_id = R.create_sweep_run(client, experiment_id, sweep.name,
-                                                      str(sweep.path), tags)
+            report.parent_run_id = R.create_sweep_run(
+                client, experiment_id, sweep.name, str(sweep.path),
+                {**tags, **R.command_tags(opts.command, sweep.overrides)})
             run = _Run(sweep, opts, backend, client, experiment_id, report.parent_run_id, out,
                        display, tags)
             outcomes.update(run.execute(todo))

@@ -30,6 +30,8 @@
     cpus = 4                            # per job
 
 Every job's config goes through `make_config`, so a bad value is named with the key it came from.
+`load_sweep(path, overrides)` applies command-line overrides (`aegis.launch.overrides`) first:
+`KEY=VALUE` sets a base field, `KEY=V1,V2` makes an axis, in place of the file's.
 """
 
 from __future__ import annotations
@@ -44,6 +46,7 @@ from typing import Any
 
 from aegis.config import AegisConfig
 from aegis.errors import ConfigError
+from aegis.launch.overrides import Override, parse_overrides
 from aegis.tomlcheck import (base_table, canonical_task, checked, checked_config, header, read_toml,
                              subtable)
 
@@ -99,6 +102,8 @@ class Sweep:
     run: RunOptions
     slurm: SlurmOptions | None
     jobs: tuple[Job, ...]
+    overrides: tuple[str, ...] = ()
+    """The command-line overrides applied to the file, as typed."""
 
 
 _TOP = ("name", "description", "experiment", "base", "axes", "zip", "run", "slurm")
@@ -107,15 +112,61 @@ _RUN = {"workers": (int, 1), "threads": (int, 0), "gpus": (list, None), "retries
 _SLURM = {"partition": (str, None), "time": (int, 1), "gpus": (int, 0), "cpus": (int, 1)}
 
 
-def load_sweep(path: str | Path) -> Sweep:
-    """Read and check a sweep file; every error is a one-line SweepFileError."""
+def load_sweep(path: str | Path, overrides: Sequence[str] = ()) -> Sweep:
+    """Read and check a sweep file with `overrides` (`KEY=VALUE`, `KEY=V1,V2`) applied; every
+    error, in the file or an override, is a one-line SweepFileError."""
     path = Path(path)
-    return parse_sweep(read_toml(path, "sweep file", SweepFileError), path)
+    data = read_toml(path, "sweep file", SweepFileError)
+    if overrides:
+        data = apply_overrides(data, parse_overrides(overrides, _failing(path)), _failing(path))
+    return parse_sweep(data, path, tuple(overrides))
 
 
-def parse_sweep(data: dict[str, Any], path: Path) -> Sweep:
+def apply_overrides(data: dict[str, Any], overrides: Sequence[Override], fail) -> dict[str, Any]:
+    """The sweep file's table with each override in place: one value replaces the key's base value
+    or its axis (leaving its [[zip]] group); a list replaces its base value, its axis or its list
+    in a zip group, else becomes a new axis (the last of [axes]). Each value is checked on the base
+    config here, so an error names the override rather than the file."""
+    data = dict(data)
+    base = dict(subtable(data, "base", fail, required=True))
+    axes = dict(subtable(data, "axes", fail))
+    groups = [dict(g) if isinstance(g, dict) else g for g in data.get("zip", [])]
+    for o in overrides:
+        if o.key == "preset":
+            base["preset"] = o.values[0]
+    preset = base.get("preset", "paper")
+    for o in overrides:
+        if o.key == "preset":
+            continue
+        fixed = {k: v for k, v in base.items() if k not in ("preset", o.key)}
+        for v in o.values:
+            checked_config(preset, {**fixed, o.key: v}, fail, f"override '{o.text}'")
+        zipped = [g for g in groups if isinstance(g, dict) and o.key in g]
+        base.pop(o.key, None)
+        if o.axis and zipped:
+            zipped[0][o.key] = list(o.values)
+            continue
+        axes.pop(o.key, None)
+        for g in zipped:
+            del g[o.key]
+        if o.axis:
+            axes[o.key] = list(o.values)
+        else:
+            base[o.key] = o.values[0]
+    data["base"], data["axes"] = base, axes
+    if "zip" in data:
+        data["zip"] = [g for g in groups if g != {}]
+    return data
+
+
+def _failing(path: Path):
     def fail(message: str):
         raise SweepFileError(f"{path}: {message}")
+    return fail
+
+
+def parse_sweep(data: dict[str, Any], path: Path, overrides: tuple[str, ...] = ()) -> Sweep:
+    fail = _failing(path)
 
     name, experiment, description = header(data, _TOP, fail)
     preset, base, _ = base_table(data, fail)
@@ -152,7 +203,7 @@ def parse_sweep(data: dict[str, Any], path: Path) -> Sweep:
     slurm = slurm_options(data["slurm"], fail) if "slurm" in data else None
     jobs = expand(preset, base, dimensions, fail)
     return Sweep(name, path, experiment, description, preset, tuple(base.items()),
-                 tuple(dimensions), run, slurm, jobs)
+                 tuple(dimensions), run, slurm, jobs, overrides)
 
 
 def expand(preset: str, base: dict[str, Any],

@@ -38,6 +38,8 @@ from aegis.tracking.tracker import with_lock_retries
 KIND_STUDY = "study"
 STORAGE_TAG = "aegis.storage"
 OBJECTIVE_ATTR = "aegis_objective"
+OVERRIDES_ATTR = "aegis_overrides"
+"""The command-line overrides the study was started with (a resume must give the same)."""
 
 
 @dataclass(frozen=True)
@@ -52,6 +54,8 @@ class StudyOptions:
     experiment: str = ""
     device: str = "auto"
     poll_seconds: float = 0.5
+    command: str = ""
+    """The command line that started the study (recorded on the parent run)."""
 
     def resolved(self, study: Study) -> StudyOptions:
         values = dict(workers=self.workers or study.run.workers,
@@ -109,6 +113,12 @@ def open_optuna_study(study: Study, storage, create: bool = True):
             raise ConfigError(f"study '{study.name}' in the storage optimizes {list(have)}, the "
                               f"file asks {list(study.objective.directions)} (objective.kind "
                               f"changed?); rename the study or use another storage")
+        started_with = tuple(existing.user_attrs.get(OVERRIDES_ATTR, ()))
+        if started_with != study.overrides:
+            raise ConfigError(f"study '{study.name}' in the storage was started with overrides "
+                              f"{' '.join(started_with) or '(none)'}, this start gives "
+                              f"{' '.join(study.overrides) or '(none)'}: its trials would mix "
+                              f"configs; give the same overrides, or rename the study")
         return existing
     if not create:
         raise ConfigError(f"no study '{study.name}' in the storage")
@@ -120,6 +130,7 @@ def open_optuna_study(study: Study, storage, create: bool = True):
     created.set_user_attr(OBJECTIVE_ATTR, {
         "kind": study.objective.kind, "fr_threshold": study.objective.fr_threshold,
         "budget": study.budget(), "seeds": list(study.objective.seeds)})
+    created.set_user_attr(OVERRIDES_ATTR, list(study.overrides))
     return created
 
 
@@ -208,6 +219,8 @@ def run_study(study: Study, opts: StudyOptions, backend: Backend | None = None,
         reaped = fail_stale_trials(optuna_study, client, journal)
         _prepare_dataset(study, progress=sys.stderr.isatty() if live is None else live)
         parent_id = parent_run(client, experiment_id, study, label)
+        for key, value in R.command_tags(opts.command, study.overrides).items():
+            with_lock_retries(lambda: client.set_tag(parent_id, key, value))  # the latest start's
         report = StudyRun(study.name, label, experiment_id, parent_id, opts.trials, reaped=reaped)
         with contextlib.ExitStack() as stack:
             done, _, _ = counts(optuna_study)
@@ -257,7 +270,7 @@ def _worker_items(study: Study, opts: StudyOptions, out: Path, storage_url: str,
         item.result_path.unlink(missing_ok=True)
         WorkerSpec(str(study.path.resolve()), study.name, storage_url, opts.trials, index, uri,
                    experiment_id, parent_id, str(out), token, opts.threads,
-                   opts.device).write(item.spec_path)
+                   opts.device, study.overrides).write(item.spec_path)
         items.append(item)
     return items
 

@@ -49,17 +49,23 @@
     [slurm]                             # optional, for --backend slurm: as in sweep files, per worker
     partition = "gpu"
     time = 240
+
+`load_study(path, overrides)` applies command-line overrides of base fields first (`steps=20000`,
+`preset=cpu`; `aegis.launch.overrides`). A study has no axes, so a comma list is an error, and so
+is an override of a field the [space] tunes.
 """
 
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 from aegis.config import AegisConfig
 from aegis.errors import ConfigError
+from aegis.launch.overrides import Override, parse_overrides
 from aegis.launch.sweepfile import SlurmOptions, slurm_options
 from aegis.tomlcheck import (base_table, checked, checked_config, header, read_toml, subtable,
                              unknown_keys)
@@ -171,6 +177,8 @@ class Study:
     run: RunOptions
     slurm: SlurmOptions | None = None
     """Used by `aegis study FILE --backend slurm`: each worker one Slurm job (sweep files' keys)."""
+    overrides: tuple[str, ...] = ()
+    """The command-line overrides of base fields applied to the file, as typed."""
 
     def config(self, params: dict[str, Any], seed: int) -> AegisConfig:
         """The trainer config of one trial's job: base, the trial's params, the seed, and the
@@ -209,13 +217,41 @@ _RUN = {"trials": (int, 1), "workers": (int, 1), "threads": (int, 0)}
 _PARAM = ("type", "low", "high", "log", "step", "choices")
 
 
-def load_study(path: str | Path) -> Study:
-    """Read and check a study file; every error is a one-line StudyFileError."""
+def load_study(path: str | Path, overrides: Sequence[str] = ()) -> Study:
+    """Read and check a study file with base-field `overrides` (`KEY=VALUE`) applied; every
+    error, in the file or an override, is a one-line StudyFileError."""
     path = Path(path)
-    return parse_study(read_toml(path, "study file", StudyFileError), path)
+    data = read_toml(path, "study file", StudyFileError)
+
+    def fail(message: str):
+        raise StudyFileError(f"{path}: {message}")
+
+    if overrides:
+        data = apply_overrides(data, parse_overrides(overrides, fail), fail)
+    return parse_study(data, path, tuple(overrides))
 
 
-def parse_study(data: dict[str, Any], path: Path) -> Study:
+def apply_overrides(data: dict[str, Any], overrides: Sequence[Override], fail) -> dict[str, Any]:
+    """The study file's table with each override's value in [base], checked there (so an error
+    names the override)."""
+    base = dict(subtable(data, "base", fail, required=True))
+    space = subtable(data, "space", fail)
+    for o in overrides:
+        if o.axis:
+            fail(f"override '{o.text}': a study takes one value per field (its search space is "
+                 "[space]); a comma list is for sweeps")
+        if o.key in space:
+            fail(f"override '{o.text}': '{o.key}' is tuned by [space.{o.key}]; an override sets "
+                 "only fields the study does not tune")
+        base[o.key] = o.values[0]
+    preset = base.get("preset", "paper")
+    fixed = {k: v for k, v in base.items() if k != "preset"}
+    for o in overrides:
+        checked_config(preset, fixed, fail, f"override '{o.text}'")
+    return {**data, "base": base}
+
+
+def parse_study(data: dict[str, Any], path: Path, overrides: tuple[str, ...] = ()) -> Study:
     def fail(message: str):
         raise StudyFileError(f"{path}: {message}")
 
@@ -240,7 +276,7 @@ def parse_study(data: dict[str, Any], path: Path) -> Study:
     run = RunOptions(**checked(subtable(data, "run", fail), _RUN, "run", fail))
     slurm = slurm_options(data["slurm"], fail) if "slurm" in data else None
     study = Study(name, path, experiment, description, preset, tuple(base.items()), space,
-                  objective, sampler, pruner, run, slurm)
+                  objective, sampler, pruner, run, slurm, overrides)
     budget = study.budget()
     if not (math.isfinite(budget) and 0 <= budget <= 1 / (1 - base_cfg.gamma)):
         fail(f"'objective.budget' must lie in [0, 1/(1-gamma)] = [0, {1 / (1 - base_cfg.gamma):g}], "

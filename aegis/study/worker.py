@@ -41,6 +41,8 @@ class WorkerSpec:
     token: str
     threads: int = 1
     device: str = "auto"
+    overrides: tuple[str, ...] = ()
+    """The study's command-line overrides, applied to the file as the runner did."""
 
     def write(self, path: Path) -> None:
         from aegis.atomic import atomic_write
@@ -90,7 +92,7 @@ def run_worker(spec: WorkerSpec) -> dict:
     from aegis.study.storage import has_heartbeat, open_storage, redact
     from aegis.study.studyfile import load_study
 
-    study_def = load_study(spec.study_file)
+    study_def = load_study(spec.study_file, spec.overrides)
     storage = open_storage(spec.storage)
     study = optuna.load_study(study_name=spec.study_name, storage=storage,
                               sampler=study_def.sampler.make(spec.index),

@@ -16,6 +16,8 @@ DIGEST, GIT_COMMIT, GIT_DIRTY, HOST = ("aegis.config_digest", "aegis.git_commit"
 TASK, METHOD, ATTEMPT, ERROR = "aegis.task", "aegis.method", "aegis.attempt", "aegis.error"
 LAUNCHER_HOST, LAUNCHER_PID, LAUNCHER_STARTED = ("aegis.launcher_host", "aegis.launcher_pid",
                                                  "aegis.launcher_started")
+COMMAND, OVERRIDES = "aegis.command", "aegis.overrides"
+"""On a sweep's or study's parent run: the command line that started it, and its overrides."""
 PARENT = "mlflow.parentRunId"
 NOTE = "mlflow.note.content"
 MAX_TAG_CHARS = 7000  # MLflow 3 allows 8000 characters per tag value
@@ -26,6 +28,14 @@ FINISHED, FAILED, KILLED, RUNNING = "FINISHED", "FAILED", "KILLED", "RUNNING"
 def provenance_tags() -> dict[str, str]:
     commit, dirty = git_commit()
     return {GIT_COMMIT: commit, GIT_DIRTY: str(dirty).lower(), HOST: host()}
+
+
+def command_tags(command: str, overrides: tuple[str, ...] = ()) -> dict[str, str]:
+    """The parent run's record of how it was started (empty parts left out)."""
+    tags = {COMMAND: command[:MAX_TAG_CHARS]} if command else {}
+    if overrides:
+        tags[OVERRIDES] = " ".join(overrides)[:MAX_TAG_CHARS]
+    return tags
 
 
 def create_sweep_run(client, experiment_id: str, name: str, sweep_file: str,
