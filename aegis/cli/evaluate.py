@@ -7,6 +7,11 @@ import sys
 from pathlib import Path
 
 
+COMPILE_ROWS = 1000
+"""Measured (benchmarks/evaluate.py): at 10 episodes x N = 256 the compiled sampler is 2.4x
+eager bf16; at 10 x 32 it gains 1.4x, which a 1000-step episode does not repay in compile time."""
+
+
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
         "eval", help="evaluate a checkpoint for FR and CRR at several initial budgets",
@@ -26,6 +31,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--out", type=Path, default=None,
                    help="where eval.csv and budgets.png go (default: beside the checkpoint)")
     p.add_argument("--device", default="auto", help="cpu, cuda, cuda:N or auto (default)")
+    p.add_argument("--compile", choices=("auto", "on", "off"), default="auto",
+                   help="compile the sampler's noise model; auto: when episodes x N >= "
+                        f"{COMPILE_ROWS} candidate rows a step, where it pays for its ~20 s")
     p.set_defaults(func=handle)
 
 
@@ -51,6 +59,9 @@ def handle(args: argparse.Namespace) -> int:
     if args.dataset:
         cfg = cfg.replace(dataset=args.dataset)
     data = load_task_data(cfg)
+    rows = args.episodes * len(args.budgets or [0]) * cfg.num_candidates
+    if args.compile == "on" or (args.compile == "auto" and rows >= COMPILE_ROWS):
+        agent.compile_acting()
     report = evaluate(agent, data.task, args.budgets, args.episodes, cfg.gamma,
                       cfg.seed if args.seed is None else args.seed,
                       reward_return_range(data.dataset, cfg.gamma), progress=sys.stderr.isatty())
