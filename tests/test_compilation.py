@@ -157,3 +157,18 @@ def test_the_flip_figures_on_hand_made_paths():
     assert got["weight_moved"] == pytest.approx(0.125)
     # |w16 / w32 - 1| over w32 > 0: 0, 2, 1 -> median 1
     assert got["weight_rel_p50"] == pytest.approx(1.0)
+
+
+def test_auto_compiles_a_run_whose_expected_time_repays_it(monkeypatch):
+    import aegis.compilation as compilation
+
+    # a compile "costing" a microsecond is under 2% of any run: auto must turn it on after
+    # its probe steps; an identity compiler keeps the test fast
+    monkeypatch.setitem(compilation.COMPILE_SECONDS, "cpu", 1e-6)
+    monkeypatch.setattr(compilation, "_torch_compile", lambda fn: fn)
+    monkeypatch.setattr(compilation, "compile_dynamic", lambda fn: fn)
+    trainer = _trainer(steps=60, log_every=60)
+    result = trainer.run()
+    assert result.metrics["train/compiled"] == 1.0
+    assert trainer.compile_reason.startswith("compile = 'auto' -> on: compiling (~0 s) would be 0.0% of the")
+    assert trainer.agent.compiled_sampler is not None  # evaluations inside the run compile too
