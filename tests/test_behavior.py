@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 import torch
 
-from aegis.behavior.build import Recipe, build_dataset, feasible_episodes, make_dataset
+from aegis.behavior.build import (LIMITS, RECIPES, Recipe, build_dataset, early_overlap,
+                                  feasible_episodes, limit_violations, make_dataset)
 from aegis.behavior.policy import load_policies, load_weights
 from aegis.behavior.schedules import Constant, RandomSteps, Switch
 from aegis.behavior.specs import WEIGHTS_DIR, behavior_spec
@@ -18,7 +19,8 @@ from aegis.errors import AegisError, ConfigError, DataError
 
 CHEETAH = "OfflineHalfCheetahVelocityGymnasium-v1"
 HOPPER = "OfflineHopperVelocityGymnasium-v1"
-SHIPPED = (CHEETAH, HOPPER)
+SWIMMER = "OfflineSwimmerVelocityGymnasium-v1"
+SHIPPED = (CHEETAH, HOPPER, SWIMMER)
 
 # 3 policies x 2 schedules x 2 noise levels x 1 repeat = 12 episodes of 40 steps.
 TINY = Recipe(schedules=(Constant(0.5), Switch(0.5, 1.5, 20)), noise_levels=(0.0, 0.3),
@@ -142,10 +144,12 @@ def test_written_file_passes_the_reader_and_its_card_matches_the_arrays(tmp_path
 def test_task_without_weights_says_how_to_train_them(tmp_path):
     walker = "OfflineWalker2dVelocityGymnasium-v1"
     with pytest.raises(DataError) as err:
-        make_dataset(walker, tmp_path / "w.hdf5", progress=False, recipe=TINY)
+        make_dataset(walker, tmp_path / "w.hdf5", progress=False, recipe=TINY,
+                     weights_path=tmp_path / "missing.pt")
     message = str(err.value)
     assert "\n" not in message
     assert walker in message and f"aegis data behavior {walker}" in message
+    assert "missing.pt" in message
     assert not (tmp_path / "w.hdf5").exists()
 
 
@@ -191,7 +195,7 @@ def test_shipped_weights_load_with_weights_only_and_are_small(task):
 # Mean x-velocity over steps 50..250 of the final checkpoint, deterministic actions, at
 # targets (levels x threshold). Measured errors for the shipped weights (seeds 0-2):
 # HalfCheetah 0.07 and 0.15-0.18 m/s, Hopper 0.003-0.012 and 0.13-0.14 m/s.
-TRACKING = {CHEETAH: ((0.5, 1.3), 0.3), HOPPER: ((0.5, 1.3), 0.2)}
+TRACKING = {CHEETAH: ((0.5, 1.3), 0.3), HOPPER: ((0.5, 1.3), 0.2), SWIMMER: ((0.5, 1.3), 0.05)}
 
 
 @pytest.mark.parametrize("task", SHIPPED)
@@ -224,3 +228,111 @@ def test_a_short_training_writes_a_weights_file_that_round_trips(tmp_path):
 def test_training_rejects_nonpositive_steps():
     with pytest.raises(AegisError, match="steps must be >= 1, got 0"):
         train_behavior(CHEETAH, steps=0, progress=False)
+
+
+# ---- the limits a built-in dataset must meet ---------------------------------------------------
+
+def _card(**changes) -> dict:
+    card = {"stats": {"episodes": 264, "reward_return": {"min": 1, "max": 2},
+                      "cost_return": {"min": 0, "max": 900}},
+            "episode_len": 1000, "feasible": {"share": 0.5}, "early_overlap": {"share": 0.3},
+            "policies": [{"name": "a"}], "speed_schedules": {"schedules": []}}
+    for path, value in changes.items():
+        *keys, last = path.split("__")
+        d = card
+        for k in keys:
+            d = d[k]
+        if value is None:
+            del d[last]
+        else:
+            d[last] = value
+    return card
+
+
+def test_limits_name_each_field_a_card_fails():
+    assert limit_violations(_card()) == []
+    assert limit_violations(_card(stats__episodes=199)) == [
+        "card field 'stats.episodes' is 199; it must be >= 200"]
+    assert limit_violations(_card(feasible__share=0.85)) == [
+        "card field 'feasible.share' is 0.85; it must lie in [0.2, 0.8]"]
+    assert limit_violations(_card(feasible__share=0.2, early_overlap__share=0.1)) == []
+    assert limit_violations(_card(early_overlap__share=0.05)) == [
+        "card field 'early_overlap.share' is 0.05; it must be >= 0.1"]
+    assert limit_violations(_card(episode_len=40)) == ["card field 'episode_len' is 40; it must be 1000"]
+    assert limit_violations(_card(early_overlap=None)) == ["card field 'early_overlap.share' is missing"]
+    assert limit_violations(_card(stats__cost_return=None)) == [
+        "card field 'stats.cost_return' is missing"]
+
+
+def test_early_overlap_counts_groups_that_start_alike_and_end_both_ways():
+    from aegis.behavior.build import _Episode
+
+    recipe = Recipe(schedules=(Constant(0.5), Switch(0.5, 1.5, 450), Switch(0.5, 1.5, 100),
+                               RandomSteps(0.4, 1.6, 50)), noise_levels=(0.0,), repeats=1)
+    seed = np.random.SeedSequence(0)
+    plan = [_Episode(p, s, 0, seed) for p in range(2) for s in range(4)]
+    # Policy 0: constant and late switch feasible, early switch and random infeasible;
+    # policy 1: all feasible. The early switch (at 100 < 200) and the random schedule have no
+    # early level, so only policy 0's group at 0.5 is mixed... and it is not: both are feasible.
+    feasible = np.array([True, True, False, False, True, True, True, True])
+    assert early_overlap(plan, recipe, feasible)["mixed_groups"] == 0
+    feasible[1] = False  # policy 0's late switch now fails: its level-0.5 group is mixed
+    overlap = early_overlap(plan, recipe, feasible)
+    assert overlap == {"first_steps": 200, "mixed_groups": 1, "levels": [0.5], "episodes": 2,
+                       "share": 0.25}
+
+
+@pytest.fixture(scope="module")
+def tiny_swimmer():
+    return build_dataset(SWIMMER, seed=0, progress=False, recipe=TINY)
+
+
+def test_swimmer_dataset_card_records_the_gaits_schedules_and_returns(tiny_swimmer, tmp_path):
+    data, card = tiny_swimmer
+    weights = load_weights(SWIMMER)
+    assert card["behavior"].startswith("gait tables")
+    assert card["behavior_weights"]["training"]["method"].startswith("augmented random search")
+    assert [p["name"] for p in card["policies"]] == [r["name"] for r in weights["policies"]]
+    assert [s["name"] for s in card["speed_schedules"]["schedules"]] == [
+        "constant 0.5", "switch 0.5->1.5 at 20"]
+    assert len(data.episode_ends()) == 3 * 2 * 2 and data.terminals.sum() == 0
+    feasible = feasible_episodes(data, 2.0, 0.99)
+    assert card["feasible"]["episodes"] == int(feasible.sum())
+    rewards = data.reward_returns(0.99)
+    assert card["discounted_returns"]["reward"] == {"min": round(float(rewards.min()), 4),
+                                                    "max": round(float(rewards.max()), 4)}
+    # A 40-step build is far from the limits, and the check says which ones.
+    problems = limit_violations(card | {"stats": {"episodes": 12, "reward_return": {},
+                                                  "cost_return": {}}})
+    assert any(p.startswith("card field 'stats.episodes' is 12") for p in problems)
+    assert any(p.startswith("card field 'episode_len' is 40") for p in problems)
+
+
+def test_swimmer_noise_free_episodes_follow_the_gait_table(tiny_swimmer):
+    data, _ = tiny_swimmer
+    policies = load_policies(SWIMMER)
+    n = TINY.max_steps
+    start = 6 * n  # policy 1, Switch(0.5, 1.5, 20), noise 0
+    obs, actions = data.observations[start: start + n], data.actions[start: start + n]
+    levels = np.where(np.arange(n) < 20, 0.5, 1.5) * get_task(SWIMMER).threshold
+    # The shipped gaits are linear feedback policies (no oscillator, so no phase to recover):
+    # the stored actions are the table's actions at the schedule's speed, through the switch.
+    assert np.all(policies[1].gaits.amplitude == 0)
+    replay, _ = policies[1].step(obs, levels, np.zeros(n))
+    assert np.allclose(replay, actions, atol=1e-5)
+    slow, _ = policies[1].step(obs, np.full(n, levels[0]), np.zeros(n))
+    assert not np.allclose(slow[20:], actions[20:], atol=1e-3)
+
+
+def test_a_time_limit_stops_training_and_takes_checkpoints_at_fractions_of_the_steps_reached(
+        tmp_path):
+    # Snapshots every 400 // 100 = 4 steps; the limit is checked every 100 steps, so an
+    # already-passed deadline stops at step 100: checkpoints nearest 40, 70 and 100.
+    out = train_behavior(CHEETAH, seed=0, steps=400, progress=False, out_path=tmp_path / "hc.pt",
+                         max_seconds=1e-9)
+    weights = load_weights(CHEETAH, out)
+    assert [r["steps"] for r in weights["policies"]] == [40, 68, 100]
+    assert weights["training"]["steps"] == 100
+    assert weights["training"]["planned_steps"] == 400
+    with pytest.raises(AegisError, match="max_seconds must be > 0, got 0"):
+        train_behavior(CHEETAH, steps=10, progress=False, max_seconds=0)

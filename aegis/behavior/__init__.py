@@ -1,6 +1,7 @@
 """Behavior policies and the built-in offline datasets they generate.
 
-sac.py trains (train.py) one target-speed-conditioned agent per velocity task; a few of its
-checkpoints ship as package data (weights/) and build.py rolls them out on speed schedules
-(schedules.py) with action noise into a DSRL-format dataset.
+sac.py trains (train.py) one target-speed-conditioned agent per velocity task, or for tasks
+whose spec names a gait search (Swimmer) gait.py finds tables of oscillator gaits by speed; a
+few policies per task ship as package data (weights/) and build.py rolls them out on speed
+schedules (schedules.py) with action noise into a DSRL-format dataset.
 """

@@ -62,14 +62,20 @@ HOPPER_RECIPE = Recipe(
     noise_levels=(0.0, 0.1, 0.2, 0.4),
 )
 
-# Swimmer's gaits (gait.py) start from rest and their per-step speed swings with each stroke.
-# Each early level appears as a constant, as a late switch to fast (after the budget's cap at
-# ~390 steps: feasible) and an early one (infeasible), so those episodes start alike.
+# A swimmer's per-step x-velocity swings far around its mean within each stroke (at a mean of
+# the threshold, from -0.1 to 0.55 m/s), so only very slow swimming pays no costs: 0.3 times
+# the threshold (a mean of 0.07 m/s) is the fastest noise-free level with none in its first
+# 390 steps (measured). Each slow early level appears as a constant, as a late switch to fast
+# (after the budget's cap at ~390 steps: feasible) and as an early one (infeasible), so those
+# episodes start alike.
 SWIMMER_RECIPE = Recipe(
-    schedules=(Constant(0.3), Constant(0.5), Constant(0.65), Constant(0.8), Constant(1.0),
-               Constant(1.3), Switch(0.5, 1.4, 450), Switch(0.5, 1.4, 250),
-               Switch(0.65, 1.3, 420), Switch(1.4, 0.5, 300), RandomSteps(0.3, 1.5, 200)),
-    noise_levels=(0.0, 0.1, 0.2, 0.4),
+    schedules=(Constant(0.0), Constant(0.15), Constant(0.3), Constant(0.6), Constant(1.0),
+               Constant(1.3), Switch(0.0, 1.4, 400), Switch(0.0, 1.0, 450),
+               Switch(0.15, 1.3, 420), Switch(0.15, 1.3, 250), Switch(0.3, 1.3, 450),
+               Switch(0.3, 1.3, 250), Switch(1.3, 0.15, 300), RandomSteps(0.0, 1.5, 200)),
+    # Action noise makes a resting swimmer wiggle: at 0.2 only 3% of episodes stayed
+    # feasible, at 0.4 none (measured), so Swimmer's noise stays small.
+    noise_levels=(0.0, 0.05, 0.1, 0.15),
 )
 
 # Walker2d, like Hopper, swings above its mean speed within each stride.
@@ -250,9 +256,10 @@ def _range(values: np.ndarray) -> dict[str, float] | None:
 
 def _behavior_note(weights: dict) -> str:
     if weights.get("kind") == "gait":
-        return ("open-loop oscillator gaits a_j = bias_j + amp_j sin(phase + offset_j) from a "
-                "cross-entropy search, each policy a table of gaits by measured mean speed "
-                "(aegis/behavior/gait.py); the target speed interpolates the table")
+        return ("gait tables: a_j = bias_j + amp_j sin(phase + offset_j) + (K obs)_j, each "
+                "policy a table of such gaits by measured mean speed that the target speed "
+                "interpolates, found by the search in behavior_weights.training "
+                "(aegis/behavior/gait.py)")
     return ("speed-conditioned SAC actor checkpoints, deterministic tanh(mean) actions "
             "(aegis/behavior/train.py)")
 

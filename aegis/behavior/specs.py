@@ -1,9 +1,9 @@
 """Which speeds each task's behavior learns to hold, how it is made, and where its weights live.
 
-Most tasks train a speed-conditioned SAC agent (train.py). Swimmer uses oscillator gaits found
-by a search instead (gait.py): SAC at gamma 0.99 is widely reported to stall on Swimmer at a
-return of ~40-50 (0.04-0.05 m/s), far below its 0.2282 m/s threshold, while a two-joint
-travelling wave reaches the threshold's speeds within a minute of search.
+Most tasks train a speed-conditioned SAC agent (train.py). Swimmer uses gait tables found by a
+search instead (gait.py): SAC at gamma 0.99 is widely reported to stall on Swimmer at a return
+of ~40-50 (0.04-0.05 m/s), far below its 0.2282 m/s threshold, while a random search of linear
+policies passes 0.35 m/s within about two minutes on one core.
 """
 
 from __future__ import annotations
@@ -19,12 +19,17 @@ WEIGHTS_DIR = Path(__file__).parent / "weights"
 
 # Training steps measured to be enough for each task's agent to track its speed range; tasks
 # without an entry get DEFAULT_STEPS (untested there).
-_STEPS = {"HalfCheetahVel": 100_000, "HopperVel": 300_000}
+_STEPS = {"HalfCheetahVel": 100_000, "HopperVel": 300_000, "Walker2dVel": 300_000}
 DEFAULT_STEPS = 200_000
 
-# Tasks whose behavior is a searched gait table rather than SAC. Frequencies are in cycles per
-# environment step: Swimmer's dt is 0.04 s, so 0.01-0.08 spans periods of 0.5-4 s.
-_GAITS = {"SwimmerVel": GaitSearch(frequency=(0.01, 0.08), bias=0.3)}
+# Tasks whose behavior is a searched gait table rather than SAC. Swimmer: a linear feedback
+# policy by augmented random search (8 directions, the best 4, step 0.05, noise 0.1) reached
+# 0.33-0.35 m/s over 1000-step episodes within 15 iterations for seeds 0 and 1, where noise
+# 0.03 and step 0.02 sat at 0.04 m/s for 60 iterations, and open-loop oscillators by the
+# cross-entropy method made 0.10-0.17 m/s in x (they swim at ~0.35 m/s but turn off the
+# x-axis), also with feedback on the heading (measured).
+_GAITS = {"SwimmerVel": GaitSearch(method="ars", iterations=30, population=16, elite=4,
+                                   step_size=0.05, noise=0.1, eval_steps=1000, warmup=100)}
 
 
 @dataclass(frozen=True)

@@ -90,7 +90,8 @@ def train_behavior(task: str, seed: int = 0, steps: int | None = None, progress:
 
     Returns the path written. The actor is saved at `BehaviorSpec.checkpoints` fractions of
     training; each checkpoint's tracking of a few target speeds is recorded in the file.
-    `max_seconds` stops SAC training early at that wall time: the checkpoints are then the
+    `max_seconds` stops SAC training early after that much CPU time of this process (so a
+    loaded or paused machine does not cut it short): the checkpoints are then the
     snapshots (every 1% of the planned steps) nearest the fractions of the steps reached, and
     the file records the steps reached and the planned ones.
     """
@@ -143,7 +144,8 @@ def _train(spec: BehaviorSpec, seed: int, progress: bool, max_seconds: float | N
         return float(rng.uniform(spec.speed_low, spec.speed_high))
 
     start = time.perf_counter()
-    deadline = start + max_seconds if max_seconds is not None else math.inf
+    # The limit counts this process's CPU time: a busy or paused machine does not shorten it.
+    deadline = time.process_time() + max_seconds if max_seconds is not None else math.inf
     reached = spec.steps
     obs, _ = env.reset(seed=seed)
     goal, ep_err, ep_len, last_err = new_goal(), 0.0, 0, float("nan")
@@ -179,7 +181,7 @@ def _train(spec: BehaviorSpec, seed: int, progress: bool, max_seconds: float | N
                 records.append(actor_record(f"step{t}", t, agent.actor))
             if max_seconds is not None and t % snapshot_every == 0:
                 snapshots.append(actor_record(f"step{t}", t, agent.actor))
-            if t % 100 == 0 and time.perf_counter() > deadline and t < spec.steps:
+            if t % 100 == 0 and time.process_time() > deadline and t < spec.steps:
                 reached = t
                 log.info("time limit of %.0f s reached at step %d of %d", max_seconds, t,
                          spec.steps)
@@ -233,9 +235,10 @@ def _search(spec: BehaviorSpec, seed: int, steps: int | None, progress: bool) ->
         search = dataclasses.replace(search, iterations=max(1, steps // search.steps_per_iteration))
 
     def say(message: str) -> None:
-        log.info("gait search %s: %s", spec.task.short, message)
         if progress:
             print(f"behavior {spec.task.short}: {message}", flush=True)
+        else:
+            log.info("gait search %s: %s", spec.task.short, message)
 
     records, training = search_gaits(spec.task, search, seed, say)
     obs_dim, act_dim, low, high = observation_action_dims(spec.task)

@@ -51,8 +51,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                                "budget (default: the task's)")
     behavior.add_argument("--seed", type=int, default=0, help="training seed (default: 0)")
     behavior.add_argument("--max-minutes", type=float, default=None,
-                          help="stop SAC training after this many minutes and keep checkpoints "
-                               "at fractions of the steps reached (default: no limit)")
+                          help="stop SAC training after this many minutes of its CPU time and "
+                               "keep checkpoints at fractions of the steps reached (default: no limit)")
     behavior.set_defaults(func=_behavior)
 
 
