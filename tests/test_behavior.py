@@ -336,3 +336,33 @@ def test_a_time_limit_stops_training_and_takes_checkpoints_at_fractions_of_the_s
     assert weights["training"]["planned_steps"] == 400
     with pytest.raises(AegisError, match="max_seconds must be > 0, got 0"):
         train_behavior(CHEETAH, steps=10, progress=False, max_seconds=0)
+
+
+def test_sigterm_ends_a_time_limited_training_with_its_checkpoints(tmp_path):
+    import os
+    import signal
+    import threading
+    import time
+
+    before = signal.getsignal(signal.SIGTERM)
+    done = threading.Event()
+
+    def terminate_once_handled() -> None:  # only once training has taken SIGTERM over
+        while not done.is_set():
+            if signal.getsignal(signal.SIGTERM) is not before:
+                os.kill(os.getpid(), signal.SIGTERM)
+                return
+            time.sleep(0.01)
+
+    killer = threading.Thread(target=terminate_once_handled)
+    killer.start()
+    try:
+        out = train_behavior(CHEETAH, seed=0, steps=5000, progress=False,
+                             out_path=tmp_path / "hc.pt", max_seconds=3600)
+    finally:
+        done.set()
+        killer.join()
+    training = load_weights(CHEETAH, out)["training"]
+    assert training["steps"] < 5000 and training["steps"] % 100 == 0
+    assert training["planned_steps"] == 5000
+    assert signal.getsignal(signal.SIGTERM) is before  # the previous handler is back

@@ -91,7 +91,8 @@ def train_behavior(task: str, seed: int = 0, steps: int | None = None, progress:
     Returns the path written. The actor is saved at `BehaviorSpec.checkpoints` fractions of
     training; each checkpoint's tracking of a few target speeds is recorded in the file.
     `max_seconds` stops SAC training early after that much CPU time of this process (so a
-    loaded or paused machine does not cut it short): the checkpoints are then the
+    loaded or paused machine does not cut it short), or at a SIGTERM, whichever comes first:
+    the checkpoints are then the
     snapshots (every 1% of the planned steps) nearest the fractions of the steps reached, and
     the file records the steps reached and the planned ones.
     """
@@ -151,7 +152,8 @@ def _train(spec: BehaviorSpec, seed: int, progress: bool, max_seconds: float | N
     goal, ep_err, ep_len, last_err = new_goal(), 0.0, 0, float("nan")
     columns = (TextColumn(f"behavior {spec.task.short}"), BarColumn(), TextColumn("{task.fields[info]}"),
                TimeElapsedColumn(), TimeRemainingColumn())
-    with Progress(*columns, disable=not progress, transient=False) as bar:
+    with Progress(*columns, disable=not progress, transient=False) as bar, \
+            _StopOnSigterm(max_seconds is not None) as stop:
         job = bar.add_task("train", total=spec.steps, info="")
         for t in range(1, spec.steps + 1):
             if t <= spec.start_steps:
@@ -181,10 +183,10 @@ def _train(spec: BehaviorSpec, seed: int, progress: bool, max_seconds: float | N
                 records.append(actor_record(f"step{t}", t, agent.actor))
             if max_seconds is not None and t % snapshot_every == 0:
                 snapshots.append(actor_record(f"step{t}", t, agent.actor))
-            if t % 100 == 0 and time.process_time() > deadline and t < spec.steps:
+            if t % 100 == 0 and t < spec.steps and (time.process_time() > deadline or stop.asked):
                 reached = t
-                log.info("time limit of %.0f s reached at step %d of %d", max_seconds, t,
-                         spec.steps)
+                log.info("stopped at step %d of %d (%s)", t, spec.steps,
+                         "SIGTERM" if stop.asked else f"time limit of {max_seconds:.0f} s")
                 break
             if t % 1000 == 0:
                 bar.update(job, completed=t, info=f"|v-v*| {last_err:.2f} m/s")
@@ -214,6 +216,32 @@ def _train(spec: BehaviorSpec, seed: int, progress: bool, max_seconds: float | N
     weights["tracking"] = [measure_tracking(spec, policy, seed)
                            for policy in policies_from(weights)]
     return weights
+
+
+class _StopOnSigterm:
+    """While training under a time limit, SIGTERM ends it early the same way (at the next
+    100-step boundary, checkpoints from the snapshots) instead of losing the run."""
+
+    def __init__(self, enabled: bool):
+        self.enabled, self.asked, self.before = enabled, False, None
+
+    def _ask(self, signum, frame) -> None:
+        self.asked = True
+
+    def __enter__(self):
+        import signal
+        import threading
+
+        if self.enabled and threading.current_thread() is threading.main_thread():
+            self.before = signal.signal(signal.SIGTERM, self._ask)
+        return self
+
+    def __exit__(self, *exc):
+        import signal
+
+        if self.before is not None:
+            signal.signal(signal.SIGTERM, self.before)
+        return False
 
 
 def _checkpoints_of(snapshots: list[dict], fractions: tuple[float, ...], reached: int
