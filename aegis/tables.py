@@ -20,16 +20,18 @@ import statistics
 from collections import defaultdict
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
-from pathlib import Path
 
 from aegis.errors import ConfigError, DataError
-from aegis.tracking.store import tracking_uri
+from aegis.tracking import names as N
+from aegis.tracking import runs as R
+from aegis.tracking.names import RunStatus, metric_key  # noqa: F401  (metric_key: for curves)
+from aegis.tracking.store import check_store, read_store, require_experiment  # noqa: F401
 
 BY_CHOICES = ("alpha", "penalty", "method", "uniform_weights")
 DEFAULT_BUDGET = 2.0
 GAP = "—"
 NO_FEASIBLE = "n/f"
-FINISHED = "FINISHED"
+FINISHED = RunStatus.FINISHED
 PAPER_TABLE = {"alpha": "table4", "penalty": "table5", "method": "table1"}
 PAPER_TABLE_NAME = {"table1": "Table 1", "table4": "Table 4", "table5": "Table 5"}
 # aegis.method tag -> the paper's column name in Table 1.
@@ -52,7 +54,7 @@ class JobRun:
 
     @property
     def task(self) -> str:
-        return self.tags.get("aegis.task") or self.params.get("task", "?")
+        return self.tags.get(N.TASK) or self.params.get("task", "?")
 
     @property
     def seed(self) -> str:
@@ -61,13 +63,13 @@ class JobRun:
     @property
     def digest(self) -> str:
         """The job's identity: its config digest (the run id if the tag is missing)."""
-        return self.tags.get("aegis.config_digest") or self.run_id
+        return self.tags.get(N.DIGEST) or self.run_id
 
     def level(self, by: str) -> str:
         """The run's column: its alpha, penalty or uniform_weights written canonically, or its
         method."""
         if by == "method":
-            return self.tags.get("aegis.method") or self.params.get("method", "?")
+            return self.tags.get(N.METHOD) or self.params.get("method", "?")
         return canonical_number(self.params.get(by, "?"))
 
 
@@ -133,11 +135,6 @@ def canonical_number(text: str) -> str:
     return str(int(value)) if value.is_integer() else repr(value)
 
 
-def metric_key(kind: str, budget: float) -> str:
-    """`eval/fr/2.0`: the conventions write the budget with repr of the float."""
-    return f"eval/{kind}/{float(budget)!r}"
-
-
 def level_label(by: str, level: str, latex: bool = False) -> str:
     if by == "method":
         return PAPER_METHOD.get(level, level)
@@ -179,7 +176,7 @@ def build_table(runs: Iterable[JobRun], by: str, budget: float = DEFAULT_BUDGET,
     finished = [r for r in runs if r.status == FINISHED]
     if finished and not any(fr_key in r.metrics for r in finished):
         logged = sorted({k.rsplit("/", 1)[1] for r in finished for k in r.metrics
-                         if k.startswith("eval/fr/")}, key=_number_or_text)
+                         if k.startswith(f"{N.EVAL_PREFIX}fr/")}, key=_number_or_text)
         raise DataError(f"no FINISHED job run logged {fr_key}; budgets logged: "
                         f"{', '.join(logged) or 'none'} (pick one with --budget)")
 
@@ -502,65 +499,12 @@ RENDERERS = {"md": render_md, "latex": render_latex, "csv": render_csv}
 
 
 # ---- MLflow ------------------------------------------------------------------------------------
+# Runs are read through aegis.tracking (its store, its names). `curves` and the UI import
+# open_client, check_store, find_experiment and search_all_runs from here.
 
-def check_store(uri: str) -> None:
-    """A SQLite store must exist: opening a missing one would create an empty database."""
-    if uri.startswith("sqlite:///"):
-        path = Path(uri[len("sqlite:///"):])
-        if str(path) != ":memory:" and not path.is_file():
-            raise DataError(f"no MLflow store at {path} (set MLFLOW_TRACKING_URI or run where "
-                            "the sweep ran)")
-
-
-def open_client(uri: str | None = None):
-    """An MlflowClient on `uri` (default: the tracking URI) that has answered once."""
-    from mlflow.exceptions import MlflowException
-    from mlflow.tracking import MlflowClient
-    from sqlalchemy.exc import SQLAlchemyError
-
-    uri = uri or tracking_uri()
-    check_store(uri)
-    if uri.startswith(("http://", "https://")):
-        check_server(uri)
-    try:
-        client = MlflowClient(tracking_uri=uri)
-        client.search_experiments(max_results=1)
-    except (MlflowException, SQLAlchemyError) as err:
-        first = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
-        raise DataError(f"cannot read the MLflow store {uri}: {first}") from None
-    return client, uri
-
-
-def check_server(uri: str) -> None:
-    """Fail at once on a server that does not answer (MLflow's client would retry for minutes)."""
-    import urllib.error
-    import urllib.request
-
-    try:
-        urllib.request.urlopen(f"{uri.rstrip('/')}/health", timeout=10).close()
-    except (urllib.error.URLError, OSError) as err:
-        raise DataError(f"cannot reach the MLflow server {uri}: {err}") from None
-
-
-def find_experiment(client, name: str, uri: str):
-    experiment = client.get_experiment_by_name(name)
-    if experiment is None or experiment.lifecycle_stage != "active":
-        names = sorted(e.name for e in client.search_experiments())
-        raise DataError(f"no MLflow experiment '{name}' at {uri}; experiments there: "
-                        f"{', '.join(names) or 'none'}")
-    return experiment
-
-
-def search_all_runs(client, experiment_ids: Sequence[str], filter_string: str) -> list:
-    """Every active run matching `filter_string`, page by page."""
-    runs, token = [], None
-    while True:
-        page = client.search_runs(list(experiment_ids), filter_string=filter_string,
-                                  max_results=1000, page_token=token)
-        runs.extend(page)
-        token = page.token
-        if not token:
-            return runs
+open_client = read_store
+find_experiment = require_experiment
+search_all_runs = R.search
 
 
 def _quote(value: str, what: str) -> str:
@@ -572,18 +516,15 @@ def _quote(value: str, what: str) -> str:
 def search_job_runs(client, uri: str, experiment: str, sweep: str = "") -> list:
     """The MLflow runs tagged aegis.kind=job of an experiment, optionally of one sweep; none is a
     DataError naming the experiment (and the sweeps there)."""
-    exp = find_experiment(client, experiment, uri)
-    filt = "tags.`aegis.kind` = 'job'"
+    exp = require_experiment(client, experiment, uri)
     if sweep:
-        filt += f" and tags.`aegis.sweep` = {_quote(sweep, '--sweep')}"
-    runs = search_all_runs(client, [exp.experiment_id], filt)
+        _quote(sweep, "--sweep")
+    runs = R.job_runs(client, exp.experiment_id, sweep)
     if not runs:
         if sweep:
-            sweeps = sorted({r.data.tags.get("aegis.sweep", "?") for r in search_all_runs(
-                client, [exp.experiment_id], "tags.`aegis.kind` = 'job'")})
             raise DataError(f"experiment '{experiment}' has no job runs of sweep '{sweep}'; "
-                            f"sweeps there: {', '.join(sweeps) or 'none'}")
-        raise DataError(f"experiment '{experiment}' has no job runs (runs tagged aegis.kind=job)")
+                            f"sweeps there: {', '.join(R.sweep_names(client, exp.experiment_id)) or 'none'}")
+        raise DataError(f"experiment '{experiment}' has no job runs (runs tagged {N.KIND}={N.Kind.JOB})")
     return runs
 
 
@@ -596,5 +537,5 @@ def job_run(run) -> JobRun:
 
 def read_job_runs(experiment: str, sweep: str = "", uri: str | None = None) -> list[JobRun]:
     """The job runs (tag aegis.kind=job) of an experiment, optionally of one sweep."""
-    client, uri = open_client(uri)
+    client, uri = read_store(uri)
     return [job_run(r) for r in search_job_runs(client, uri, experiment, sweep)]

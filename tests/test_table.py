@@ -314,3 +314,51 @@ def test_by_uniform_weights_puts_the_control_beside_aegis_and_has_no_paper_colum
     assert "uniform=True FR" in render_md(table)
     with pytest.raises(ConfigError, match="^the paper has no table by uniform_weights; drop --paper$"):
         build_table(runs, "uniform_weights", paper_rows=read_csv("paper_tables.csv"))
+
+
+def test_a_deleted_experiment_is_missing_and_not_listed(tmp_path, monkeypatch, capsys):
+    from mlflow.tracking import MlflowClient
+
+    uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
+    make_store(uri)
+    client = MlflowClient(tracking_uri=uri)
+    client.delete_experiment(client.get_experiment_by_name("empty").experiment_id)
+    monkeypatch.setenv("MLFLOW_TRACKING_URI", uri)
+    capsys.readouterr()  # MLflow's own lines about creating the schema
+    assert main(["table", "--experiment", "empty", "--by", "alpha"]) == 2
+    assert capsys.readouterr().err == (f"aegis table: error: no MLflow experiment 'empty' at {uri}; "
+                                       "experiments there: Default, grid\n")
+
+
+def test_an_unreachable_server_is_one_line_at_once(monkeypatch, capsys):
+    import socket
+
+    with socket.socket() as s:  # a port nobody listens on
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    monkeypatch.setenv("MLFLOW_TRACKING_URI", f"http://127.0.0.1:{port}")
+    assert main(["table", "--experiment", "grid", "--by", "alpha"]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith(f"aegis table: error: cannot reach the MLflow server http://127.0.0.1:{port}: ")
+    assert err.count("\n") == 1
+
+
+def test_a_quote_in_sweep_is_an_error_not_a_filter(store, monkeypatch, capsys):
+    monkeypatch.setenv("MLFLOW_TRACKING_URI", store)
+    assert main(["table", "--experiment", "grid", "--by", "alpha", "--sweep", "g' or '1"]) == 2
+    assert capsys.readouterr().err == ("aegis table: error: --sweep must not contain a quote, "
+                                       "got \"g' or '1\"\n")
+
+
+def test_only_job_runs_are_read_and_each_metric_is_its_latest_value(store):
+    from aegis.tables import read_job_runs
+
+    runs = read_job_runs("grid", uri=store)
+    assert sorted(r.name for r in runs) == sorted(f"{HC}-a{a}-n8-s{s}" for a, s in
+                                                  ((0.9, 0), (0.9, 1), (0.5, 0), (0.5, 1)))
+    by_name = {r.name: r for r in runs}
+    first = by_name[f"{HC}-a0.9-n8-s0"]
+    assert first.status == "FINISHED" and first.metrics["eval/fr/2.0"] == 1.0
+    assert first.digest == "0.9-0" and first.task == HC and first.level("method") == "aegis"
+    assert by_name[f"{HC}-a0.5-n8-s1"].status == "FAILED"
+    assert read_job_runs("grid", sweep="grid", uri=store) and len(read_job_runs("grid", "grid", store)) == 4

@@ -168,10 +168,10 @@ class Plan:
 
 def plan(sweep: Sweep, opts: LaunchOptions, uri: str | None = None) -> Plan:
     """The dry run: reads the store if it exists, creates nothing."""
-    from aegis.tracking.store import find_experiment, tracking_uri
+    from aegis.tracking.store import existing_experiment, tracking_uri
 
     jobs = tuple(select(sweep.jobs, opts.only))
-    client, experiment_id = find_experiment(uri or tracking_uri(), opts.experiment_of(sweep))
+    client, experiment_id = existing_experiment(uri or tracking_uri(), opts.experiment_of(sweep))
     finished = R.finished_jobs(client, experiment_id) if experiment_id else {}
     return Plan(jobs, finished)
 

@@ -25,19 +25,20 @@ from pathlib import Path
 
 from aegis.hooks import Hook
 from aegis.study.studyfile import Study
+from aegis.tracking import names as N
 from aegis.tracking import runs as R
 from aegis.tracking.tracker import MlflowTracker, with_lock_retries
 
-KIND_TRIAL = "trial"
-STUDY_TAG, TRIAL_TAG, STATE_TAG = "aegis.study", "aegis.trial_number", "aegis.trial_state"
-CRR_DEFINED_TAG = "aegis.crr_defined"
+KIND_TRIAL = N.Kind.TRIAL
+STUDY_TAG, TRIAL_TAG, STATE_TAG = N.STUDY, N.TRIAL_NUMBER, N.TRIAL_STATE
+CRR_DEFINED_TAG = N.CRR_DEFINED
 RUN_ATTR, WORKER_ATTR = "mlflow_run_id", "aegis_worker"
 """Trial user attributes: the trial's MLflow run, and the worker process that runs it."""
 
 
 def objective_keys(budget: float) -> tuple[str, str]:
     """The run_job metric names of FR and CRR at `budget` (aegis.evaluation's naming)."""
-    return f"eval/fr/{float(budget)!r}", f"eval/crr/{float(budget)!r}"
+    return N.metric_key("fr", budget), N.metric_key("crr", budget)
 
 
 @dataclass(frozen=True)
@@ -82,7 +83,7 @@ class ReportHook(Hook):
         training it would save is already spent."""
 
     def on_metrics(self, trainer, step: int, metrics: dict[str, float]) -> None:
-        if not any(k.startswith("eval/fr/") for k in metrics):
+        if not any(k.startswith(f"{N.EVAL_PREFIX}fr/") for k in metrics):
             return  # training losses, not an evaluation
         import optuna
 
@@ -167,7 +168,7 @@ class TrialObjective:
         defined = [c for c in crrs if math.isfinite(c)]
         # Seeds with no feasible episode count as CRR 0 (module docstring).
         crr = sum(defined) / len(crrs) if defined else 0.0
-        tracker.log_metrics({"objective/fr": fr, "objective/crr": crr}, configs[-1].steps)
+        tracker.log_metrics({N.OBJECTIVE_FR: fr, N.OBJECTIVE_CRR: crr}, configs[-1].steps)
         trial.set_user_attr("fr", fr)
         trial.set_user_attr("crr", crr)
         trial.set_user_attr("fr_per_seed", frs)
@@ -183,16 +184,14 @@ class TrialObjective:
         ctx = self.context
         tags = {R.PARENT: ctx.parent_run_id, R.KIND: KIND_TRIAL, STUDY_TAG: self.study.name,
                 TRIAL_TAG: str(trial.number), STATE_TAG: "RUNNING", R.TASK: task_short(cfg.task),
-                R.METHOD: cfg.method, "aegis.storage": ctx.storage_label,
+                R.METHOD: cfg.method, N.STORAGE: ctx.storage_label,
                 **R.provenance_tags()}
         run = with_lock_retries(lambda: self.client.create_run(
             ctx.experiment_id, tags=tags, run_name=f"{self.study.name}-trial{trial.number}"))
         return run.info.run_id
 
     def _end_run(self, run_id: str, state: str, error: str) -> None:
-        from mlflow.entities import RunTag
-
-        with_lock_retries(lambda: self.client.log_batch(run_id, tags=[RunTag(STATE_TAG, state)]))
+        R.set_tags(self.client, run_id, {STATE_TAG: state})
         R.end_run(self.client, run_id, R.FAILED if state == "FAIL" else R.FINISHED, error=error)
 
 
@@ -205,14 +204,12 @@ def _fault_hooks(study: str, number: int, seed: int, job_dir: Path) -> list[Hook
 
 def end_orphaned_run(client, run_id: str, state: str, status: str, why: str) -> None:
     """End a trial's run whose worker is gone (the runner and stale-trial reaping use this)."""
-    from mlflow.entities import RunTag
-
     try:
         run = client.get_run(run_id)
     except Exception:
         return
     if run.info.status != R.RUNNING:
         return
-    with_lock_retries(lambda: client.log_batch(run_id, tags=[RunTag(STATE_TAG, state)]))
+    R.set_tags(client, run_id, {STATE_TAG: state})
     R.end_run(client, run_id, status, error=why)
 

@@ -249,7 +249,7 @@ def study_report(target: str, storage: str | None = None, uri: str | None = None
     from aegis.study.runner import find_parent_runs
     from aegis.study.storage import default_storage, journal_path, open_storage, redact
     from aegis.study.studyfile import load_study
-    from aegis.tracking.store import find_experiment, tracking_uri
+    from aegis.tracking.store import existing_experiment, tracking_uri
 
     uri = uri or tracking_uri()
     experiment = None
@@ -274,7 +274,7 @@ def study_report(target: str, storage: str | None = None, uri: str | None = None
     out_dir = (out or Path("runs") / "studies" / name / "report").resolve()
     report = build_report(optuna_study, out_dir)
     if log:
-        client, experiment_id = find_experiment(uri, experiment or name)
+        client, experiment_id = existing_experiment(uri, experiment or name)
         if experiment_id is not None:
             from aegis.tracking.tracker import with_lock_retries
 

@@ -32,11 +32,12 @@ from aegis.launch.launcher import exclusive_dir, stop_signals
 from aegis.launch.liveness import ProcessIdentity
 from aegis.study.objective import RUN_ATTR, STUDY_TAG, WORKER_ATTR
 from aegis.study.studyfile import Study
+from aegis.tracking import names as N
 from aegis.tracking import runs as R
 from aegis.tracking.tracker import with_lock_retries
 
-KIND_STUDY = "study"
-STORAGE_TAG = "aegis.storage"
+KIND_STUDY = N.Kind.STUDY
+STORAGE_TAG = N.STORAGE
 OBJECTIVE_ATTR = "aegis_objective"
 OVERRIDES_ATTR = "aegis_overrides"
 """The command-line overrides the study was started with (a resume must give the same)."""
@@ -178,7 +179,7 @@ def fail_trial(optuna_study, trial, why: str) -> None:
 def find_parent_runs(client, experiment_id: str, name: str, storage_label: str) -> list:
     """The parent runs of study `name` on the storage `storage_label` (redacted URL)."""
     runs = R.search(client, experiment_id,
-                    f"tags.\"{R.KIND}\" = '{KIND_STUDY}' and tags.\"{STUDY_TAG}\" = '{name}'")
+                    f"{N.tag_is(N.KIND, KIND_STUDY)} and {N.tag_is(STUDY_TAG, name)}")
     return [r for r in runs if r.data.tags.get(STORAGE_TAG) == storage_label]
 
 
@@ -189,8 +190,8 @@ def parent_run(client, experiment_id: str, study: Study, storage_label: str) -> 
         run_id = runs[0].info.run_id
         with_lock_retries(lambda: client.update_run(run_id, status=R.RUNNING))
         return run_id
-    tags = {R.KIND: KIND_STUDY, STUDY_TAG: study.name, "aegis.study_file": str(study.path),
-            STORAGE_TAG: storage_label, "aegis.objective": study.objective.kind,
+    tags = {R.KIND: KIND_STUDY, STUDY_TAG: study.name, N.STUDY_FILE: str(study.path),
+            STORAGE_TAG: storage_label, N.OBJECTIVE: study.objective.kind,
             **R.provenance_tags()}
     run = with_lock_retries(lambda: client.create_run(experiment_id, tags=tags, run_name=study.name))
     return run.info.run_id

@@ -2,12 +2,18 @@
 
 `MLFLOW_TRACKING_URI` if set, else `sqlite:///mlflow.db` in the working directory. A relative
 SQLite or file path is made absolute, so processes with another working directory agree.
+
+Writers open the store with `open_store` (creating its schema); readers (`aegis table`, `aegis
+curves`, the UI, a dry run) never create one: `read_store` fails in one line on a missing,
+unreadable or unreachable store, `find_experiment` finds only active experiments.
 """
 
 from __future__ import annotations
 
 import os
 from pathlib import Path
+
+from aegis.errors import DataError
 
 DEFAULT_DB = "mlflow.db"
 
@@ -69,14 +75,73 @@ def ensure_experiment(client, name: str) -> str:
     return experiment.experiment_id
 
 
-def find_experiment(uri: str, name: str):
-    """(client, experiment id) if the store and the experiment exist, else (None, None).
-    Creates nothing: a dry run must leave no database behind."""
+def store_exists(uri: str) -> bool:
+    """False for a SQLite URI whose database file is missing (opening it would create one)."""
     db = sqlite_path(uri)
-    if db is not None and not db.exists():
+    return db is None or db.is_file()
+
+
+def read_store(uri: str | None = None):
+    """(client, uri) of an existing store that has answered once; a missing SQLite file, a server
+    that does not answer or a store that cannot be read is a one-line DataError. Creates nothing."""
+    from mlflow.exceptions import MlflowException
+    from mlflow.tracking import MlflowClient
+    from sqlalchemy.exc import SQLAlchemyError
+
+    uri = uri or tracking_uri()
+    check_store(uri)
+    if uri.startswith(("http://", "https://")):
+        check_server(uri)
+    try:
+        client = MlflowClient(tracking_uri=uri)
+        client.search_experiments(max_results=1)
+    except (MlflowException, SQLAlchemyError) as err:
+        first = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
+        raise DataError(f"cannot read the MLflow store {uri}: {first}") from None
+    return client, uri
+
+
+def check_store(uri: str) -> None:
+    """A SQLite store must exist: opening a missing one would create an empty database."""
+    if not store_exists(uri):
+        raise DataError(f"no MLflow store at {sqlite_path(uri)} (set MLFLOW_TRACKING_URI or run "
+                        "where the sweep ran)")
+
+
+def check_server(uri: str) -> None:
+    """Fail at once on a server that does not answer (MLflow's client would retry for minutes)."""
+    import urllib.error
+    import urllib.request
+
+    try:
+        urllib.request.urlopen(f"{uri.rstrip('/')}/health", timeout=10).close()
+    except (urllib.error.URLError, OSError) as err:
+        raise DataError(f"cannot reach the MLflow server {uri}: {err}") from None
+
+
+def find_experiment(client, name: str):
+    """The active experiment `name`, else None (a deleted one counts as absent)."""
+    experiment = client.get_experiment_by_name(name)
+    if experiment is None or experiment.lifecycle_stage != "active":
+        return None
+    return experiment
+
+
+def require_experiment(client, name: str, uri: str):
+    """The active experiment `name`; else a DataError listing the experiments there."""
+    experiment = find_experiment(client, name)
+    if experiment is None:
+        names = sorted(e.name for e in client.search_experiments())
+        raise DataError(f"no MLflow experiment '{name}' at {uri}; experiments there: "
+                        f"{', '.join(names) or 'none'}")
+    return experiment
+
+
+def existing_experiment(uri: str, name: str):
+    """(client, experiment id) if the store and the experiment exist, else (None, None) or
+    (client, None). Creates nothing: a dry run must leave no database behind."""
+    if not store_exists(uri):
         return None, None
     client = open_store(uri)
-    experiment = client.get_experiment_by_name(name)
-    if experiment is None or experiment.lifecycle_stage == "deleted":
-        return client, None
-    return client, experiment.experiment_id
+    experiment = find_experiment(client, name)
+    return client, experiment.experiment_id if experiment is not None else None

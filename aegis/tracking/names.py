@@ -1,0 +1,86 @@
+"""The tracking vocabulary, in one place: run statuses, run kinds, tag and attribute names, metric
+key formats, and the search filters built from them.
+
+Everything that writes runs (the sweep launcher, the study runner and objective) and everything
+that reads them (tables, curves, the UI links, resuming) takes its names from here. Pure
+constants: importing this costs nothing and imports no mlflow.
+"""
+
+from __future__ import annotations
+
+import enum
+
+
+class RunStatus(enum.StrEnum):
+    """MLflow's run statuses that aegis sets or reads (equal to MLflow's strings)."""
+
+    RUNNING = "RUNNING"
+    FINISHED = "FINISHED"
+    FAILED = "FAILED"
+    KILLED = "KILLED"
+
+
+class Kind(enum.StrEnum):
+    """The `aegis.kind` tag: what a run is."""
+
+    SWEEP = "sweep"
+    """A sweep launch's parent run."""
+    JOB = "job"
+    """One sweep job's attempt."""
+    STUDY = "study"
+    """A study's parent run."""
+    TRIAL = "trial"
+    """One Optuna trial."""
+
+
+# ---- tags ---------------------------------------------------------------------------------------
+
+KIND = "aegis.kind"
+SWEEP, SWEEP_FILE, JOB_KEY = "aegis.sweep", "aegis.sweep_file", "aegis.job_key"
+DIGEST = "aegis.config_digest"
+TASK, METHOD, ATTEMPT, ERROR = "aegis.task", "aegis.method", "aegis.attempt", "aegis.error"
+GIT_COMMIT, GIT_DIRTY, HOST = "aegis.git_commit", "aegis.git_dirty", "aegis.host"
+LAUNCHER_HOST, LAUNCHER_PID, LAUNCHER_STARTED = ("aegis.launcher_host", "aegis.launcher_pid",
+                                                 "aegis.launcher_started")
+COMMAND, OVERRIDES = "aegis.command", "aegis.overrides"
+"""On a sweep's or study's parent run: the command line that started it, and its overrides."""
+STUDY, STUDY_FILE, STORAGE, OBJECTIVE = ("aegis.study", "aegis.study_file", "aegis.storage",
+                                         "aegis.objective")
+TRIAL_NUMBER, TRIAL_STATE, CRR_DEFINED = ("aegis.trial_number", "aegis.trial_state",
+                                          "aegis.crr_defined")
+PARENT = "mlflow.parentRunId"
+NOTE = "mlflow.note.content"
+MAX_TAG_CHARS = 7000  # MLflow 3 allows 8000 characters per tag value
+
+DATASET_CONTEXT = "training"
+"""The `mlflow.data.context` of the dataset input every job logs (the data it learned from)."""
+
+# ---- attributes (search filters) ----------------------------------------------------------------
+
+STATUS_ATTR = "attributes.status"
+
+
+def tag_is(key: str, value: str) -> str:
+    """The search filter `tags."key" = 'value'` (a quote in value escaped)."""
+    return f"tags.\"{key}\" = '{_quote(value)}'"
+
+
+def status_is(status: RunStatus) -> str:
+    return f"{STATUS_ATTR} = '{RunStatus(status)}'"
+
+
+def _quote(value: str) -> str:
+    return str(value).replace("'", "\\'")
+
+
+# ---- metric keys --------------------------------------------------------------------------------
+
+EVAL_PREFIX, CALIB_PREFIX = "eval/", "calib/"
+OBJECTIVE_FR, OBJECTIVE_CRR = "objective/fr", "objective/crr"
+"""A trial's objective values (the mean over its seeds)."""
+
+
+def metric_key(kind: str, budget: float) -> str:
+    """`eval/fr/2.0`: an evaluation metric at initial budget `budget`, written with repr of the
+    float (as aegis.evaluation's reports name them)."""
+    return f"{EVAL_PREFIX}{kind}/{float(budget)!r}"
