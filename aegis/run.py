@@ -2,6 +2,7 @@
 
 `aegis train`, the sweep launcher and Optuna studies all run jobs through `run_job`. It reports
 to a `Tracker` (a null one by default) and takes extra hooks, and knows nothing of who called it.
+A tracker with `log_dataset` also gets the data the job learned from (`dataset_input`).
 
 The job's directory holds:
   config.json     the resolved config
@@ -65,6 +66,36 @@ def load_task_data(cfg: AegisConfig, progress: bool = False) -> TaskData:
     path = resolve_dataset(spec, cfg.dataset, progress=progress)
     _, _, low, high = observation_action_dims(spec)
     return TaskData(read_dsrl(path, spec), low, high, spec.cost_bound, str(path), task=spec)
+
+
+DIGEST_CHARS = 16
+"""Hex digits of a dataset's sha256 kept as its digest (MLflow stores up to 36)."""
+
+
+def dataset_input(cfg: AegisConfig, data: TaskData) -> dict[str, object]:
+    """What the job learned from, for the tracker's dataset input: name, digest (of the file's
+    bytes, or of how a toy task's data was sampled), source, and the card's summary (its stats
+    and provenance; sizes alone for a file without a card)."""
+    import hashlib
+
+    if data.mdp is not None:
+        recipe = {"task": cfg.task, "transitions": TOY_TRANSITIONS, "seed": cfg.seed}
+        digest = hashlib.sha256(json.dumps(recipe, sort_keys=True).encode()).hexdigest()
+        return {"name": f"{cfg.task}-sampled", "digest": digest[:DIGEST_CHARS],
+                "source_type": "code", "source": "aegis.toy.sample_dataset", "summary": recipe}
+    from aegis.data.dsrl import read_card
+
+    path = Path(data.source)
+    sha = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            sha.update(block)
+    card = read_card(path) or {}
+    summary = {k: v for k, v in card.items() if isinstance(v, (str, int, float, bool))}
+    summary["stats"] = card.get("stats") or {"transitions": len(data.dataset),
+                                             "episodes": len(data.dataset.episode_ends())}
+    return {"name": path.stem, "digest": sha.hexdigest()[:DIGEST_CHARS], "source_type": "local",
+            "source": str(path.resolve()), "summary": summary}
 
 
 @dataclass
@@ -136,6 +167,9 @@ def run_job(cfg: AegisConfig, out_dir: str | Path, tracker: Tracker | None = Non
     tracker = tracker or NullTracker()
     device = resolve_device(device)
     data = load_task_data(cfg, progress)
+    log_dataset = getattr(tracker, "log_dataset", None)  # optional: NullTracker records nothing
+    if log_dataset is not None:
+        log_dataset(dataset_input(cfg, data))
     evaluation = _Evaluation(cfg, data, progress)
     all_hooks = [TrackingHook(tracker), PeriodicHook(cfg.eval_every, evaluation), *hooks]
     ckpt = out / "checkpoint.pt"

@@ -3,6 +3,8 @@ injected faults (aegis.launch.faults): crashes, segfaults, hangs, kill -9 and si
 
 from __future__ import annotations
 
+import hashlib
+import json
 import math
 import os
 import re
@@ -93,6 +95,7 @@ def test_smoke_sweep_two_workers_then_a_rerun_skips_everything(mlflow_uri, cheet
 
     client, runs = job_runs(mlflow_uri, "smoke")
     assert len(runs) == 4
+    digest = hashlib.sha256(cheetah_dataset.read_bytes()).hexdigest()[:16]
     parent = client.get_run(report.parent_run_id)
     assert parent.info.status == R.FINISHED and parent.data.tags[R.KIND] == "sweep"
     assert parent.data.tags[R.SWEEP] == "smoke" and parent.info.run_name == "smoke"
@@ -117,6 +120,12 @@ def test_smoke_sweep_two_workers_then_a_rerun_skips_everything(mlflow_uri, cheet
         artifacts = {a.path for a in client.list_artifacts(run.info.run_id)}
         assert artifacts >= {"config.json", "job.log", "checkpoint.pt", "eval.csv",
                              "budgets.png", "metrics.json"}
+        # The data it learned from, relayed from the worker's events as a dataset input.
+        (logged,) = run.inputs.dataset_inputs
+        assert (logged.dataset.name, logged.dataset.digest) == (cheetah_dataset.stem, digest)
+        assert json.loads(logged.dataset.source) == {"uri": str(cheetah_dataset.resolve())}
+        assert json.loads(logged.dataset.profile)["stats"]["transitions"] == 300
+        assert {t.key: t.value for t in logged.tags} == {"mlflow.data.context": "training"}
     # Two workers: two jobs overlap in time, never three.
     spans = [(r.info.start_time, r.info.end_time) for r in runs]
     overlap = max(sum(s <= t < e for s, e in spans) for t, _ in spans)

@@ -188,6 +188,8 @@ def test_overrides_reach_the_workers_trials_and_a_resume_must_repeat_them(
     # The worker process read the file itself: the overrides came with its spec.
     assert [(r.data.params["steps"], r.data.params["log_every"]) for r in runs] == [("6", "3")]
     assert sorted(m.step for m in client.get_metric_history(runs[0].info.run_id, "loss/q_f")) == [3, 6]
+    (logged,) = client.get_run(runs[0].info.run_id).inputs.dataset_inputs  # the trial's data
+    assert logged.dataset.name == cheetah_dataset.stem and logged.dataset.source_type == "local"
     tags = parents[0].data.tags
     assert tags["aegis.overrides"] == "steps=6 log_every=3" and tags["aegis.command"] == opts.command
     with pytest.raises(ConfigError, match="was started with overrides steps=6 log_every=3, this "

@@ -3,6 +3,7 @@ RUNNING runs a new launch may mark KILLED."""
 
 from __future__ import annotations
 
+import json
 import math
 import os
 import socket
@@ -18,7 +19,8 @@ from aegis.launch.liveness import ProcessIdentity, process_start
 from aegis.tracking import runs as R
 from aegis.tracking.store import tracking_uri
 from aegis.tracking.tracker import MlflowTracker
-from sweep_helpers import _store_template, mlflow_uri, store  # noqa: F401 (fixtures)
+from sweep_helpers import (CHEETAH, _store_template, cheetah_dataset, mlflow_uri,  # noqa: F401
+                           store)
 
 
 def test_tracking_uri_follows_mlflow_rules(tmp_path, monkeypatch):
@@ -109,6 +111,46 @@ def test_run_job_through_the_mlflow_tracker(store, tmp_path):
     assert [m.step for m in history] == [10, 20, 30, 40]
     assert {a.path for a in client.list_artifacts(run_id)} >= {"config.json", "metrics.json",
                                                                "checkpoint.pt"}
+    (logged,) = run.inputs.dataset_inputs  # the toy task's sampled data, as a dataset input
+    assert logged.dataset.name == "toy-two-state-sampled" and logged.dataset.source_type == "code"
+    assert {t.key: t.value for t in logged.tags} == {"mlflow.data.context": "training"}
+
+
+def test_dataset_input_names_the_file_its_bytes_and_its_card(cheetah_dataset):
+    import hashlib
+
+    from aegis.run import dataset_input, load_task_data
+
+    cfg = make_config("smoke", task=CHEETAH, dataset=str(cheetah_dataset))
+    record = dataset_input(cfg, load_task_data(cfg))
+    assert record["name"] == cheetah_dataset.stem and record["source_type"] == "local"
+    assert record["source"] == str(cheetah_dataset.resolve())
+    assert record["digest"] == hashlib.sha256(cheetah_dataset.read_bytes()).hexdigest()[:16]
+    assert record["summary"]["task"] == CHEETAH  # the card's provenance
+    assert record["summary"]["stats"]["transitions"] == 300 and record["summary"]["stats"]["episodes"] == 3
+    toy = make_config("toy", task="toy-two-state")
+    seeds = {dataset_input(c, load_task_data(c))["digest"] for c in (toy, toy.replace(seed=1))}
+    assert len(seeds) == 2  # another seed samples other data
+
+
+def test_a_dataset_input_round_trips_the_events_file_and_reaches_mlflow(store, tmp_path):
+    """What a worker's EventWriter writes is what the launcher's tracker logs (the relay itself:
+    test_launcher's smoke sweep)."""
+    client, exp = store
+    run_id = client.create_run(exp).info.run_id
+    record = {"name": "d", "digest": "0123456789abcdef", "source_type": "local",
+              "source": "/data/d.hdf5", "summary": {"stats": {"transitions": 300}}}
+    with EventWriter(tmp_path / "events.jsonl") as writer:
+        writer.log_dataset(record)
+    (event,) = EventTail(tmp_path / "events.jsonl").read()
+    assert event == {"kind": "dataset", "dataset": record}
+    with MlflowTracker(client, run_id) as tracker:
+        tracker.log_dataset(event["dataset"])
+    (logged,) = client.get_run(run_id).inputs.dataset_inputs
+    d = logged.dataset
+    assert (d.name, d.digest, d.source_type) == ("d", "0123456789abcdef", "local")
+    assert json.loads(d.source) == {"uri": "/data/d.hdf5"}
+    assert json.loads(d.profile) == {"stats": {"transitions": 300}}
 
 
 def test_events_round_trip_keeps_nan_and_waits_for_whole_lines(tmp_path):

@@ -32,6 +32,10 @@ class EventWriter:
         self._write({"kind": "artifact", "path": str(Path(path).resolve()),
                      "artifact_path": artifact_path})
 
+    def log_dataset(self, dataset: dict[str, Any]) -> None:
+        """The data the job learned from (`aegis.run.dataset_input`), for its run's inputs."""
+        self._write({"kind": "dataset", "dataset": {k: _jsonable(v) for k, v in dataset.items()}})
+
     def close(self) -> None:
         self._file.close()
 
@@ -84,4 +88,6 @@ def _jsonable(value: object) -> object:
         return value
     if isinstance(value, (list, tuple)):
         return [_jsonable(v) for v in value]
+    if isinstance(value, dict):
+        return {str(k): _jsonable(v) for k, v in value.items()}
     return str(value)

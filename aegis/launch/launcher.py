@@ -404,6 +404,8 @@ class _Run:
                 a.tracker.log_metrics(event["metrics"], event["step"], event.get("time"))
             elif kind == "params":
                 a.tracker.log_params(event["params"])
+            elif kind == "dataset":
+                a.tracker.log_dataset(event["dataset"])
             elif kind == "artifact":
                 # Sent when the job ends, when its files are final.
                 a.artifacts.append((event["path"], event.get("artifact_path")))

@@ -72,6 +72,9 @@ class SeedTracker:
         parts = [p for p in (self.folder, artifact_path) if p]
         self.inner.log_artifact(path, "/".join(parts) or None)
 
+    def log_dataset(self, dataset: dict[str, object]) -> None:
+        self.inner.log_dataset(dataset)  # every seed learns from the same data: MLflow keeps one
+
 
 class ReportHook(Hook):
     """Hands each evaluation's CRR to `trial.report` and stops a trial the pruner rejects."""

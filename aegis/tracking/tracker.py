@@ -62,6 +62,12 @@ class MlflowTracker:
     def log_artifact(self, path: str, artifact_path: str | None = None) -> None:
         self._call(lambda: self.client.log_artifact(self.run_id, str(path), artifact_path))
 
+    def log_dataset(self, dataset: dict[str, Any]) -> None:
+        """Log the data the run learned from as an MLflow dataset input (the runs table's Dataset
+        column): `dataset` as `aegis.run.dataset_input` makes it (name, digest, source_type,
+        source, summary), with the context 'training'."""
+        self._call(lambda: self.client.log_inputs(self.run_id, datasets=[dataset_entity(dataset)]))
+
     def set_tags(self, tags: dict[str, str]) -> None:
         from mlflow.entities import RunTag
 
@@ -89,6 +95,23 @@ class MlflowTracker:
 
     def _call(self, fn: Callable[[], Any]) -> Any:
         return with_lock_retries(fn)
+
+
+def dataset_entity(dataset: dict[str, Any]):
+    """MLflow's DatasetInput of a dataset record: the source as mlflow.data writes one (JSON with
+    its uri), the summary as the profile (JSON)."""
+    import json
+
+    from mlflow.entities import Dataset, DatasetInput, InputTag
+    from mlflow.utils.mlflow_tags import MLFLOW_DATASET_CONTEXT
+
+    from aegis.tracking.names import DATASET_CONTEXT
+
+    entity = Dataset(name=str(dataset["name"]), digest=str(dataset["digest"]),
+                     source_type=str(dataset.get("source_type", "local")),
+                     source=json.dumps({"uri": str(dataset["source"])}),
+                     profile=json.dumps(dataset.get("summary", {}), sort_keys=True))
+    return DatasetInput(entity, tags=[InputTag(MLFLOW_DATASET_CONTEXT, DATASET_CONTEXT)])
 
 
 def param_value(value: object) -> str:
