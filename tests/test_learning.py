@@ -1,6 +1,8 @@
 """The neural critics against the exact tabular solver on a random finite MDP (6 states, 3
 actions, stochastic transitions, one-hot inputs). Learning checks: tens of seconds each."""
 
+import functools
+
 import numpy as np
 import pytest
 
@@ -13,7 +15,14 @@ pytestmark = pytest.mark.slow
 
 
 def _train(**overrides):
-    cfg = make_config("toy", task="toy-random-mdp", **overrides)
+    """The oracle comparison of a toy-random-mdp training; one training per config in a session
+    (the tests that compare alphas reuse the fixed-point test's critics)."""
+    return _trained(tuple(sorted(overrides.items())))
+
+
+@functools.cache
+def _trained(overrides):
+    cfg = make_config("toy", task="toy-random-mdp", **dict(overrides))
     data = load_task_data(cfg)
     trainer = Trainer(cfg, data.dataset, make_spec(cfg, data.dataset, data.action_low, data.action_high))
     trainer.run()
@@ -34,10 +43,14 @@ def test_learned_feasibility_critic_matches_the_exact_fixed_point(alpha):
 
 
 def test_alpha_changes_what_is_learned():
-    # The exact answers differ by far more than the tolerance above, so matching is not luck.
-    low = _train(alpha=0.5, tau_f=0.99, steps=1)
-    high = _train(alpha=0.9, tau_f=0.99, steps=1)
+    low, high = _train(alpha=0.5, tau_f=0.99), _train(alpha=0.9, tau_f=0.99)
+    # The exact answers differ by far more than the 5% tolerance above, so matching is not luck...
     assert (np.abs(high.q_f_exact - low.q_f_exact) / high.q_f_exact).min() > 0.1
+    # ...and the trained critics differ as the exact answers do: in the same direction at every
+    # (s, a), and each nearer its own alpha's fixed point than the other alpha's.
+    assert (np.sign(high.q_f - low.q_f) == np.sign(high.q_f_exact - low.q_f_exact)).all()
+    assert (np.abs(low.q_f - low.q_f_exact) < np.abs(low.q_f - high.q_f_exact)).all()
+    assert (np.abs(high.q_f - high.q_f_exact) < np.abs(high.q_f - low.q_f_exact)).all()
 
 
 def test_tau_f_convention_puts_v_f_near_the_minimum():

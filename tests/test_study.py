@@ -323,7 +323,8 @@ def test_best_trial_is_the_best_feasible_one_not_the_best_value():
     assert "best feasible trial (FR >= 0.75): trial 2" in report.lines()[1]
 
 
-def test_an_rdb_storage_url_works_with_heartbeats(tmp_path, mlflow_uri, cheetah_dataset):
+def test_an_rdb_storage_url_runs_the_study_with_heartbeats_turned_on(tmp_path, mlflow_uri,
+                                                                     cheetah_dataset):
     path = study_file(tmp_path, cheetah_dataset, name="rdb", trials=2)
     url = f"sqlite:///{tmp_path}/optuna.db"
     result = run_study(load_study(path), StudyOptions(storage=url), live=False)

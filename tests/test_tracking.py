@@ -257,9 +257,34 @@ def test_end_run_records_error_and_log_tail(store):
     assert run.data.tags[R.NOTE].endswith("END") and len(run.data.tags[R.NOTE]) == R.MAX_TAG_CHARS
 
 
-def test_the_trainer_never_imports_mlflow():
+def test_the_trainer_and_the_sweep_worker_never_import_mlflow():
     code = ("import sys, aegis.run, aegis.trainer, aegis.launch.worker, aegis.launch.events; "
             "print('mlflow' in sys.modules)")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True,
                          env={**os.environ, "PYTHONPATH": os.getcwd()})
     assert out.stdout.strip() == "False"
+
+
+def test_a_sweep_worker_runs_a_whole_job_with_mlflow_unimportable(tmp_path):
+    """Not only at import: a worker process trains, evaluates and reports a job (metrics, its
+    dataset, artifacts, result.json) while any import of mlflow would fail."""
+    from aegis.launch.worker import JobSpec
+
+    blocked = tmp_path / "blocked" / "mlflow"
+    blocked.mkdir(parents=True)
+    (blocked / "__init__.py").write_text("raise ImportError('mlflow is blocked in this worker')\n")
+    job_dir = tmp_path / "job"
+    job_dir.mkdir()
+    cfg = make_config("toy", task="toy-two-state", steps=20, log_every=10, critic_batch_size=32)
+    JobSpec("toy-job", cfg.to_dict(), "token-1").write(job_dir / "job.json")
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(tmp_path / "blocked"), os.getcwd()])}
+    out = subprocess.run([sys.executable, "-m", "aegis.launch.worker", str(job_dir / "job.json")],
+                         capture_output=True, text=True, env=env, timeout=120)
+    assert out.returncode == 0, out.stdout + out.stderr
+    result = json.loads((job_dir / "result.json").read_text())
+    assert result["token"] == "token-1" and "loss/q_f" in result["metrics"]
+    kinds = [event["kind"] for event in EventTail(job_dir / "events.jsonl").read()]
+    assert {"params", "dataset", "metrics", "artifact"} <= set(kinds)
+    blocked_check = subprocess.run([sys.executable, "-c", "import mlflow"], env=env,
+                                   capture_output=True, text=True)
+    assert "mlflow is blocked" in blocked_check.stderr  # the block was real
