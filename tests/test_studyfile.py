@@ -193,3 +193,13 @@ def test_a_bad_study_override_is_one_line_naming_it(tmp_path, override, expected
     with pytest.raises(StudyFileError) as info:
         load_study(path, [override])
     assert str(info.value).startswith(f"{path}: {expected}") and "\n" not in str(info.value)
+
+
+def test_cli_reports_a_bad_study_override_in_one_line_exit_2(tmp_path, capsys):
+    from aegis.cli import main
+
+    path = write(tmp_path, GOOD)
+    assert main(["study", str(path), "steps=1,2"]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith(f"aegis study: error: {path}: override 'steps=1,2': a study takes one "
+                          "value per field") and err.count("\n") == 1

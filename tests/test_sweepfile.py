@@ -358,3 +358,13 @@ def test_cli_takes_overrides_after_the_file_and_reports_a_bad_one_in_one_line(tm
     assert err.startswith(f"aegis sweep: error: {path}: override 'alhpa=0.5': unknown config "
                           "field 'alhpa'") and err.count("\n") == 1
     assert not (tmp_path / "none.db").exists()
+
+
+def test_sweep_help_documents_the_overrides(capsys):
+    from aegis.cli import main
+
+    with pytest.raises(SystemExit):
+        main(["sweep", "--help"])
+    text = " ".join(capsys.readouterr().out.split())
+    assert "FILE [KEY=VALUE ...]" in text and "KEY=V1,V2,... makes KEY an axis" in text
+    assert "aegis.command and aegis.overrides" in text
