@@ -90,6 +90,17 @@ def test_bad_search_fields_are_named():
         GaitSearch(frequency=(0.01, 0.08), eval_steps=100, warmup=100)
     with pytest.raises(ConfigError, match="gait field 'method' must be one of ars, cem"):
         GaitSearch(method="sac")
+    with pytest.raises(ConfigError, match="gait field 'starts' must be >= 1, got 0"):
+        GaitSearch(starts=0)
+
+
+def test_explicit_reset_seeds_match_the_same_start_rows():
+    task = get_task(SWIMMER)
+    rows = Gaits.open_loop([0.02, 0.03], [[1.0, 1.0], [0.5, 0.5]], [[0.0, -0.8], [0.0, -0.8]],
+                           np.zeros((2, 2)), obs_dim=8)
+    same = gait_speeds(task, rows, steps=60, warmup=10, seed=5, same_start=True)
+    explicit = gait_speeds(task, rows, steps=60, warmup=10, reset_seeds=np.array([5, 5]))
+    assert np.array_equal(same, explicit)
 
 
 @pytest.fixture(scope="module")

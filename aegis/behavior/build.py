@@ -86,8 +86,20 @@ WALKER_RECIPE = Recipe(
     noise_levels=(0.0, 0.1, 0.2, 0.4),
 )
 
+# Ant's oscillator gaits reach about 0.8 times its 2.62 m/s threshold on average (levels above
+# the table's fastest gait clamp to it), so costs come only from the per-step speed's peaks;
+# with the first gait search (specs.py) this recipe gave 89% feasible episodes, outside the
+# limits, and no Ant weights ship yet.
+ANT_RECIPE = Recipe(
+    schedules=(Constant(0.1), Constant(0.2), Constant(0.3), Constant(0.45), Constant(0.6),
+               Constant(0.8), Constant(1.0), Switch(0.2, 1.0, 450), Switch(0.2, 1.0, 250),
+               Switch(0.45, 1.0, 420), Switch(0.45, 1.0, 250), Switch(1.0, 0.2, 300),
+               RandomSteps(0.1, 1.0, 200)),
+    noise_levels=(0.0, 0.1, 0.2, 0.3),
+)
+
 RECIPES = {"HalfCheetahVel": DEFAULT_RECIPE, "HopperVel": HOPPER_RECIPE,
-           "SwimmerVel": SWIMMER_RECIPE, "Walker2dVel": WALKER_RECIPE}
+           "SwimmerVel": SWIMMER_RECIPE, "Walker2dVel": WALKER_RECIPE, "AntVel": ANT_RECIPE}
 """Each task's recipe, tuned so roughly 30-60% of episodes are feasible at delta_0 = 2."""
 
 

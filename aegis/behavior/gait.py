@@ -71,6 +71,9 @@ class GaitSearch:
     """ars: std of the exploration directions."""
     eval_steps: int = 400
     """Steps per evaluation; the mean speed is taken over [warmup, eval_steps)."""
+    starts: int = 1
+    """cem: resets each candidate is evaluated from (its score is the mean), so the search
+    favours gaits that work from any start over one that suits a single reset."""
     warmup: int = 150
     table_rows: int = 11
     """Scales 0 .. 1 (this many) of the scaled parameter in each table."""
@@ -84,7 +87,7 @@ class GaitSearch:
             raise ConfigError(f"gait field 'frequency' must satisfy 0 < low < high <= 0.5 "
                               f"cycles per step, got {self.frequency!r}")
         for name, least in (("iterations", 1), ("population", 2), ("elite", 1),
-                            ("eval_steps", 1), ("table_rows", 2)):
+                            ("eval_steps", 1), ("table_rows", 2), ("starts", 1)):
             if getattr(self, name) < least:
                 raise ConfigError(f"gait field '{name}' must be >= {least}, "
                                   f"got {getattr(self, name)!r}")
@@ -223,18 +226,19 @@ def gait_policies_from(weights: dict) -> list[GaitPolicy]:
 # ---- the search -----------------------------------------------------------------------------
 
 def gait_speeds(task, gaits: Gaits, steps: int, warmup: int, seed: int = 0,
-                same_start: bool = False) -> np.ndarray:
+                same_start: bool = False, reset_seeds: np.ndarray | None = None) -> np.ndarray:
     """Mean speed over steps [warmup, steps) of each gait (phase 0 at reset, no noise), all
-    rows stepped as one batch. Row i's env is reset with seed + i, or with `seed` for every
-    row if `same_start` (rows then differ by their gait only). An env that terminates counts
-    its remaining steps as speed 0."""
+    rows stepped as one batch. Row i's env is reset with reset_seeds[i] if given, else with
+    seed + i, or with `seed` for every row if `same_start` (rows then differ by their gait
+    only). An env that terminates counts its remaining steps as speed 0."""
+    if reset_seeds is None:
+        reset_seeds = np.full(len(gaits), seed) if same_start else seed + np.arange(len(gaits))
     from aegis.behavior.specs import speed_of
     from aegis.envs.tasks import make_env
 
     envs = [make_env(task) for _ in range(len(gaits))]
     low, high = envs[0].action_space.low, envs[0].action_space.high
-    obs = np.stack([env.reset(seed=seed if same_start else seed + i)[0]
-                    for i, env in enumerate(envs)])
+    obs = np.stack([env.reset(seed=int(s))[0] for env, s in zip(envs, reset_seeds)])
     phase = np.zeros(len(gaits))
     alive = np.ones(len(gaits), bool)
     total = np.zeros(len(gaits))
@@ -303,9 +307,12 @@ def cem_search(task, search: GaitSearch, obs_dim: int, dim: int, seed: int = 0, 
         theta = mean + std * rng.standard_normal((search.population, len(mean)))
         theta[:, off] = np.mod(theta[:, off] + math.pi, 2 * math.pi) - math.pi
         theta = np.clip(theta, lo, hi)
-        speeds = gait_speeds(task, gaits(theta), search.eval_steps, search.warmup,
-                             seed=seed + it, same_start=True)
-        spent += search.steps_per_iteration
+        # Every candidate starts from the same `starts` resets; its score is their mean.
+        starts = np.repeat(seed + it * search.starts + np.arange(search.starts), len(theta))
+        speeds = gait_speeds(task, gaits(np.tile(theta, (search.starts, 1))), search.eval_steps,
+                             search.warmup, reset_seeds=starts)
+        speeds = speeds.reshape(search.starts, len(theta)).mean(axis=0)
+        spent += search.steps_per_iteration * search.starts
         order = np.argsort(speeds)[::-1]
         if speeds[order[0]] > best_speed:
             best_theta, best_speed = theta[order[0]].copy(), float(speeds[order[0]])
@@ -389,5 +396,6 @@ def search_gaits(task, search: GaitSearch, seed: int = 0, log=None) -> tuple[lis
                            "step_size": search.step_size, "noise": search.noise,
                            "frequency": list(search.frequency), "bias": search.bias,
                            "eval_steps": search.eval_steps, "warmup": search.warmup,
+                           "starts": search.starts,
                            "table_rows": search.table_rows}}
     return records, training

@@ -28,8 +28,16 @@ DEFAULT_STEPS = 200_000
 # 0.03 and step 0.02 sat at 0.04 m/s for 60 iterations, and open-loop oscillators by the
 # cross-entropy method made 0.10-0.17 m/s in x (they swim at ~0.35 m/s but turn off the
 # x-axis), also with feedback on the heading (measured).
+# Ant (a first attempt; no weights ship): open-loop oscillators by the cross-entropy method,
+# each candidate scored from 3 resets (from one reset the best gait made 0-1.8 m/s over an
+# episode depending on the start; from 3, 0.7-2.0 m/s on 8 new starts), planar speed as the
+# task's cost measures it. Its dataset fails the limits: 89% of episodes feasible (the gaits'
+# 2.05 m/s best stays under the 2.62 m/s threshold but for rare peaks) and episodes end early
+# (mean 633 steps: noisy gaits flip the ant or bounce its torso above z = 1).
 _GAITS = {"SwimmerVel": GaitSearch(method="ars", iterations=30, population=16, elite=4,
-                                   step_size=0.05, noise=0.1, eval_steps=1000, warmup=100)}
+                                   step_size=0.05, noise=0.1, eval_steps=1000, warmup=100),
+          "AntVel": GaitSearch(method="cem", frequency=(0.02, 0.2), bias=0.5, iterations=30,
+                               population=16, elite=4, eval_steps=300, warmup=100, starts=3)}
 
 
 @dataclass(frozen=True)
