@@ -234,8 +234,9 @@ def load_study(path: str | Path, overrides: Sequence[str] = ()) -> Study:
 def apply_overrides(data: dict[str, Any], overrides: Sequence[Override], fail) -> dict[str, Any]:
     """The study file's table with each override's value in [base], checked there (so an error
     names the override)."""
-    base = dict(subtable(data, "base", fail, required=True))
+    file_base = dict(subtable(data, "base", fail, required=True))
     space = subtable(data, "space", fail)
+    base = dict(file_base)
     for o in overrides:
         if o.axis:
             fail(f"override '{o.text}': a study takes one value per field (its search space is "
@@ -245,9 +246,10 @@ def apply_overrides(data: dict[str, Any], overrides: Sequence[Override], fail) -
                  "only fields the study does not tune")
         base[o.key] = o.values[0]
     preset = base.get("preset", "paper")
-    fixed = {k: v for k, v in base.items() if k != "preset"}
     for o in overrides:
-        checked_config(preset, fixed, fail, f"override '{o.text}'")
+        if o.key != "preset":
+            fixed = {k: v for k, v in file_base.items() if k not in ("preset", o.key)}
+            checked_config(preset, {**fixed, o.key: o.values[0]}, fail, f"override '{o.text}'")
     return {**data, "base": base}
 
 
