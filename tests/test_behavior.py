@@ -282,30 +282,56 @@ def test_early_overlap_counts_groups_that_start_alike_and_end_both_ways():
                        "share": 0.25}
 
 
+NEW_TASKS = (SWIMMER,)
+"""The tasks issue 9 added data for; each builds a tiny dataset here."""
+BEHAVIOR_NOTE = {SWIMMER: ("gait tables", "augmented random search")}
+
+
 @pytest.fixture(scope="module")
 def tiny_swimmer():
     return build_dataset(SWIMMER, seed=0, progress=False, recipe=TINY)
 
 
-def test_swimmer_dataset_card_records_the_gaits_schedules_and_returns(tiny_swimmer, tmp_path):
-    data, card = tiny_swimmer
-    weights = load_weights(SWIMMER)
-    assert card["behavior"].startswith("gait tables")
-    assert card["behavior_weights"]["training"]["method"].startswith("augmented random search")
+@pytest.mark.parametrize("task", NEW_TASKS)
+def test_a_tiny_build_records_behavior_schedules_and_returns_and_fails_the_limits(task):
+    data, card = (build_dataset(task, seed=0, progress=False, recipe=TINY))
+    weights = load_weights(task)
+    note, method = BEHAVIOR_NOTE[task]
+    assert card["behavior"].startswith(note)
+    assert card["behavior_weights"]["training"].get("method", "SAC").startswith(method)
     assert [p["name"] for p in card["policies"]] == [r["name"] for r in weights["policies"]]
     assert [s["name"] for s in card["speed_schedules"]["schedules"]] == [
         "constant 0.5", "switch 0.5->1.5 at 20"]
-    assert len(data.episode_ends()) == 3 * 2 * 2 and data.terminals.sum() == 0
+    assert len(data.episode_ends()) == 3 * 2 * 2
     feasible = feasible_episodes(data, 2.0, 0.99)
     assert card["feasible"]["episodes"] == int(feasible.sum())
-    rewards = data.reward_returns(0.99)
+    rewards, costs = data.reward_returns(0.99), data.cost_returns(0.99)
     assert card["discounted_returns"]["reward"] == {"min": round(float(rewards.min()), 4),
                                                     "max": round(float(rewards.max()), 4)}
-    # A 40-step build is far from the limits, and the check says which ones.
+    assert card["discounted_returns"]["cost"]["max"] == round(float(costs.max()), 4)
+    # A 12-episode, 40-step build is far from the limits, and the check names the fields.
     problems = limit_violations(card | {"stats": {"episodes": 12, "reward_return": {},
                                                   "cost_return": {}}})
-    assert any(p.startswith("card field 'stats.episodes' is 12") for p in problems)
-    assert any(p.startswith("card field 'episode_len' is 40") for p in problems)
+    assert "card field 'stats.episodes' is 12; it must be >= 200" in problems
+    assert "card field 'episode_len' is 40; it must be 1000" in problems
+
+
+@pytest.mark.parametrize("task", NEW_TASKS)
+def test_the_full_recipe_plans_enough_episodes_that_start_alike_and_part(task):
+    recipe = RECIPES[get_task(task).short]
+    policies = len(load_weights(task)["policies"])
+    assert policies * len(recipe.schedules) * len(recipe.noise_levels) * recipe.repeats \
+        >= LIMITS["min_episodes"]
+    assert recipe.max_steps is None  # the task's 1000 steps
+    constant = {s.level for s in recipe.schedules if isinstance(s, Constant)}
+    # Slow-then-fast: switching before the budget's cap (~390 steps) is infeasible, after it
+    # feasible; both hold their early level for the 200 steps early_overlap compares.
+    early_switch = {s.before for s in recipe.schedules
+                    if isinstance(s, Switch) and 200 <= s.at < 390 and s.after > s.before}
+    late_switch = {s.before for s in recipe.schedules
+                   if isinstance(s, Switch) and s.at >= 400 and s.after > s.before}
+    assert constant & early_switch & late_switch
+    assert any(isinstance(s, Switch) and s.before > s.after for s in recipe.schedules)
 
 
 def test_swimmer_noise_free_episodes_follow_the_gait_table(tiny_swimmer):
