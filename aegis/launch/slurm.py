@@ -54,14 +54,20 @@ class SlurmBackend:
     def poll(self, handle: SlurmHandle) -> JobStatus:
         job = handle.job
         detail = {"slurm_job_id": str(job.job_id)}
+        if handle.cancelled:  # Backend.cancel's promise, whatever Slurm has got to yet
+            return JobStatus(JobState.CANCELLED, detail=detail)
         if not job.done():
             state = JobState.PENDING if job.state in ("PENDING", "REQUEUED") else JobState.RUNNING
             return JobStatus(state, detail=detail)
-        if handle.cancelled:
-            return JobStatus(JobState.CANCELLED, detail=detail)
         error = job.exception()
         if error is None:
-            return JobStatus(JobState.SUCCEEDED, result=job.result(), detail=detail)
+            result = job.result()
+            token = result.get("token") if isinstance(result, dict) else None
+            if token != handle.item.token:
+                return JobStatus(JobState.FAILED, detail=detail, failure=Failure(
+                    f"Slurm job {job.job_id} returned the result of another attempt "
+                    f"(token {token!r}, expected {handle.item.token!r})", handle.item.log_path))
+            return JobStatus(JobState.SUCCEEDED, result=result, detail=detail)
         tail = log_tail(handle.item.log_path)
         last = last_error_line(tail) or last_error_line(str(error)) or type(error).__name__
         return JobStatus(JobState.FAILED, failure=Failure(f"Slurm job {job.job_id} failed: {last}",
