@@ -182,16 +182,16 @@ class BulkDropout(nn.Module):
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         if not self.training or self.dropped == 0:
             return x
-        return x * self.mask(x)
+        # the multiply fuses into the compiled graph's next kernel; only the bits stay eager
+        return x * self.keep(x) * (1.0 / (1.0 - self.p))
 
     @torch.compiler.disable  # eager, even inside a compiled step: inductor's bitcast of the
-    def mask(self, x: torch.Tensor) -> torch.Tensor:  # lanes ran slower than this eager kernel
-        """0 or 1 / (1 - p) per element of x, in x's dtype."""
+    def keep(self, x: torch.Tensor) -> torch.Tensor:  # lanes ran slower than this eager kernel
+        """Which elements of x survive (a bool tensor of x's shape)."""
         n = x.numel()
         words = torch.randint(-(1 << 63), (1 << 63) - 1, ((n + 3) // 4,), dtype=torch.int64, device=x.device)
         lanes = words.view(torch.int16)[:n].view(x.shape)
-        keep = lanes >= (self.dropped - _LEVELS // 2)
-        return keep.to(x.dtype) * (1.0 / (1.0 - self.p))
+        return lanes >= (self.dropped - _LEVELS // 2)
 
 
 class LNResNetBlock(nn.Module):
