@@ -9,6 +9,7 @@ import os
 import socket
 import subprocess
 import sys
+import time
 
 import pytest
 
@@ -288,3 +289,18 @@ def test_a_sweep_worker_runs_a_whole_job_with_mlflow_unimportable(tmp_path):
     blocked_check = subprocess.run([sys.executable, "-c", "import mlflow"], env=env,
                                    capture_output=True, text=True)
     assert "mlflow is blocked" in blocked_check.stderr  # the block was real
+
+
+def test_three_processes_opening_a_fresh_sqlite_store_at_once_all_succeed(tmp_path):
+    # Unguarded, MLflow's schema migration raced itself here: "duplicate column name: step".
+    db = tmp_path / "fresh" / "mlflow.db"
+    start = time.time() + 3  # each process waits for the same moment before opening the store
+    code = ("import sys, time; from aegis.tracking.store import open_store; "
+            f"time.sleep(max(0.0, {start} - time.time())); "
+            f"c = open_store('sqlite:///{db}'); print(len(c.search_experiments()))")
+    procs = [subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE,
+                              stderr=subprocess.PIPE, text=True) for _ in range(3)]
+    outs = [p.communicate(timeout=300) for p in procs]
+    assert [p.returncode for p in procs] == [0, 0, 0], [err[-500:] for _, err in outs]
+    assert [out.strip() for out, _ in outs] == ["1", "1", "1"]  # the Default experiment
+    assert (tmp_path / "fresh" / "mlflow.db.lock").exists()

@@ -49,12 +49,28 @@ def sqlite_path(uri: str) -> Path | None:
 def open_store(uri: str | None = None):
     """An MlflowClient on `uri` whose schema exists (created here on first use).
 
-    Create it once, in one process, before workers start: concurrent first uses of a fresh
-    SQLite file race on schema creation (measured: "duplicate column name: step")."""
+    Concurrent first uses of a fresh SQLite file race on MLflow's schema migration (measured:
+    three launchers started at once, two died with "duplicate column name: step"), so for a
+    SQLite store the first query, which creates or migrates the schema, runs under an
+    exclusive lock on `<db>.lock` beside the database."""
     from mlflow.tracking import MlflowClient
 
-    client = MlflowClient(tracking_uri=uri or tracking_uri())
-    client.search_experiments(max_results=1)
+    uri = uri or tracking_uri()
+    db = sqlite_path(uri)
+    if db is None:
+        client = MlflowClient(tracking_uri=uri)
+        client.search_experiments(max_results=1)
+        return client
+    import fcntl
+
+    db.parent.mkdir(parents=True, exist_ok=True)
+    with open(db.with_name(db.name + ".lock"), "a") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        try:  # the client's store is built, and the schema migrated, on first use
+            client = MlflowClient(tracking_uri=uri)
+            client.search_experiments(max_results=1)
+        finally:
+            fcntl.flock(lock, fcntl.LOCK_UN)
     return client
 
 
