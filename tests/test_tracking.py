@@ -304,3 +304,49 @@ def test_three_processes_opening_a_fresh_sqlite_store_at_once_all_succeed(tmp_pa
     assert [p.returncode for p in procs] == [0, 0, 0], [err[-500:] for _, err in outs]
     assert [out.strip() for out, _ in outs] == ["1", "1", "1"]  # the Default experiment
     assert (tmp_path / "fresh" / "mlflow.db.lock").exists()
+
+
+def _report(tracker, artifact):
+    """One job's reporting, as run_job makes it: params (a list among them), metrics at steps
+    with a NaN, the dataset, an artifact."""
+    tracker.log_params({"alpha": 0.9, "eval_budgets": [1.0, 2.0], "task": "T"})
+    tracker.log_metrics({"loss/q_f": 0.5, "eval/crr/2.0": float("nan")}, 10)
+    tracker.log_metrics({"loss/q_f": 0.25}, 20)
+    tracker.log_dataset({"name": "d", "digest": "0123456789abcdef", "source_type": "local",
+                         "source": "/data/d.hdf5", "summary": {"episodes": 3}})
+    tracker.log_artifact(str(artifact))
+
+
+def _logged(client, run_id):
+    run = client.get_run(run_id)
+    history = [(m.step, m.value) for m in client.get_metric_history(run_id, "loss/q_f")]
+    (crr,) = client.get_metric_history(run_id, "eval/crr/2.0")
+    (d,) = run.inputs.dataset_inputs
+    return (run.data.params, history, (crr.step, math.isnan(crr.value)),
+            (d.dataset.name, d.dataset.digest, d.dataset.source, d.dataset.profile),
+            sorted(a.path for a in client.list_artifacts(run_id)))
+
+
+def test_every_tracking_path_lands_the_same_run_in_mlflow(store, tmp_path):
+    """The tracker contract: a job reporting straight to MLflow (trials today) and one whose
+    worker writes events that the launcher replays (sweep jobs) leave the same run behind."""
+    from aegis.launch.events import replay
+
+    client, exp = store
+    artifact = tmp_path / "metrics.json"
+    artifact.write_text("{}")
+    direct = client.create_run(exp).info.run_id
+    with MlflowTracker(client, direct) as tracker:
+        _report(tracker, artifact)
+    relayed = client.create_run(exp).info.run_id
+    with EventWriter(tmp_path / "events.jsonl") as writer:
+        _report(writer, artifact)
+    with MlflowTracker(client, relayed) as tracker:
+        for event in EventTail(tmp_path / "events.jsonl").read():
+            sent_later = replay(event, tracker)
+            if sent_later:
+                tracker.log_artifact(*sent_later)
+    assert _logged(client, direct) == _logged(client, relayed)
+    params, history, crr, _, artifacts = _logged(client, direct)
+    assert params == {"alpha": "0.9", "eval_budgets": "[1.0, 2.0]", "task": "T"}
+    assert history == [(10, 0.5), (20, 0.25)] and crr == (10, True) and artifacts == ["metrics.json"]

@@ -81,6 +81,21 @@ class EventTail:
         return events
 
 
+def replay(event: dict[str, Any], tracker) -> tuple[str, str | None] | None:
+    """Make `tracker` the call that `event` records. An artifact is returned as (path,
+    artifact_path) instead, for the caller to send when the job ends, when its files are final."""
+    kind = event.get("kind")
+    if kind == "metrics":
+        tracker.log_metrics(event["metrics"], event["step"], event.get("time"))
+    elif kind == "params":
+        tracker.log_params(event["params"])
+    elif kind == "dataset":
+        tracker.log_dataset(event["dataset"])
+    elif kind == "artifact":
+        return event["path"], event.get("artifact_path")
+    return None
+
+
 def _jsonable(value: object) -> object:
     if isinstance(value, float) and not math.isfinite(value):
         return value

@@ -31,7 +31,7 @@ from typing import Any
 from aegis.errors import ConfigError
 from aegis.launch.backend import Backend, JobState, WorkItem
 from aegis.launch.display import SweepDisplay, eta_seconds
-from aegis.launch.events import EventTail
+from aegis.launch.events import EventTail, replay
 from aegis.launch.liveness import ProcessIdentity
 from aegis.launch.local import log_tail
 from aegis.launch.sweepfile import Job, Sweep, select, task_short
@@ -399,16 +399,9 @@ class _Run:
 
     def _relay(self, a: _Active) -> None:
         for event in a.tail.read():
-            kind = event.get("kind")
-            if kind == "metrics":
-                a.tracker.log_metrics(event["metrics"], event["step"], event.get("time"))
-            elif kind == "params":
-                a.tracker.log_params(event["params"])
-            elif kind == "dataset":
-                a.tracker.log_dataset(event["dataset"])
-            elif kind == "artifact":
-                # Sent when the job ends, when its files are final.
-                a.artifacts.append((event["path"], event.get("artifact_path")))
+            artifact = replay(event, a.tracker)
+            if artifact:  # sent when the job ends, when its files are final
+                a.artifacts.append(artifact)
         a.tracker.flush_if_due()
 
     # ---- display, summary, signals -----------------------------------------------------------
