@@ -127,3 +127,21 @@ def test_cancel_says_cancelled_at_once_and_stops_the_job(backend, worker_module,
     assert backend.poll(handle).state is JobState.CANCELLED
     time.sleep(0.5)
     assert backend.poll(handle).state is JobState.CANCELLED  # and stays so
+
+
+def test_a_job_slurm_ended_says_so_with_slurms_state(tmp_path):
+    # scancel from outside: submitit's job is done with an exception whose text is the worker's
+    # last words ("Bypassing signal SIGTERM"); the failure must carry Slurm's own state instead.
+    from types import SimpleNamespace
+
+    from aegis.launch.slurm import SlurmBackend, SlurmHandle
+
+    item = WorkItem("j", tmp_path / "j", "t")
+    for state, expected in (("CANCELLED by 0", "ended by Slurm: CANCELLED by 0"),
+                            ("TIMEOUT", "ended by Slurm: TIMEOUT")):
+        job = SimpleNamespace(job_id="42", state=state, done=lambda: True,
+                              exception=lambda: RuntimeError("submitit WARNING Bypassing signal SIGTERM"))
+        status = SlurmBackend.poll(None, SlurmHandle(item, job))
+        assert status.state is JobState.FAILED
+        assert status.failure.error == f"Slurm job 42 {expected}"
+        assert status.detail == {"slurm_job_id": "42", "slurm_state": state}

@@ -16,6 +16,10 @@ from aegis.launch.local import last_error_line, log_tail
 from aegis.launch.sweepfile import SlurmOptions
 
 
+SLURM_ENDED_IT = ("CANCELLED", "TIMEOUT", "PREEMPTED", "NODE_FAIL", "OUT_OF_MEMORY", "DEADLINE")
+"""Slurm job states in which Slurm, not the job, ended it (sacct's STATE, e.g. 'CANCELLED by 0')."""
+
+
 def slurm_parameters(options: SlurmOptions, threads: int = 1) -> dict[str, Any]:
     """submitit's AutoExecutor parameters for one job per task."""
     params: dict[str, Any] = {"timeout_min": options.time, "nodes": 1, "tasks_per_node": 1,
@@ -68,6 +72,12 @@ class SlurmBackend:
                     f"Slurm job {job.job_id} returned the result of another attempt "
                     f"(token {token!r}, expected {handle.item.token!r})", handle.item.log_path))
             return JobStatus(JobState.SUCCEEDED, result=result, detail=detail)
+        state = str(getattr(job, "state", "") or "")
+        if state.split(" ")[0] in SLURM_ENDED_IT:
+            # scancel, the time limit or the node ended it: Slurm's word says why, where the
+            # worker's last line (e.g. submitit's "Bypassing signal SIGTERM") would not
+            return JobStatus(JobState.FAILED, detail=detail | {"slurm_state": state}, failure=Failure(
+                f"Slurm job {job.job_id} ended by Slurm: {state}", handle.item.log_path))
         tail = log_tail(handle.item.log_path)
         last = last_error_line(tail) or last_error_line(str(error)) or type(error).__name__
         return JobStatus(JobState.FAILED, failure=Failure(f"Slurm job {job.job_id} failed: {last}",
