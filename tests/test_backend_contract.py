@@ -145,3 +145,30 @@ def test_a_job_slurm_ended_says_so_with_slurms_state(tmp_path):
         assert status.state is JobState.FAILED
         assert status.failure.error == f"Slurm job 42 {expected}"
         assert status.detail == {"slurm_job_id": "42", "slurm_state": state}
+
+
+def test_backend_slurm_without_a_slurm_table_takes_one_node_defaults(tmp_path, monkeypatch):
+    import aegis.launch.launcher as launcher
+    import aegis.launch.slurm as slurm
+    from aegis.cli import main
+    from aegis.launch.sweepfile import SlurmOptions
+
+    seen = {}
+
+    class Recorder:
+        def __init__(self, folder, options, threads=1, cluster=None):
+            seen["options"] = options
+
+    class Stop(Exception):
+        pass
+
+    def stop(*args, **kwargs):
+        raise Stop
+
+    monkeypatch.setattr(slurm, "SlurmBackend", Recorder)
+    monkeypatch.setattr(launcher, "run_sweep", stop)
+    sweep = tmp_path / "s.toml"
+    sweep.write_text('name = "s"\n[base]\npreset = "smoke"\ntask = "toy-two-state"\n[axes]\nseed = [0]\n')
+    with pytest.raises(Stop):
+        main(["sweep", str(sweep), "--backend", "slurm", "--out", str(tmp_path / "runs")])
+    assert seen["options"] == SlurmOptions()  # default partition, 60 minutes, 1 CPU, no GPU

@@ -96,13 +96,13 @@ def handle_run(args: argparse.Namespace) -> int:
     backend = None
     if args.backend == "slurm":
         from aegis.launch.slurm import SlurmBackend
+        from aegis.launch.sweepfile import SlurmOptions
 
-        if study.slurm is None:
-            raise ConfigError(f"{args.file}: --backend slurm needs a [slurm] table")
         if opts.storage is None:
             raise ConfigError("--backend slurm needs --storage with an RDB URL (workers on other "
                               "nodes cannot share a journal file safely)")
-        backend = SlurmBackend(opts.out_of(study) / ".submitit", study.slurm,
+        # no [slurm] table: the defaults fit a one-node cluster (default partition, 1 CPU, 60 min)
+        backend = SlurmBackend(opts.out_of(study) / ".submitit", study.slurm or SlurmOptions(),
                                opts.threads or 1)
     result = run_study(study, opts, backend=backend, live=False if args.no_progress else None)
     print(f"study {result.name}: {result.done}/{result.trials} trials COMPLETE or PRUNED, "

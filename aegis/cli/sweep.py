@@ -53,14 +53,14 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--dry-run", action="store_true",
                    help="list the jobs and which would be skipped as FINISHED; run nothing")
     p.add_argument("--backend", choices=("local", "slurm"), default="local",
-                   help="local processes (default) or Slurm through submitit (the file's [slurm])")
+                   help="local processes (default) or Slurm through submitit (the file's [slurm], "
+                        "else the default partition, 1 CPU and 60 minutes a job)")
     p.add_argument("--device", default="auto", help="torch device of each job (default: auto)")
     p.add_argument("--no-progress", action="store_true", help="no live progress display")
     p.set_defaults(func=handle)
 
 
 def handle(args: argparse.Namespace) -> int:
-    from aegis.errors import ConfigError
     from aegis.launch.launcher import LaunchOptions, plan, run_sweep
     from aegis.launch.sweepfile import load_sweep
 
@@ -74,11 +74,12 @@ def handle(args: argparse.Namespace) -> int:
         return 0
     backend = None
     if args.backend == "slurm":
-        if sweep.slurm is None:
-            raise ConfigError(f"{args.file}: --backend slurm needs a [slurm] table")
         from aegis.launch.slurm import SlurmBackend
+        from aegis.launch.sweepfile import SlurmOptions
 
-        backend = SlurmBackend(opts.out_of(sweep) / ".submitit", sweep.slurm, opts.threads)
+        # no [slurm] table: the defaults fit a one-node cluster (default partition, 1 CPU, 60 min)
+        backend = SlurmBackend(opts.out_of(sweep) / ".submitit", sweep.slurm or SlurmOptions(),
+                               opts.threads)
     report = run_sweep(sweep, opts, backend=backend, live=False if args.no_progress else None)
     print_report(report)
     return report.exit_code
