@@ -22,7 +22,7 @@ from aegis.errors import ConfigError
 METHODS = ("aegis", "idql-saute")
 PRECISIONS = ("fp32", "bf16")
 COMPILE_SETTINGS = ("auto", "on", "off")
-REWARD_NORMALIZATIONS = ("returns", "none")
+REWARD_NORMALIZATIONS = ("returns", "dsrl", "none")
 BUDGET_ENCODINGS = ("linear", "log")
 BUDGET_SAMPLINGS = ("uniform", "mixed")
 
@@ -121,7 +121,9 @@ class AegisConfig:
     """Clip on exp(beta * advantage) in eq. 24, so a few large advantages cannot dominate."""
     reward_normalization: str = "returns"
     """'returns': r * L / (R_max - R_min) with the dataset's episode-return range (IQL), so the
-    penalty n is in units of an average step's reward; 'none': raw rewards."""
+    penalty n is in units of an average step's reward; 'dsrl': the same with the task's DSRL
+    reward-return range (FISOR's code, on which the paper's implementation is built); 'none':
+    raw rewards."""
     normalize_observations: bool = True
     """Standardize observations with the dataset's mean and std (as CORL's IQL does); without it
     the large velocity coordinates dominate what the critics generalize over."""

@@ -182,7 +182,10 @@ def run_job(cfg: AegisConfig, out_dir: str | Path, tracker: Tracker | None = Non
                               f"this one is {cfg.digest()}); use another output directory")
         trainer = Trainer.resume(ckpt, data.dataset, all_hooks, device, progress)
     else:
-        spec = make_spec(cfg, data.dataset, data.action_low, data.action_high, data.cost_bound)
+        task = data.task
+        reward_range = (task.max_reward_return, task.min_reward_return) if task is not None else None
+        spec = make_spec(cfg, data.dataset, data.action_low, data.action_high, data.cost_bound,
+                         reward_range)
         trainer = Trainer(cfg, data.dataset, spec, all_hooks, device, progress, ckpt)
     result = trainer.run()
     metrics = result.metrics

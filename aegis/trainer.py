@@ -21,7 +21,7 @@ from aegis.checkpoint import load_checkpoint, save_checkpoint
 from aegis.compilation import PROBE_STEPS, should_compile
 from aegis.config import AegisConfig, config_from_dict
 from aegis.data.dataset import OfflineDataset
-from aegis.errors import NonFiniteLossError
+from aegis.errors import ConfigError, NonFiniteLossError
 from aegis.hooks import Hook
 from aegis.replay import TransitionTensors
 
@@ -29,20 +29,28 @@ log = logging.getLogger(__name__)
 
 
 def make_spec(cfg: AegisConfig, data: OfflineDataset, action_low, action_high,
-              cost_bound: float = 1.0) -> AgentSpec:
+              cost_bound: float = 1.0, reward_range: tuple[float, float] | None = None) -> AgentSpec:
     """Fix the normalization and bounds training uses, from the data and the task.
 
-    Reward normalization 'returns' multiplies rewards by L / (R_max - R_min), L the longest
-    episode and R the undiscounted episode returns (IQL's choice), so the penalty n is in units
-    of an average step's reward. With an unbounded cost (the humanoid energy task) the budget
-    cap is the data's largest cost over 1 - gamma.
+    Reward normalization multiplies rewards by L / (R_max - R_min), L the longest episode:
+    'returns' takes R from the data's undiscounted episode returns (IQL's choice), 'dsrl' from
+    the task's DSRL constants `reward_range` = (max, min) reward return (FISOR's code, which
+    the paper's implementation builds on), so the penalty n means the same against the reward
+    whatever range the data happens to span. With an unbounded cost (the humanoid energy
+    task) the budget cap is the data's largest cost over 1 - gamma.
     """
     scale = 1.0
-    if cfg.reward_normalization == "returns":
-        returns = data.reward_returns()
+    if cfg.reward_normalization in ("returns", "dsrl"):
         ends = data.episode_ends()
         longest = int(np.diff(np.concatenate([[0], ends])).max())
-        spread = float(returns.max() - returns.min())
+        if cfg.reward_normalization == "dsrl":
+            if reward_range is None or None in reward_range:
+                raise ConfigError(f"config field 'reward_normalization' is 'dsrl', but task "
+                                  f"'{cfg.task}' has no DSRL reward-return range")
+            spread = float(reward_range[0] - reward_range[1])
+        else:
+            returns = data.reward_returns()
+            spread = float(returns.max() - returns.min())
         scale = longest / spread if spread > 1e-8 else 1.0
     bound = cost_bound if math.isfinite(cost_bound) else max(float(data.costs.max()), 1e-6)
     rewards = data.rewards.astype(np.float64) * scale

@@ -8,7 +8,7 @@ import torch
 
 from aegis.config import make_config
 from aegis.data.dataset import OfflineDataset
-from aegis.errors import NonFiniteLossError
+from aegis.errors import ConfigError, NonFiniteLossError
 from aegis.hooks import Hook
 from aegis.trainer import Trainer, make_spec
 from conftest import synthetic_arrays
@@ -106,6 +106,12 @@ def test_reward_normalization_uses_episode_return_range():
     assert spec.budget_cap == pytest.approx(100.0)
     raw = make_spec(_cfg(reward_normalization="none"), data, -1.0, 1.0)
     assert raw.reward_scale == 1.0 and raw.reward_low == 1.0
+    # 'dsrl': the task's DSRL return range (HalfCheetahVel's 2806.93 and 5.75), not the data's
+    dsrl = make_spec(_cfg(reward_normalization="dsrl"), data, -1.0, 1.0, reward_range=(2806.93, 5.75))
+    assert dsrl.reward_scale == pytest.approx(50 / (2806.93 - 5.75))
+    with pytest.raises(ConfigError, match="'reward_normalization' is 'dsrl', but task 'toy-two-state' "
+                                          "has no DSRL reward-return range"):
+        make_spec(_cfg(reward_normalization="dsrl", task="toy-two-state"), data, -1.0, 1.0)
 
 
 def test_the_training_loop_makes_its_tensors_on_the_trainer_device():
