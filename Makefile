@@ -16,11 +16,13 @@ $(BIN)/.installed: pyproject.toml
 
 setup: $(BIN)/.installed
 
-# System packages the tests need (Chromium and its driver for the MLflow UI test). Needs root;
-# does nothing when both are there.
+# System packages the tests need: Chromium and its driver for the MLflow UI test, and a C++
+# compiler for torch.compile's CPU kernels (the compiled step's tests). Needs root; does
+# nothing when all are there.
 system-deps:
-	@if ! command -v chromium >/dev/null 2>&1 || ! command -v chromedriver >/dev/null 2>&1; then \
-	  apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium chromium-driver >/dev/null; fi
+	@if ! command -v chromium >/dev/null 2>&1 || ! command -v chromedriver >/dev/null 2>&1 \
+	    || ! command -v g++ >/dev/null 2>&1; then \
+	  apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium chromium-driver g++ >/dev/null; fi
 
 # The main job: a short alpha sweep on HalfCheetahVel's built-in dataset (built first, ~30 s),
 # 4 jobs, 2 at a time (~15-25 minutes on 2 cores), then its Table 4 from MLflow (./mlflow.db).

@@ -83,6 +83,7 @@ def test_root_dockerfile_is_cpu_torch_then_the_project_with_postgres():
     assert torch < project  # CPU torch first, so nothing resolves a CUDA build
     assert "torch==2.13.0 --index-url https://download.pytorch.org/whl/cpu" in lines[torch]
     assert 'ENTRYPOINT ["aegis"]' in lines
+    assert any("apt-get install" in ln and "g++" in ln for ln in lines)  # torch.compile's CPU kernels
     extras = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]["optional-dependencies"]
     assert "postgres" in extras
 
