@@ -17,12 +17,13 @@ $(BIN)/.installed: pyproject.toml
 setup: $(BIN)/.installed
 
 # System packages the tests need: Chromium and its driver for the MLflow UI test, and a C++
-# compiler for torch.compile's CPU kernels (the compiled step's tests). Needs root; does
+# compiler and Python's headers for torch.compile's CPU kernels (the compiled step's tests). Needs root; does
 # nothing when all are there.
 system-deps:
 	@if ! command -v chromium >/dev/null 2>&1 || ! command -v chromedriver >/dev/null 2>&1 \
-	    || ! command -v g++ >/dev/null 2>&1; then \
-	  apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium chromium-driver g++ >/dev/null; fi
+	    || ! command -v g++ >/dev/null 2>&1 \
+	    || ! $(PYTHON) -c "import os, sysconfig; assert os.path.exists(os.path.join(sysconfig.get_paths()['include'], 'Python.h'))" 2>/dev/null; then \
+	  apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium chromium-driver g++ python3-dev >/dev/null; fi
 
 # The main job: a short alpha sweep on HalfCheetahVel's built-in dataset (built first, ~30 s),
 # 4 jobs, 2 at a time (~15-25 minutes on 2 cores), then its Table 4 from MLflow (./mlflow.db).
