@@ -78,11 +78,14 @@ SWIMMER_RECIPE = Recipe(
     noise_levels=(0.0, 0.05, 0.1, 0.15),
 )
 
-# Walker2d, like Hopper, swings above its mean speed within each stride.
+# Walker2d, like Hopper, swings above its mean speed within each stride. A walker takes a
+# while to speed up, so a switch to fast at 250 steps still reached the budget's cap in most
+# episodes (measured); the infeasible slow-then-fast switches come at 200.
 WALKER_RECIPE = Recipe(
     schedules=(Constant(0.3), Constant(0.45), Constant(0.6), Constant(0.75), Constant(0.9),
-               Constant(1.1), Constant(1.4), Switch(0.45, 1.3, 450), Switch(0.45, 1.3, 250),
-               Switch(1.3, 0.45, 300), RandomSteps(0.3, 1.5, 200)),
+               Constant(1.1), Constant(1.4), Switch(0.3, 1.5, 200), Switch(0.45, 1.5, 200),
+               Switch(0.6, 1.5, 200), Switch(0.45, 1.3, 450), Switch(1.3, 0.45, 300),
+               RandomSteps(0.3, 1.5, 200)),
     noise_levels=(0.0, 0.1, 0.2, 0.4),
 )
 

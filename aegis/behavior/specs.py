@@ -18,7 +18,9 @@ from aegis.errors import DataError
 WEIGHTS_DIR = Path(__file__).parent / "weights"
 
 # Training steps measured to be enough for each task's agent to track its speed range; tasks
-# without an entry get DEFAULT_STEPS (untested there).
+# without an entry get DEFAULT_STEPS (untested there). Walker2d's are planned, not measured:
+# its shipped weights stopped at 206 900 steps (47 minutes on a loaded core, --max-minutes and
+# SIGTERM), where its final policy makes 1.0-2.2 m/s for targets of 1.2-3.3 m/s.
 _STEPS = {"HalfCheetahVel": 100_000, "HopperVel": 300_000, "Walker2dVel": 300_000}
 DEFAULT_STEPS = 200_000
 
