@@ -180,12 +180,20 @@ def test_data_make_calls_the_builder_with_the_builtin_path(dirs, monkeypatch, ca
     from aegis.cli import main
 
     build = FakeBuilder()
-    fake_module(monkeypatch, "aegis.behavior.build", make_dataset=build)
+    checked = []
+    fake_module(monkeypatch, "aegis.behavior.build", make_dataset=build,
+                limit_violations=lambda card: checked.append(card) or [])
+    card = {"stats": {"episodes": 264}, "feasible": {"budget": 2.0, "share": 0.4},
+            "early_overlap": {"share": 0.3}}
+    monkeypatch.setattr("aegis.data.dsrl.read_card", lambda path: card)  # the fake file has none
     assert main(["data", "make", "HalfCheetahVel", "--seed", "3"]) == 0
     assert build.calls == [(TASK, dirs[0] / f"{TASK}-aegis.hdf5", 3, True)]
     assert main(["data", "make", TASK, "--out", str(tmp_path / "x.hdf5")]) == 0
     assert build.calls[1] == (TASK, tmp_path / "x.hdf5", 0, True)
-    assert capsys.readouterr().out.splitlines()[-1] == f"dataset written to {tmp_path / 'x.hdf5'}"
+    out = capsys.readouterr().out.splitlines()
+    assert f"dataset written to {tmp_path / 'x.hdf5'}" in out
+    assert checked == [card, card] and out[-1] == "meets the built-in dataset limits"  # each build
+    assert "episodes 264, feasible at delta0 = 2.0: 0.4, early overlap share 0.3" in out
 
 
 def test_data_behavior_calls_the_trainer(monkeypatch, capsys):
@@ -193,7 +201,7 @@ def test_data_behavior_calls_the_trainer(monkeypatch, capsys):
 
     calls = []
 
-    def train_behavior(task, seed=0, steps=None, progress=True):
+    def train_behavior(task, seed=0, steps=None, progress=True, max_seconds=None):
         calls.append((task, seed, steps, progress))
         return Path("/weights/x.pt")
 
