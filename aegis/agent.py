@@ -259,7 +259,7 @@ class AegisAgent(nn.Module):
         from aegis.compilation import FallbackCompiled
 
         self.loss_blocks = {name: FallbackCompiled(fn, f"training step ({name} losses)", compiler)
-                       for name, fn in self.eager_losses.items()}
+                            for name, fn in self.eager_losses.items()}
 
     def compile_acting(self, compiler=None) -> None:
         """Compile the EMA noise model's forward for `decide` (shapes dynamic: the number of
@@ -267,7 +267,7 @@ class AegisAgent(nn.Module):
         from aegis.compilation import FallbackCompiled, compile_dynamic
 
         self.compiled_sampler = FallbackCompiled(self.actor_ema.forward, "acting (noise model)",
-                                              compiler or compile_dynamic)
+                                                 compiler or compile_dynamic)
 
     @property
     def step_compiled(self) -> bool:

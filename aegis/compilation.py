@@ -9,7 +9,6 @@ inductor, an op it cannot trace) runs eager from then on, and says so once.
 
 from __future__ import annotations
 
-import time
 import warnings
 from collections.abc import Callable
 
@@ -53,9 +52,6 @@ class FallbackCompiled:
     def __init__(self, fn: Callable, label: str, compiler: Callable | None = None):
         self.fn, self.label = fn, label
         self.compiled = (compiler or _torch_compile)(fn)
-        self.compile_seconds = 0.0
-        self._calls = 0
-        self.fallback_reason: str | None = None
 
     @property
     def active(self) -> bool:
@@ -64,20 +60,15 @@ class FallbackCompiled:
     def __call__(self, *args):
         if self.compiled is None:
             return self.fn(*args)
-        start = time.perf_counter()
         try:
-            out = self.compiled(*args)
+            return self.compiled(*args)
         except Exception as err:  # noqa: BLE001 - any compiler failure falls back, see above
             out = self.fn(*args)  # raises here if the error was not the compiler's
             self.compiled = None
-            self.fallback_reason = f"{type(err).__name__}: {str(err).strip().splitlines()[0] if str(err).strip() else ''}"
-            warnings.warn(f"{self.label} runs eager: compiling it failed ({self.fallback_reason})",
-                          RuntimeWarning, stacklevel=2)
+            first_line = str(err).strip().splitlines()[0] if str(err).strip() else ""
+            warnings.warn(f"{self.label} runs eager: compiling it failed ({type(err).__name__}: "
+                          f"{first_line})", RuntimeWarning, stacklevel=2)
             return out
-        if self._calls == 0:
-            self.compile_seconds = time.perf_counter() - start
-        self._calls += 1
-        return out
 
 
 # Random draws inside a compiled graph stay torch's own ops on torch's generator: the compiled
