@@ -159,12 +159,10 @@ class _CompilePlan:
 
     def __init__(self, trainer: Trainer, first: int):
         self.trainer, self.first = trainer, first
-        self.decided = trainer.cfg.compile != "auto"
+        self.decided = False
         self.timer = 0.0
-        if trainer.cfg.compile == "on":
-            self._apply(*should_compile("on", None, trainer.device.type))
-        elif trainer.cfg.compile == "off":
-            self._apply(False, "compile = 'off'")
+        if trainer.cfg.compile != "auto":
+            self._apply(*should_compile(trainer.cfg.compile, None, trainer.device.type))
 
     def before_step(self) -> None:
         if self.decided:
@@ -173,7 +171,8 @@ class _CompilePlan:
         if done == 2:
             self.timer = time.perf_counter()
         elif done == 2 + PROBE_STEPS or self.trainer.step >= self.trainer.cfg.steps - 1:
-            per_step = (time.perf_counter() - self.timer) / PROBE_STEPS if done > 2 else None
+            timed = done - 2  # fewer than PROBE_STEPS where the run ends first
+            per_step = (time.perf_counter() - self.timer) / timed if timed > 0 else None
             left = per_step * (self.trainer.cfg.steps - self.trainer.step) if per_step else None
             self._apply(*should_compile("auto", left, self.trainer.device.type))
 
