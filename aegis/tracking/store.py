@@ -10,6 +10,7 @@ unreadable or unreachable store, `find_experiment` finds only active experiments
 
 from __future__ import annotations
 
+import contextlib
 import os
 from pathlib import Path
 
@@ -56,22 +57,27 @@ def open_store(uri: str | None = None):
     from mlflow.tracking import MlflowClient
 
     uri = uri or tracking_uri()
-    db = sqlite_path(uri)
-    if db is None:
+    with _schema_lock(sqlite_path(uri)):  # the client's store is built, and migrated, on first use
         client = MlflowClient(tracking_uri=uri)
         client.search_experiments(max_results=1)
-        return client
+    return client
+
+
+@contextlib.contextmanager
+def _schema_lock(db: Path | None):
+    """An exclusive lock on `<db>.lock` beside a SQLite database; nothing for other stores."""
+    if db is None:
+        yield
+        return
     import fcntl
 
     db.parent.mkdir(parents=True, exist_ok=True)
     with open(db.with_name(db.name + ".lock"), "a") as lock:
         fcntl.flock(lock, fcntl.LOCK_EX)
-        try:  # the client's store is built, and the schema migrated, on first use
-            client = MlflowClient(tracking_uri=uri)
-            client.search_experiments(max_results=1)
+        try:
+            yield
         finally:
             fcntl.flock(lock, fcntl.LOCK_UN)
-    return client
 
 
 def ensure_experiment(client, name: str) -> str:
