@@ -1,0 +1,37 @@
+"""The real services a test can run against, found through the variables that
+`infra/ci/services.sh env` prints:
+
+- AEGIS_TEST_POSTGRES: a postgresql:// URL of a server on which the test may create databases;
+- AEGIS_TEST_MLFLOW: the http:// URL of an MLflow tracking server (PostgreSQL behind it);
+- AEGIS_TEST_SLURM: "1" where a Slurm cluster with accounting answers (SLURM_CONF set).
+
+Without one, its tests skip with the reason; with AEGIS_REQUIRE_SERVICES=1 (`.ci/run` sets it)
+they fail instead, so CI cannot pass with a service missing.
+"""
+
+from __future__ import annotations
+
+import os
+
+import pytest
+
+SERVICES = {
+    "postgres": ("AEGIS_TEST_POSTGRES", "no PostgreSQL server (infra/ci/services.sh start)"),
+    "mlflow": ("AEGIS_TEST_MLFLOW", "no MLflow tracking server (infra/ci/services.sh start)"),
+    "slurm": ("AEGIS_TEST_SLURM", "no Slurm cluster with accounting (infra/ci/services.sh start)"),
+}
+
+
+def required() -> bool:
+    return os.environ.get("AEGIS_REQUIRE_SERVICES", "") not in ("", "0")
+
+
+def service(name: str) -> str:
+    """The service's address (its variable's value), or skip, or fail under AEGIS_REQUIRE_SERVICES."""
+    variable, reason = SERVICES[name]
+    value = os.environ.get(variable, "")
+    if value:
+        return value
+    if required():
+        pytest.fail(f"{reason}: {variable} is unset and AEGIS_REQUIRE_SERVICES is on")
+    pytest.skip(reason)
