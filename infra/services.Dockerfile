@@ -1,5 +1,6 @@
 # The tracking services of compose.yaml: MLflow's server and optuna-dashboard, with the
-# PostgreSQL driver. Versions match the project's environment (client and server alike).
+# PostgreSQL drivers: psycopg 3, which SQLAlchemy 2.1 picks for compose's postgresql:// URLs, and
+# psycopg2 for postgresql+psycopg2://. Versions match the project's environment (client and server alike).
 FROM python:3.11-slim
 
 ARG MLFLOW_VERSION=3.18.0
@@ -10,6 +11,7 @@ RUN pip install --no-cache-dir \
         "mlflow==${MLFLOW_VERSION}" \
         "optuna==${OPTUNA_VERSION}" \
         "optuna-dashboard==${OPTUNA_DASHBOARD_VERSION}" \
+        "psycopg[binary]>=3.2,<4" \
         "psycopg2-binary>=2.9,<3"
 
 RUN useradd --create-home --uid 1000 aegis \

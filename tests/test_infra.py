@@ -70,7 +70,8 @@ def test_the_images_compose_builds_exist_and_install_what_the_commands_run():
             assert dockerfile.is_file(), (name, dockerfile)
     services = (INFRA / "services.Dockerfile").read_text()
     assert services.startswith("#") and "FROM python:3.11-slim" in services
-    for package in ("mlflow==", "optuna==", "optuna-dashboard==", "psycopg2-binary"):
+    # psycopg 3: SQLAlchemy 2.1's driver for the postgresql:// URLs of the commands above
+    for package in ("mlflow==", "optuna==", "optuna-dashboard==", "psycopg[binary]", "psycopg2-binary"):
         assert package in services
 
 
@@ -85,7 +86,8 @@ def test_root_dockerfile_is_cpu_torch_then_the_project_with_postgres():
     assert 'ENTRYPOINT ["aegis"]' in lines
     assert any("apt-get install" in ln and "g++" in ln for ln in lines)  # torch.compile's CPU kernels
     extras = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]["optional-dependencies"]
-    assert "postgres" in extras
+    # postgresql:// is psycopg 3 under SQLAlchemy 2.1, postgresql+psycopg2:// is psycopg2
+    assert {d.split(">")[0] for d in extras["postgres"]} == {"psycopg[binary]", "psycopg2-binary"}
 
 
 def test_slurm_example_sweep_has_the_documented_slurm_table():
