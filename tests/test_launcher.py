@@ -244,6 +244,36 @@ def test_a_signal_stops_the_workers_and_marks_runs_killed(mlflow_uri, tmp_path, 
     assert parent.info.status == R.KILLED
 
 
+@pytest.mark.slow
+def test_three_launchers_of_different_sweeps_started_together_on_a_fresh_store(tmp_path,
+                                                                               monkeypatch):
+    # Unguarded, two of three died here: "sqlite3.OperationalError: duplicate column name: step".
+    monkeypatch.delenv("MLFLOW_TRACKING_URI", raising=False)  # ./mlflow.db of their directory
+    names = ("first", "second", "third")
+    files = [toy_sweep(tmp_path, name, seeds=(0,), steps=10) for name in names]
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    env.pop("MLFLOW_TRACKING_URI", None)
+    launchers = [subprocess.Popen([sys.executable, "-m", "aegis", "sweep", str(f), "--no-progress"],
+                                  cwd=tmp_path, env=env, stdout=subprocess.PIPE,
+                                  stderr=subprocess.STDOUT, text=True) for f in files]
+    try:
+        outputs = [p.communicate(timeout=200)[0] for p in launchers]
+    finally:
+        for p in launchers:
+            if p.poll() is None:
+                p.kill()
+    assert [p.returncode for p in launchers] == [0, 0, 0], [o[-800:] for o in outputs]
+    assert not any("Traceback" in o for o in outputs)
+    uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
+    client = client_of(uri)
+    assert sorted(e.name for e in client.search_experiments()) == ["Default", *sorted(names)]
+    for name in names:
+        _, runs = job_runs(uri, name)
+        assert [(r.info.run_name, r.info.status) for r in runs] == [
+            ("toy-two-state-a0.9-n8-s0", R.FINISHED)]
+    assert (tmp_path / "mlflow.db.lock").exists()
+
+
 def test_eta_is_the_mean_job_time_of_the_work_left_shared_by_the_workers():
     from aegis.launch.display import eta_seconds, format_duration
 
