@@ -306,6 +306,29 @@ def test_three_processes_opening_a_fresh_sqlite_store_at_once_all_succeed(tmp_pa
     assert (tmp_path / "fresh" / "mlflow.db.lock").exists()
 
 
+def test_a_tracking_server_that_does_not_answer_is_one_error_at_once(tmp_path, monkeypatch, capsys):
+    # MLflow's client retries a refused connection with backoff: `aegis sweep --dry-run` sat
+    # silent for over two minutes before the writers checked the server as the readers do.
+    from aegis.cli import main
+    from aegis.errors import DataError
+    from aegis.tracking.store import open_store
+
+    with socket.socket() as s:  # a port nothing listens on
+        s.bind(("127.0.0.1", 0))
+        url = f"http://127.0.0.1:{s.getsockname()[1]}"
+    start = time.monotonic()
+    with pytest.raises(DataError, match=f"cannot reach the MLflow server {url}: .*refused"):
+        open_store(url)
+    monkeypatch.setenv("MLFLOW_TRACKING_URI", url)
+    monkeypatch.chdir(tmp_path)
+    sweep = tmp_path / "s.toml"
+    sweep.write_text('name = "s"\n[base]\npreset = "toy"\ntask = "toy-two-state"\n')
+    assert main(["sweep", str(sweep), "--dry-run"]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith(f"aegis sweep: error: cannot reach the MLflow server {url}: ")
+    assert time.monotonic() - start < 30
+
+
 def _report(tracker, artifact):
     """One job's reporting, as run_job makes it: params (a list among them), metrics at steps
     with a NaN, the dataset, an artifact."""

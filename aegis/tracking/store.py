@@ -53,10 +53,13 @@ def open_store(uri: str | None = None):
     Concurrent first uses of a fresh SQLite file race on MLflow's schema migration (measured:
     three launchers started at once, two died with "duplicate column name: step"), so for a
     SQLite store the first query, which creates or migrates the schema, runs under an
-    exclusive lock on `<db>.lock` beside the database."""
+    exclusive lock on `<db>.lock` beside the database. A tracking server that does not answer
+    is a DataError at once: MLflow's client would retry it for minutes, saying nothing."""
     from mlflow.tracking import MlflowClient
 
     uri = uri or tracking_uri()
+    if uri.startswith(("http://", "https://")):
+        check_server(uri)
     with _schema_lock(sqlite_path(uri)):  # the client's store is built, and migrated, on first use
         client = MlflowClient(tracking_uri=uri)
         client.search_experiments(max_results=1)
