@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import contextlib
 import copy
+import logging
 import math
 from dataclasses import dataclass
 
@@ -31,8 +32,11 @@ from aegis import losses
 from aegis.budget import budget_transition
 from aegis.config import AegisConfig
 from aegis.diffusion import ddpm_sample, noise_actions, vp_beta_schedule
+from aegis.hardware import resolve_precision
 from aegis.networks import NoiseModel, StateActionValue, StateValue, polyak_update
 from aegis.selection import select_highest_reward, selection_details
+
+log = logging.getLogger(__name__)
 
 
 LOG_BUDGET_RANGE = 1000.0
@@ -123,7 +127,9 @@ class AegisAgent(nn.Module):
         self._obs_std = torch.tensor(spec.obs_std or (1.0,) * obs, dtype=torch.float32, device=self.device)
         self._low = torch.tensor(spec.action_low, dtype=torch.float32, device=self.device)
         self._high = torch.tensor(spec.action_high, dtype=torch.float32, device=self.device)
-        self.bf16 = cfg.precision == "bf16"
+        self.precision, why = resolve_precision(cfg.precision, self.device)
+        log.info(why)
+        self.bf16 = self.precision == "bf16"
         self._autocast = (lambda: torch.autocast(self.device.type, dtype=torch.bfloat16)) \
             if self.bf16 else contextlib.nullcontext
         self.sample_generator = torch.Generator(device=self.device).manual_seed(cfg.seed)

@@ -20,7 +20,7 @@ from typing import Any
 from aegis.errors import ConfigError
 
 METHODS = ("aegis", "idql-saute")
-PRECISIONS = ("fp32", "bf16")
+PRECISIONS = ("auto", "fp32", "bf16")
 COMPILE_SETTINGS = ("auto", "on", "off")
 REWARD_NORMALIZATIONS = ("returns", "dsrl", "none")
 BUDGET_ENCODINGS = ("linear", "log")
@@ -132,8 +132,11 @@ class AegisConfig:
     advantage and no feasibility mask), keeping the critics and the candidate selection."""
     train_actor: bool = True
     """Train the diffusion policy (toy tasks need only the critics)."""
-    precision: str = "fp32"
-    """'fp32', or 'bf16' autocast for the noise model's matmuls (AMX on CPU)."""
+    precision: str = "auto"
+    """'fp32', 'bf16' (autocast for the noise model's matmuls and the mask's critic forwards), or
+    'auto': bf16 where the device runs it natively (AMX or AVX512-BF16, CUDA), else fp32
+    (`aegis.hardware`; on an AVX2-only CPU bf16 is emulated and ~50 times slower). The run logs
+    what it took as `train/bf16`."""
     compile: str = "auto"
     """torch.compile the training step: 'on', 'off', or 'auto' (on when compiling is under 2%
     of the run's expected time, see `aegis.compilation`). How the step runs, not what it
@@ -236,7 +239,7 @@ PRESETS: dict[str, dict[str, Any]] = {
     # stopping point dodges that decline rather than sitting on a plateau; why it happens is in
     # docs/curves/issue8.md (issue 8, open).
     "cpu": dict(steps=5_000, actor_batch_size=512, critic_batch_size=256, num_candidates=32,
-                precision="bf16", eval_every=2_500, eval_episodes=10, log_every=250,
+                eval_every=2_500, eval_episodes=10, log_every=250,
                 checkpoint_every=2_500),
     # Wiring only: runs in seconds, proves nothing about learning.
     "smoke": dict(steps=100, critic_batch_size=64, actor_batch_size=64, num_candidates=4,

@@ -138,7 +138,8 @@ class Trainer:
                     checks = self.agent.precision_figures(actor) if actor is not None else {}
                     self.publish(self.step, {**{k: float(v) for k, v in metrics.items()}, **checks,
                                              "train/steps_per_second": rate,
-                                             "train/compiled": float(self.agent.step_compiled)})
+                                             "train/compiled": float(self.agent.step_compiled),
+                                             "train/bf16": float(self.agent.bf16)})
                 for hook in self.hooks:
                     hook.after_step(self, self.step)
                 if self.checkpoint_path and cfg.checkpoint_every and self.step % cfg.checkpoint_every == 0:
