@@ -170,6 +170,55 @@ def test_a_storage_password_is_never_shown(tmp_path):
     assert "postgresql://aegis:***@127.0.0.1:1/optuna" in str(info.value)
 
 
+def test_redact_blanks_only_the_password_of_the_netloc_in_any_form():
+    from aegis.study.storage import redact_text, sqlalchemy_url
+
+    assert redact("sqlite:////tmp/a:b@c/optuna.db") == "sqlite:////tmp/a:b@c/optuna.db"  # a path
+    assert redact("postgres://u:p%40ss@h:5/db?x=1") == "postgres://u:***@h:5/db?x=1"
+    url = "postgresql://u:p%40ss@h/db"
+    assert redact_text("failed for p@ss, p%40ss", url) == "failed for ***, ***"
+    assert sqlalchemy_url("postgres://u@h/db") == "postgresql://u@h/db"  # SQLAlchemy refuses postgres://
+    assert sqlalchemy_url("postgresql+psycopg2://u@h/db") == "postgresql+psycopg2://u@h/db"
+
+
+def test_workers_get_a_password_through_a_mode_600_file_never_their_job_json(tmp_path):
+    import json
+    import stat
+
+    from aegis.study.storage import write_secrets
+    from aegis.study.worker import WorkerSpec
+
+    url, tracking = "postgresql://aegis:s3cret-pw@h/optuna", "postgresql://aegis:s3cret-pw@h/mlflow"
+    path = write_secrets(tmp_path / "secrets.json", {"storage": url, "tracking_uri": tracking})
+    assert stat.S_IMODE(path.stat().st_mode) == 0o600
+    spec = WorkerSpec("f.toml", "s", redact(url), 2, 0, redact(tracking), "1", "r", str(tmp_path),
+                      "t", secrets=str(path))
+    spec.write(tmp_path / "job.json")
+    assert "s3cret-pw" not in (tmp_path / "job.json").read_text()
+    assert WorkerSpec.read(tmp_path / "job.json").urls() == (url, tracking)
+    assert json.loads(path.read_text()) == {"storage": url, "tracking_uri": tracking}
+    # No password, no file (and a stale one goes): the job.json URLs are the full ones.
+    assert write_secrets(path, {"storage": "postgresql://aegis@h/optuna", "tracking_uri": "x"}) is None
+    assert not path.exists()
+
+
+def test_a_study_on_the_mlflow_stores_own_database_is_refused_before_anything_opens(tmp_path):
+    from aegis.errors import ConfigError
+    from aegis.study.runner import StudyOptions, run_study
+    from aegis.study.storage import shares_database
+
+    assert shares_database("postgresql://a:pw@h:5/db", "postgresql+psycopg2://a@h:5/db")
+    assert not shares_database("postgresql://a:pw@h:5/optuna", "postgresql://a:pw@h:5/mlflow")
+    assert shares_database(f"sqlite:///{tmp_path}/m.db", f"sqlite:///{tmp_path}/../{tmp_path.name}/m.db")
+    assert not shares_database(str(tmp_path / "optuna-journal.log"), f"sqlite:///{tmp_path}/m.db")
+    study = load_study(write(tmp_path, GOOD))
+    with pytest.raises(ConfigError, match="is the MLflow store's own database") as info:
+        run_study(study, StudyOptions(storage="postgresql://a:pw@127.0.0.1:1/db", out=tmp_path / "o"),
+                  uri="postgresql://a:pw@127.0.0.1:1/db")
+    assert ":pw@" not in str(info.value)
+    assert not (tmp_path / "o").exists()
+
+
 # ---- overrides on the command line --------------------------------------------------------------
 
 def test_an_override_sets_a_base_field_of_every_trial(tmp_path):

@@ -6,7 +6,9 @@ One start:
 2. fails the study's RUNNING trials whose worker process is gone (a journal file has no
    heartbeats; an RDB's heartbeats handle workers on other hosts) and ends their MLflow runs;
 3. finds or builds the dataset once, then starts `workers` worker processes through a launcher
-   Backend (the sweeps' machinery), under the study's MLflow parent run;
+   Backend (the sweeps' machinery), under the study's MLflow parent run; their job.json holds
+   the storage and tracking URLs redacted, and a password reaches them through a file of mode
+   600 (`secrets_path`) that is removed when this start ends;
 4. watches them: a worker that dies has its trial failed at once, and the others go on;
 5. ends when the study holds the asked number of COMPLETE or PRUNED trials, then prints the
    report and logs its plots on the parent run. SIGINT/SIGTERM stop the workers, fail their
@@ -200,7 +202,8 @@ def parent_run(client, experiment_id: str, study: Study, storage_label: str) -> 
 def run_study(study: Study, opts: StudyOptions, backend: Backend | None = None,
               live: bool | None = None, uri: str | None = None, console=None) -> StudyRun:
     """Run `study` until it holds `trials` finished trials (module docstring)."""
-    from aegis.study.storage import default_storage, journal_path, open_storage, redact
+    from aegis.study.storage import (default_storage, journal_path, open_storage, redact,
+                                     redact_text, shares_database)
     from aegis.study.worker import counts
     from aegis.tracking.store import ensure_experiment, open_store, tracking_uri
 
@@ -209,6 +212,11 @@ def run_study(study: Study, opts: StudyOptions, backend: Backend | None = None,
     uri = uri or tracking_uri()
     storage_url = opts.storage or default_storage(uri)
     label = redact(storage_url)
+    if shares_database(storage_url, uri):
+        raise ConfigError(f"--storage {label} is the MLflow store's own database; Optuna and "
+                          f"MLflow cannot share one (each keeps its schema version in the same "
+                          f"alembic_version table): give the study another database, e.g. "
+                          f"CREATE DATABASE optuna")
     out = opts.out_of(study)
     out.mkdir(parents=True, exist_ok=True)
     with exclusive_dir(out, f"study '{study.name}'"):
@@ -220,7 +228,8 @@ def run_study(study: Study, opts: StudyOptions, backend: Backend | None = None,
         reaped = fail_stale_trials(optuna_study, client, journal)
         _prepare_dataset(study, progress=sys.stderr.isatty() if live is None else live)
         parent_id = parent_run(client, experiment_id, study, label)
-        for key, value in R.command_tags(opts.command, study.overrides).items():
+        command = redact_text(redact_text(opts.command, storage_url), uri)  # --storage's password
+        for key, value in R.command_tags(command, study.overrides).items():
             with_lock_retries(lambda: client.set_tag(parent_id, key, value))  # the latest start's
         report = StudyRun(study.name, label, experiment_id, parent_id, opts.trials, reaped=reaped)
         with contextlib.ExitStack() as stack:
@@ -240,6 +249,7 @@ def run_study(study: Study, opts: StudyOptions, backend: Backend | None = None,
                     report.signal, report.worker_errors = watch.signal, watch.errors
                 ok = True
             finally:
+                secrets_path(out).unlink(missing_ok=True)  # the workers have ended
                 report.done, _, report.failed = counts(optuna_study)
                 status = (R.FINISHED if report.done >= opts.trials else
                           R.KILLED if report.signal is not None or not ok else R.FAILED)
@@ -258,10 +268,17 @@ def _prepare_dataset(study: Study, progress: bool) -> None:
     resolve_dataset(cfg.task, cfg.dataset, progress=progress)
 
 
+def secrets_path(out: Path) -> Path:
+    """The workers' full URLs where one holds a password (WorkerSpec.secrets)."""
+    return out / "workers" / "secrets.json"
+
+
 def _worker_items(study: Study, opts: StudyOptions, out: Path, storage_url: str, uri: str,
                   experiment_id: str, parent_id: str) -> list[WorkItem]:
+    from aegis.study.storage import redact, write_secrets
     from aegis.study.worker import WorkerSpec
 
+    secrets = write_secrets(secrets_path(out), {"storage": storage_url, "tracking_uri": uri})
     items = []
     for index in range(opts.workers):
         token = uuid.uuid4().hex
@@ -269,9 +286,9 @@ def _worker_items(study: Study, opts: StudyOptions, out: Path, storage_url: str,
                         opts.threads, module="aegis.study.worker")
         item.job_dir.mkdir(parents=True, exist_ok=True)
         item.result_path.unlink(missing_ok=True)
-        WorkerSpec(str(study.path.resolve()), study.name, storage_url, opts.trials, index, uri,
-                   experiment_id, parent_id, str(out), token, opts.threads,
-                   opts.device, study.overrides).write(item.spec_path)
+        WorkerSpec(str(study.path.resolve()), study.name, redact(storage_url), opts.trials, index,
+                   redact(uri), experiment_id, parent_id, str(out), token, opts.threads,
+                   opts.device, study.overrides, str(secrets or "")).write(item.spec_path)
         items.append(item)
     return items
 

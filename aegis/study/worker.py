@@ -23,6 +23,7 @@ from aegis.logs import log_to_stderr
 
 MAX_CONSECUTIVE_FAILURES = 3
 WAIT_SECONDS = 1.0
+HEARTBEAT_STALE = "its worker's heartbeat stopped (died, on any host): failed by a live worker"
 
 
 @dataclass(frozen=True)
@@ -43,6 +44,18 @@ class WorkerSpec:
     device: str = "auto"
     overrides: tuple[str, ...] = ()
     """The study's command-line overrides, applied to the file as the runner did."""
+    secrets: str = ""
+    """Where `storage` or `tracking_uri` holds a password, both are redacted here and this file
+    (mode 600, removed when the runner ends) holds them in full (storage.write_secrets)."""
+
+    def urls(self) -> tuple[str, str]:
+        """The full (storage, tracking URI)."""
+        if not self.secrets:
+            return self.storage, self.tracking_uri
+        from aegis.study.storage import read_secrets
+
+        full = read_secrets(self.secrets)
+        return full["storage"], full["tracking_uri"]
 
     def write(self, path: Path) -> None:
         from aegis.atomic import atomic_write
@@ -83,6 +96,23 @@ def counts(study) -> tuple[int, int, int]:
     return done, states.count(TrialState.RUNNING), states.count(TrialState.FAIL)
 
 
+def fail_heartbeat_stale(study, storage, objective) -> list[int]:
+    """Optuna's reaping of heartbeat-stale trials (FAIL, and a retry: storage.retry_stale_trial),
+    and what Optuna cannot do: end each one's MLflow run FAILED, which would stay RUNNING."""
+    import optuna
+
+    from aegis.study.objective import RUN_ATTR, end_orphaned_run
+    from aegis.tracking import runs as R
+
+    callback = storage.get_heartbeat_stale_trial_callback()  # open_storage's: it records them
+    optuna.storages.fail_stale_trials(study)
+    reaped, callback.reaped[:] = list(callback.reaped), []
+    for _, attrs in reaped:
+        if attrs.get(RUN_ATTR):
+            end_orphaned_run(objective.client, attrs[RUN_ATTR], "FAIL", R.FAILED, HEARTBEAT_STALE)
+    return [number for number, _ in reaped]
+
+
 def run_worker(spec: WorkerSpec) -> dict:
     """Pull trials until the study is full; returns what this worker did."""
     import optuna
@@ -93,14 +123,15 @@ def run_worker(spec: WorkerSpec) -> dict:
     from aegis.study.studyfile import load_study
 
     study_def = load_study(spec.study_file, spec.overrides)
-    storage = open_storage(spec.storage)
+    storage_url, tracking_uri = spec.urls()
+    storage = open_storage(storage_url)
     study = optuna.load_study(study_name=spec.study_name, storage=storage,
                               sampler=study_def.sampler.make(spec.index),
                               pruner=study_def.pruner.make())
     out = Path(spec.out)
     slot = SlotLock(out / ".trials.lock")
-    context = TrialContext(spec.tracking_uri, spec.experiment_id, spec.parent_run_id, out,
-                           redact(spec.storage), spec.device)
+    context = TrialContext(tracking_uri, spec.experiment_id, spec.parent_run_id, out,
+                           redact(storage_url), spec.device)
     objective = TrialObjective(study_def, context, before_trial=slot.release)
     done_here: dict[str, int] = {}
     failures = 0
@@ -108,7 +139,8 @@ def run_worker(spec: WorkerSpec) -> dict:
         slot.acquire()
         try:
             if has_heartbeat(storage):
-                optuna.storages.fail_stale_trials(study)
+                for number in fail_heartbeat_stale(study, storage, objective):
+                    print(f"trial {number}: FAIL ({HEARTBEAT_STALE})", flush=True)
             done, running, _ = counts(study)
             if done >= spec.trials:
                 break
