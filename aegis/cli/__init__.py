@@ -42,6 +42,10 @@ def main(argv: list[str] | None = None) -> int:
     from aegis.logs import log_to_stderr
 
     log_to_stderr()
+    # Against a tracking server, MLflow's client writes two "View run/experiment at" lines to
+    # stdout for every run it ends (and fetches the run again to do so): a sweep's output would
+    # carry them for each job. `aegis ui` prints the links that matter.
+    os.environ.setdefault("MLFLOW_SUPPRESS_PRINTING_URL_TO_STDOUT", "true")
     try:
         return int(args.func(args) or 0)
     except AegisError as err:
