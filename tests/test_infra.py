@@ -96,7 +96,8 @@ def test_slurm_example_sweep_has_the_documented_slurm_table():
     assert data["slurm"]["cpus"] >= data["run"]["threads"]
     script = (INFRA / "slurm" / "launch-sweep.sbatch").read_text()
     assert script.startswith("#!/bin/bash")
-    assert "aegis sweep \"$SWEEP_FILE\" --backend slurm" in script
+    assert "aegis sweep \"$SWEEP_FILE\" \"$@\" --backend slurm" in script
+    assert "#SBATCH --partition" not in script  # a partition name fits one cluster only
 
 
 def test_ci_runs_the_readmes_test_command_and_make_installs_what_tests_need():
