@@ -97,3 +97,39 @@ def test_launch_sweep_sbatch_runs_the_launcher_as_a_batch_job(cluster_env, tmp_p
     slurm = _slurm_jobs(since)
     assert slurm["aegis-sweep"] == ["COMPLETED"]
     assert {k: slurm.get(k) for k in keys} == {k: ["COMPLETED"] for k in keys}
+
+
+@pytest.mark.slow  # until a job runs, then seconds
+def test_scancel_of_the_launcher_job_cancels_its_jobs_and_kills_their_runs(cluster_env, tmp_path):
+    since = time.strftime("%Y-%m-%dT%H:%M:%S")
+    env = cluster_env | {"AEGIS_VENV": str(Path(sys.executable).parent.parent)}
+    launcher = subprocess.run(["sbatch", "--parsable", str(ROOT / "infra/slurm/launch-sweep.sbatch"),
+                               str(ROOT / "sweeps/smoke.toml"), "seed=0"], cwd=tmp_path, env=env,
+                              capture_output=True, text=True, check=True).stdout.strip().split(";")[0]
+    keys = {k for k in SMOKE_KEYS if k.endswith("-s0")}
+
+    def queue() -> dict[str, str]:
+        out = subprocess.run(["squeue", "-h", "-o", "%i|%j|%T"], capture_output=True, text=True).stdout
+        return {i: (name, state) for i, name, state in (line.split("|") for line in out.splitlines())}
+
+    deadline = time.monotonic() + 120
+    while not any(n in keys and s == "RUNNING" for n, s in queue().values()):
+        assert time.monotonic() < deadline, f"no sweep job ran within 120 s: {queue()}"
+        assert launcher in queue(), (tmp_path / f"aegis-sweep-{launcher}.log").read_text()
+        time.sleep(0.5)
+    submitted = {i for i, (n, _) in queue().items() if n in keys}
+    subprocess.run(["scancel", launcher], check=True)  # SIGTERM to the launcher, as Ctrl-C would
+    deadline = time.monotonic() + 60
+    while set(queue()) & (submitted | {launcher}):
+        assert time.monotonic() < deadline, f"still queued: {queue()}"
+        time.sleep(0.5)
+
+    log = (tmp_path / f"aegis-sweep-{launcher}.log").read_text()
+    assert "0 finished, 0 skipped (already FINISHED), 0 failed, 2 killed" in log
+    slurm = _slurm_jobs(since)
+    assert slurm["aegis-sweep"] == ["CANCELLED by 0"]
+    assert all(slurm[k] == ["CANCELLED by 0"] for k in keys if k in slurm), slurm
+    client, runs = _job_runs(cluster_env["MLFLOW_TRACKING_URI"], "smoke")
+    assert {r.info.status for r in runs} == {R.KILLED} and {r.info.run_name for r in runs} <= keys
+    assert {r.data.tags[R.ERROR] for r in runs} == {"interrupted by signal SIGTERM"}
+    assert client.get_run(runs[0].data.tags[R.PARENT]).info.status == R.KILLED
