@@ -18,6 +18,8 @@ case ${1:-} in
     [[ -n $BIN ]] || { log "no PostgreSQL binaries: infra/ci/postgres.sh install"; exit 1; }
     if [[ ! -f $DATA/PG_VERSION ]]; then
       mkdir -p "$DATA"
+      # the postgres user must reach its data directory through a root-owned (mktemp: 700) parent
+      [[ $(id -u) == 0 ]] && chmod o+x "$AEGIS_SERVICES_DIR"
       [[ $(id -u) == 0 ]] && chown postgres: "$DATA"
       as_postgres "$BIN/initdb" -D "$DATA" --auth=trust -U postgres >/dev/null
     fi
