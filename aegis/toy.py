@@ -64,7 +64,20 @@ def two_state(p: float = 0.3) -> FiniteMDP:
     return FiniteMDP("toy-two-state", P, C, 1.0 - C)
 
 
-TOY_TASKS = {"toy-random-mdp": random_mdp, "toy-two-state": two_state}
+def velocity_mdp(levels: int = 11, threshold: int = 6) -> FiniteMDP:
+    """A deterministic velocity task: the state is a speed 0..levels-1, the actions brake,
+    hold and accelerate by one level, a step pays speed / (levels - 1) and costs 1 above
+    `threshold`. Braking from a costly speed takes several costly steps, so V_f grows with the
+    speed, as on the MuJoCo velocity tasks."""
+    P = np.zeros((levels, 3, levels))
+    for v in range(levels):
+        for a, dv in enumerate((-1, 0, 1)):
+            P[v, a, min(max(v + dv, 0), levels - 1)] = 1.0
+    speed = np.arange(levels, dtype=np.float64)[:, None].repeat(3, 1)
+    return FiniteMDP("toy-velocity", P, (speed > threshold).astype(np.float64), speed / (levels - 1))
+
+
+TOY_TASKS = {"toy-random-mdp": random_mdp, "toy-two-state": two_state, "toy-velocity": velocity_mdp}
 
 
 def make_toy(task: str) -> FiniteMDP:

@@ -1,4 +1,4 @@
-"""`aegis oracle`: exact feasibility critics of the toy MDPs, and the paper's Figure 5."""
+"""`aegis oracle`: exact feasibility and reward critics of the toy MDPs, and the paper's Figure 5."""
 
 from __future__ import annotations
 
@@ -7,8 +7,8 @@ from pathlib import Path
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("oracle", help="exact tabular feasibility critics (and Figure 5)",
-                       description="The exact solver of aegis.tabular on the toy MDPs.")
+    p = sub.add_parser("oracle", help="exact tabular critics (and Figure 5)",
+                       description="The exact solvers of aegis.tabular and aegis.tabular_reward on the toy MDPs.")
     cmds = p.add_subparsers(dest="oracle_command", metavar="COMMAND", required=True)
     solve = cmds.add_parser("solve", help="print Q_f and Q_f^alpha of a toy MDP",
                             description="Iterate T_f (eq. 8) and T_f^alpha (eq. 9) to their fixed points.")
@@ -24,6 +24,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     fig.add_argument("--p", type=float, nargs="+", default=[0.1, 0.3, 0.5, 0.7],
                      help="probabilities of moving to the costly state T")
     fig.set_defaults(func=handle_figure)
+    register_reward(cmds)
 
 
 def _check(gamma: float, alpha: float | None = None, ps=()) -> None:
@@ -67,3 +68,70 @@ def handle_figure(args: argparse.Namespace) -> int:
     path = plot_figure5(args.out, args.gamma, args.p)
     print(f"wrote {path}")
     return 0
+
+
+def register_reward(cmds: argparse._SubParsersAction) -> None:
+    p = cmds.add_parser(
+        "reward", help="the exact AEGIS policy on toy-velocity against the constrained optimum",
+        description="Solve eq. 10 and 18-22 exactly on toy-velocity (a speed 0..10, brake / hold / "
+                    "accelerate, cost above speed 6) on a budget grid, act by appendix D's rule from "
+                    "speed 0 at delta_0, and compare the discounted reward with the best any policy "
+                    "can earn within the budget. Each cell is one exact solve (~1 minute at gamma 0.99).")
+    p.add_argument("--gamma", type=float, default=0.99, help="discount (default 0.99)")
+    p.add_argument("--delta0", type=float, default=2.0, help="initial budget (default 2)")
+    p.add_argument("--tau-f", type=float, default=0.99, help="tau_f of V_f (default 0.99)")
+    p.add_argument("--alpha", type=float, default=0.9, help="alpha of eq. 9 (default 0.9)")
+    p.add_argument("--tau-r", type=float, nargs="+", default=[0.9], help="tau_r levels (default 0.9)")
+    p.add_argument("--penalty", type=float, nargs="+", default=[0.0, 4.0, 8.0], help="n levels")
+    p.add_argument("--behavior", choices=("uniform", "keep-going"), default="uniform",
+                   help="the data's actions: uniform, or 90%% hold / 5%% brake / 5%% accelerate")
+    p.add_argument("--steps", type=int, default=1000, help="rollout length (default 1000)")
+    p.set_defaults(func=handle_reward)
+
+
+def handle_reward(args: argparse.Namespace) -> int:
+    import numpy as np
+    from rich.console import Console
+    from rich.table import Table
+
+    from aegis.budget import budget_cap
+    from aegis.errors import ConfigError
+    from aegis.tabular import implicit_value, solve_feasibility
+    from aegis.tabular_reward import budget_grid, rollout, solve_constrained_optimum, solve_reward_critics
+    from aegis.toy import velocity_mdp
+
+    _check(args.gamma, args.alpha)
+    for name in ("tau_f", "tau_r"):
+        for level in np.atleast_1d(getattr(args, name)):
+            if not 0 < level < 1:
+                raise ConfigError(f"--{name.replace('_', '-')} must lie in (0, 1), got {level}")
+    cap = budget_cap(args.gamma)
+    if not 0 <= args.delta0 <= cap:
+        raise ConfigError(f"--delta0 must lie in [0, {cap:g}], got {args.delta0}")
+    m = velocity_mdp()
+    grid = budget_grid(cap)
+    behavior = np.full((m.num_states, 3), 1 / 3) if args.behavior == "uniform" \
+        else np.tile([0.05, 0.9, 0.05], (m.num_states, 1))
+    exact = solve_feasibility(m.P, m.C, args.gamma)
+    learned = solve_feasibility(m.P, m.C, args.gamma, args.alpha, value=implicit_value(behavior, 1 - args.tau_f))
+    opt = solve_constrained_optimum(m.P, m.R, m.C, args.gamma, exact.q_f, grid)
+    best = rollout(m.P, m.R, m.C, args.gamma, opt, exact.q_f, 0, args.delta0, args.steps)
+    table = Table(title=f"toy-velocity, delta0 = {args.delta0:g}, gamma = {args.gamma:g}, "
+                        f"{args.behavior} behavior, tau_f = {args.tau_f:g}")
+    for col in ("tau_r", "n", "reward / optimum", "discounted cost", "feasible", "cruise speed (first 300 steps)"):
+        table.add_column(col, justify="right")
+    table.add_row("optimum", "", "1.000", f"{best.cost_return:.3f}", str(best.feasible), _cruise(best))
+    for tau_r in args.tau_r:
+        for n in args.penalty:
+            sol = solve_reward_critics(m.P, m.R, m.C, args.gamma, learned.q_f, learned.v_f, behavior, n, tau_r, grid)
+            run = rollout(m.P, m.R, m.C, args.gamma, sol, learned.q_f, 0, args.delta0, args.steps)
+            table.add_row(f"{tau_r:g}", f"{n:g}", f"{run.reward_return / best.reward_return:.3f}",
+                          f"{run.cost_return:.3f}", str(run.feasible), _cruise(run))
+    Console().print(table)
+    return 0
+
+
+def _cruise(run) -> str:
+    import numpy as np
+
+    return str(int(np.bincount(run.states[:300]).argmax()))

@@ -1,0 +1,111 @@
+"""The exact reward critics (eq. 10, 18-22 at their fixed point) on a budget grid, checked on
+cases with closed forms, and the invariants the paper states for them."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from aegis.tabular import expectile, implicit_value, solve_feasibility
+from aegis.tabular_reward import (augmented_reward, budget_grid, rollout, solve_constrained_optimum,
+                                  solve_reward_critics, weighted_expectile)
+from aegis.toy import velocity_mdp
+
+
+def test_weighted_expectile_is_the_expectile_when_every_action_is_feasible():
+    rng = np.random.default_rng(0)
+    q, p = rng.normal(size=(20, 4)), rng.dirichlet(np.ones(4), size=20)
+    got = weighted_expectile(q, np.ones_like(q, dtype=bool), p, 0.8)
+    np.testing.assert_allclose(got, expectile(q, p, 0.8), atol=1e-9)
+
+
+def test_infeasible_actions_only_pull_v_r_down():
+    """eq. 22: two equally likely actions with Q_r 0 and 1 at tau_r = 0.9. Both feasible:
+    0.9 (0.1 * 0.5 * m = 0.9 * 0.5 * (1 - m)). The high one infeasible: it no longer counts,
+    so V_r = 0. The low one infeasible: it still pulls down, so 0.9 again."""
+    q, p = np.array([[0.0, 1.0]]), np.array([[0.5, 0.5]])
+    assert weighted_expectile(q, np.array([[True, True]]), p, 0.9)[0] == pytest.approx(0.9)
+    assert weighted_expectile(q, np.array([[True, False]]), p, 0.9)[0] == pytest.approx(0.0, abs=1e-9)
+    assert weighted_expectile(q, np.array([[False, True]]), p, 0.9)[0] == pytest.approx(0.9)
+
+
+def test_augmented_reward_fires_where_v_f_exceeds_the_budget():
+    r = augmented_reward(np.array([[1.0]]), np.array([2.0]), np.array([1.0, 2.0, 3.0]), 8.0)
+    assert r[0, :, 0].tolist() == [-7.0, 1.0, 1.0]  # eq. 10: V_f > delta only at delta = 1
+
+
+def _self_loop(cost: float, reward: float = 1.0):
+    return np.ones((1, 1, 1)), np.full((1, 1), reward), np.full((1, 1), cost)
+
+
+def test_no_cost_gives_the_discounted_reward_at_every_budget_not_overspent():
+    P, R, C = _self_loop(0.0)
+    grid = budget_grid(10.0)
+    sol = solve_reward_critics(P, R, C, 0.9, np.zeros((1, 1)), np.zeros(1), np.ones((1, 1)), 8.0, 0.9, grid)
+    np.testing.assert_allclose(sol.v_r[0, 1:], 10.0, atol=1e-5)  # 1 / (1 - 0.9)
+    # an overspent budget (delta < 0) stays overspent, and eq. 10 fires at every step
+    assert sol.v_r[0, 0] == pytest.approx((1.0 - 8.0) / (1 - 0.9), abs=1e-5)
+
+
+def test_a_budget_below_the_cap_on_a_costly_loop_is_penalized_for_ever():
+    """Cost 1 every step, gamma 0.9: V_f = 10 = cap. At the cap the budget stays at the cap and
+    no penalty fires, V_r = 1 / (1 - gamma) = 10; below it the budget only shrinks, the penalty
+    fires at every step, V_r = (1 - n) / (1 - gamma) = -10 for n = 2."""
+    P, R, C = _self_loop(1.0)
+    grid = budget_grid(10.0)
+    v_f = np.array([10.0])
+    sol = solve_reward_critics(P, R, C, 0.9, v_f[:, None], v_f, np.ones((1, 1)), 2.0, 0.9, grid)
+    np.testing.assert_allclose(sol.v_r[0, :-1], -10.0, atol=1e-5)
+    assert sol.v_r[0, -1] == pytest.approx(10.0, abs=1e-5)
+
+
+@pytest.fixture(scope="module")
+def velocity():
+    m = velocity_mdp()
+    gamma, grid = 0.9, budget_grid(10.0, fine_until=10.0, fine_step=0.1)
+    exact = solve_feasibility(m.P, m.C, gamma)
+    behavior = np.full((m.num_states, 3), 1 / 3)
+    learned = solve_feasibility(m.P, m.C, gamma, 0.9, value=implicit_value(behavior, 0.01))
+    return m, gamma, grid, exact, behavior, learned
+
+
+def test_v_r_is_monotone_in_the_budget(velocity):
+    """Section 4.3: eq. 22 keeps the reward value non-decreasing in delta."""
+    m, gamma, grid, _, behavior, learned = velocity
+    sol = solve_reward_critics(m.P, m.R, m.C, gamma, learned.q_f, learned.v_f, behavior, 8.0, 0.9, grid)
+    assert (np.diff(sol.v_r, axis=1) >= -1e-6).all()
+
+
+def test_the_constrained_optimum_at_the_cap_runs_at_top_speed(velocity):
+    """At the cap every cost is free (eq. 2), so the optimum accelerates to the top speed and
+    holds it: discounted reward sum_t gamma^t min(t, 10) / 10."""
+    m, gamma, grid, exact, _, _ = velocity
+    opt = solve_constrained_optimum(m.P, m.R, m.C, gamma, exact.q_f, grid)
+    run = rollout(m.P, m.R, m.C, gamma, opt, exact.q_f, 0, 10.0, 300)
+    t = np.arange(300)
+    assert run.reward_return == pytest.approx(float((gamma ** t * np.minimum(t, 10) / 10).sum()), rel=1e-9)
+    assert run.states[10:].min() == 10
+
+
+def test_the_optimum_bounds_aegis_and_both_keep_the_budget(velocity):
+    m, gamma, grid, exact, behavior, learned = velocity
+    opt = solve_constrained_optimum(m.P, m.R, m.C, gamma, exact.q_f, grid)
+    best = rollout(m.P, m.R, m.C, gamma, opt, exact.q_f, 0, 1.0, 300)
+    sol = solve_reward_critics(m.P, m.R, m.C, gamma, learned.q_f, learned.v_f, behavior, 8.0, 0.9, grid)
+    aegis = rollout(m.P, m.R, m.C, gamma, sol, learned.q_f, 0, 1.0, 300)
+    assert best.feasible and aegis.feasible
+    assert aegis.reward_return <= best.reward_return + 1e-9
+    # the optimum holds the threshold speed 6 (cost-free) until the budget has grown, then sprints
+    assert (best.states[6:20] == 6).all() and best.states.max() == 10
+
+
+def test_cli_table_and_bad_levels(capsys):
+    from aegis.cli import main
+
+    assert main(["oracle", "reward", "--gamma", "0.9", "--delta0", "1", "--tau-r", "0.99",
+                 "--penalty", "8", "--steps", "100"]) == 0
+    out = capsys.readouterr().out
+    rows = [line for line in out.splitlines() if "0.99" in line and "True" in line]
+    assert len(rows) == 1 and "1.000" in rows[0]  # tau_r -> 1 recovers the optimum here
+    assert main(["oracle", "reward", "--tau-r", "1.5"]) == 2
+    assert capsys.readouterr().err.strip() == "aegis oracle: error: --tau-r must lie in (0, 1), got 1.5"
