@@ -308,7 +308,8 @@ class AegisAgent(nn.Module):
         q_r = self.q_r(b.obs, inputs, b.act)
         q_loss = losses.reward_q_loss(q_r, target)  # eq. 18
         v_r = self.v_r(b.obs, inputs)
-        v_loss = losses.reward_value_loss(q_r_target, v_r, self.cfg.tau_r, feasible)  # eq. 20
+        v_loss = losses.reward_value_loss(q_r_target, v_r, self.cfg.tau_r, feasible,
+                                          self.cfg.v_r_infeasible)  # eq. 20
         return q_loss, v_loss, {"loss/q_r": q_loss.detach(), "loss/v_r": v_loss.detach(),
                                 "critic/q_r": q_r.detach().mean(), "critic/v_r": v_r.detach().mean(),
                                 "critic/penalty_frac": (reward < b.reward).float().mean()}

@@ -25,6 +25,7 @@ COMPILE_SETTINGS = ("auto", "on", "off")
 REWARD_NORMALIZATIONS = ("returns", "dsrl", "none")
 BUDGET_ENCODINGS = ("linear", "log")
 BUDGET_SAMPLINGS = ("uniform", "mixed")
+V_R_INFEASIBLE = ("retain", "drop")
 
 
 @dataclass(frozen=True)
@@ -110,6 +111,13 @@ class AegisConfig:
     """The reward critics also see whether eq. 10's penalty fires, 1{V_f(s) > delta}, and the
     margin (delta - V_f(s)) / cap, beside the budget code: Q_r drops by up to n / (1 - gamma)
     where V_f(s) crosses delta, and without these inputs it must learn where that cliff lies."""
+    v_r_infeasible: str = "retain"
+    """What eq. 20's V_r makes of infeasible dataset actions (Q_f > max(delta, V_f)): 'retain'
+    keeps their low side, (1 - tau_r) 1{u < 0} (eq. 22, which keeps V_r monotone in delta);
+    'drop' gives them weight 0, so V_r is the tau_r-expectile over feasible actions only. With
+    eq. 10's penalty an infeasible action's Q_r is far below the rest, and at the exact fixed
+    point on toy-velocity 'retain' earns 0.785 of the constrained optimum (tau_r 0.9, n 8),
+    'drop' 1.000 (`aegis oracle reward`)."""
     critic_ensemble: int = 2
     """Members of each Q ensemble: Q_r takes the min (pessimistic reward), Q_f the mean (its
     backup is already worst-case through alpha)."""
@@ -182,7 +190,7 @@ class AegisConfig:
 _NOT_IN_DIGEST = ("compile",)
 # Fields added after runs were recorded, with the value that reproduces those runs: at that
 # value a field stays out of the digest, so adding an option never orphans a stored run.
-_ADDED_LATER = {"budget_sampling": "uniform"}
+_ADDED_LATER = {"budget_sampling": "uniform", "v_r_infeasible": "retain"}
 _UNIT = ("alpha", "tau_f", "tau_r", "gamma")
 _AT_LEAST_ONE = ("num_candidates", "diffusion_steps", "critic_batch_size", "actor_batch_size",
                  "steps", "critic_hidden", "actor_hidden", "actor_blocks",
@@ -190,7 +198,7 @@ _AT_LEAST_ONE = ("num_candidates", "diffusion_steps", "critic_batch_size", "acto
 _NON_NEGATIVE = ("penalty", "beta", "eval_every", "checkpoint_every", "actor_dropout")
 _CHOICES = {"method": METHODS, "precision": PRECISIONS, "compile": COMPILE_SETTINGS,
             "reward_normalization": REWARD_NORMALIZATIONS, "budget_encoding": BUDGET_ENCODINGS,
-            "budget_sampling": BUDGET_SAMPLINGS}
+            "budget_sampling": BUDGET_SAMPLINGS, "v_r_infeasible": V_R_INFEASIBLE}
 
 
 def validate(cfg: AegisConfig) -> None:

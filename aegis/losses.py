@@ -84,18 +84,21 @@ def feasible_action(q_f: torch.Tensor, v_f: torch.Tensor, delta: torch.Tensor) -
     return q_f <= torch.maximum(delta, v_f)
 
 
-def reward_value_weight(u: torch.Tensor, tau_r: float, feasible: torch.Tensor) -> torch.Tensor:
+def reward_value_weight(u: torch.Tensor, tau_r: float, feasible: torch.Tensor,
+                        infeasible: str = "retain") -> torch.Tensor:
     """Expectile weight for feasible actions; for infeasible ones (1-tau_r) 1{u < 0}, which keeps
-    only their low-reward side so V_r stays monotone in delta  # eq. 22"""
+    only their low-reward side so V_r stays monotone in delta  # eq. 22
+    (infeasible = "drop": 0 for infeasible ones, AegisConfig.v_r_infeasible)"""
     below = (u < 0).to(u.dtype)
-    return torch.where(feasible, torch.abs(tau_r - below), (1.0 - tau_r) * below)
+    low_side = (1.0 - tau_r) * below if infeasible == "retain" else torch.zeros_like(u)
+    return torch.where(feasible, torch.abs(tau_r - below), low_side)
 
 
 def reward_value_loss(q_r: torch.Tensor, v_r: torch.Tensor, tau_r: float,
-                      feasible: torch.Tensor) -> torch.Tensor:
+                      feasible: torch.Tensor, infeasible: str = "retain") -> torch.Tensor:
     """L_Vr = E[w_Vr u^2], u = Q_r(s, delta, a) - V_r(s, delta)  # eq. 20-22"""
     u = q_r - v_r
-    return (reward_value_weight(u, tau_r, feasible) * u.square()).mean()
+    return (reward_value_weight(u, tau_r, feasible, infeasible) * u.square()).mean()
 
 
 def denoising_weight(advantage: torch.Tensor, feasible: torch.Tensor, beta: float,

@@ -61,17 +61,22 @@ def _next_values(v: np.ndarray, P: np.ndarray, index: np.ndarray, weight: np.nda
 
 
 def weighted_expectile(q: np.ndarray, feasible: np.ndarray, probs: np.ndarray, tau: float,
-                       iterations: int = 45) -> np.ndarray:
+                       infeasible: str = "retain", iterations: int = 45) -> np.ndarray:
     """V_r at the fixed point of eq. 20-22 along the last axis: the largest m with
     sum_a p_a w_a (q_a - m) >= 0, where w_a = tau above m and feasible, 1 - tau below m, and 0
     above m when infeasible (eq. 22: infeasible actions only pull V_r down). With every action
-    infeasible, any m <= min q is a root, and the largest is min q."""
+    infeasible, any m <= min q is a root, and the largest is min q.
+
+    infeasible = "drop": infeasible actions get weight 0 on both sides wherever some action is
+    feasible (V_r the expectile over the feasible ones only), eq. 22 where none is."""
     lo = q.min(-1)
     hi = q.max(-1)
+    keep = feasible if infeasible == "drop" else np.ones_like(feasible)
+    keep = keep | ~feasible.any(-1, keepdims=True)
     for _ in range(iterations):
         m = 0.5 * (lo + hi)
         u = q - m[..., None]
-        w = np.where(u < 0, 1.0 - tau, np.where(feasible, tau, 0.0))
+        w = np.where(u < 0, np.where(keep, 1.0 - tau, 0.0), np.where(feasible, tau, 0.0))
         g = (probs * w * u).sum(-1)
         up = g >= 0
         lo, hi = np.where(up, m, lo), np.where(up, hi, m)
@@ -108,9 +113,10 @@ def _budget_step(C: np.ndarray, budgets: np.ndarray, gamma: float) -> tuple[np.n
 
 def solve_reward_critics(P: np.ndarray, R: np.ndarray, C: np.ndarray, gamma: float,
                          q_f: np.ndarray, v_f: np.ndarray, behavior: np.ndarray, penalty: float,
-                         tau_r: float, budgets: np.ndarray, tol: float = 1e-7,
-                         max_iter: int = 100_000) -> RewardSolution:
-    """The fixed point of eq. 18-22 for learned-side feasibility critics q_f (S, A), v_f (S,)."""
+                         tau_r: float, budgets: np.ndarray, infeasible: str = "retain",
+                         tol: float = 1e-7, max_iter: int = 100_000) -> RewardSolution:
+    """The fixed point of eq. 18-22 for learned-side feasibility critics q_f (S, A), v_f (S,);
+    `infeasible`: eq. 22's rule ("retain") or `weighted_expectile`'s "drop"."""
     reward = augmented_reward(R, v_f, budgets, penalty)
     index, weight = _budget_step(C, budgets, gamma)
     feasible = q_f[:, None, :] <= np.maximum(budgets[None, :, None], v_f[:, None, None])  # eq. 22's mask
@@ -119,7 +125,7 @@ def solve_reward_critics(P: np.ndarray, R: np.ndarray, C: np.ndarray, gamma: flo
     def q_of(v):
         return reward + gamma * _next_values(v, P, index, weight)  # eq. 19
 
-    v, iterations = _iterate(lambda v: weighted_expectile(q_of(v), feasible, probs, tau_r),
+    v, iterations = _iterate(lambda v: weighted_expectile(q_of(v), feasible, probs, tau_r, infeasible),
                              (len(R), len(budgets)), tol, max_iter)
     return RewardSolution(budgets, q_of(v), v, iterations)
 

@@ -111,3 +111,13 @@ def test_effective_sample_fraction():
 def test_budget_transition_torch_and_cap():
     nxt = budget_transition(T([2.0, 2.0, 100.0]), T([0.0, 1.0, 1.0]), 0.99, 100.0)
     assert nxt.tolist() == pytest.approx([2 / 0.99, 1 / 0.99, 100.0])
+
+
+def test_reward_value_weight_drop_zeroes_every_infeasible_action():
+    u = T([1.0, -1.0, 1.0, -1.0])
+    feasible = T([True, True, False, False])
+    w = losses.reward_value_weight(u, 0.9, feasible, "drop")
+    assert w.tolist() == pytest.approx([0.9, 0.1, 0.0, 0.0])
+    q, v = T([3.0, -5.0]), T([1.0, 1.0])
+    # the infeasible low one (u = -6) no longer pulls: only the feasible u = 2 counts, 0.9 * 4 / 2
+    assert losses.reward_value_loss(q, v, 0.9, T([True, False]), "drop").item() == pytest.approx(1.8)

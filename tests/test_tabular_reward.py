@@ -109,3 +109,26 @@ def test_cli_table_and_bad_levels(capsys):
     assert len(rows) == 1 and "1.000" in rows[0]  # tau_r -> 1 recovers the optimum here
     assert main(["oracle", "reward", "--tau-r", "1.5"]) == 2
     assert capsys.readouterr().err.strip() == "aegis oracle: error: --tau-r must lie in (0, 1), got 1.5"
+
+
+def test_drop_ignores_infeasible_actions_on_both_sides():
+    q, p = np.array([[0.0, 1.0]]), np.array([[0.5, 0.5]])
+    # the low one infeasible: V_r is the feasible one's value alone
+    assert weighted_expectile(q, np.array([[False, True]]), p, 0.9, "drop")[0] == pytest.approx(1.0)
+    # nothing feasible: eq. 22's rule, min q
+    assert weighted_expectile(q, np.array([[False, False]]), p, 0.9, "drop")[0] == pytest.approx(0.0, abs=1e-9)
+
+
+def test_drop_reaches_the_optimum_where_eq_22_falls_short(velocity):
+    """toy-velocity at gamma 0.9, delta0 0.5, uniform data, tau_r 0.9, n 8: eq. 22's retained low
+    side of penalized actions makes the exact policy slower than the budget needs (0.899 of the
+    optimum, against 1.000 with 'drop')."""
+    m, gamma, grid, exact, behavior, learned = velocity
+    opt = solve_constrained_optimum(m.P, m.R, m.C, gamma, exact.q_f, grid)
+    best = rollout(m.P, m.R, m.C, gamma, opt, exact.q_f, 0, 0.5, 300).reward_return
+    got = {}
+    for rule in ("retain", "drop"):
+        sol = solve_reward_critics(m.P, m.R, m.C, gamma, learned.q_f, learned.v_f, behavior, 8.0, 0.9, grid, rule)
+        got[rule] = rollout(m.P, m.R, m.C, gamma, sol, learned.q_f, 0, 0.5, 300).reward_return / best
+    assert got["drop"] == pytest.approx(1.0, abs=1e-3)
+    assert got["retain"] == pytest.approx(0.899, abs=2e-3)
