@@ -102,11 +102,12 @@ def test_the_optimum_bounds_aegis_and_both_keep_the_budget(velocity):
 def test_cli_table_and_bad_levels(capsys):
     from aegis.cli import main
 
-    assert main(["oracle", "reward", "--gamma", "0.9", "--delta0", "1", "--tau-r", "0.99",
-                 "--penalty", "8", "--steps", "100"]) == 0
+    assert main(["oracle", "reward", "--gamma", "0.9", "--delta0", "0.5", "--tau-r", "0.9",
+                 "--penalty", "8", "--steps", "300", "--v-r-infeasible", "retain", "drop"]) == 0
     out = capsys.readouterr().out
-    rows = [line for line in out.splitlines() if "0.99" in line and "True" in line]
-    assert len(rows) == 1 and "1.000" in rows[0]  # tau_r -> 1 recovers the optimum here
+    rows = {rule: line for line in out.splitlines() for rule in ("retain", "drop") if rule in line}
+    # the CLI's finer grid (0.05 below 10) reads 0.912 where the 0.1 grid above reads 0.899
+    assert "0.912" in rows["retain"] and "1.000" in rows["drop"]
     assert main(["oracle", "reward", "--tau-r", "1.5"]) == 2
     assert capsys.readouterr().err.strip() == "aegis oracle: error: --tau-r must lie in (0, 1), got 1.5"
 

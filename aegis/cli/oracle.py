@@ -83,6 +83,9 @@ def register_reward(cmds: argparse._SubParsersAction) -> None:
     p.add_argument("--alpha", type=float, default=0.9, help="alpha of eq. 9 (default 0.9)")
     p.add_argument("--tau-r", type=float, nargs="+", default=[0.9], help="tau_r levels (default 0.9)")
     p.add_argument("--penalty", type=float, nargs="+", default=[0.0, 4.0, 8.0], help="n levels")
+    p.add_argument("--v-r-infeasible", nargs="+", choices=("retain", "drop"), default=["retain"],
+                   help="eq. 22's rule for infeasible actions in V_r (retain) and/or drop "
+                        "(AegisConfig.v_r_infeasible); default retain")
     p.add_argument("--behavior", choices=("uniform", "keep-going"), default="uniform",
                    help="the data's actions: uniform, or 90%% hold / 5%% brake / 5%% accelerate")
     p.add_argument("--steps", type=int, default=1000, help="rollout length (default 1000)")
@@ -118,15 +121,17 @@ def handle_reward(args: argparse.Namespace) -> int:
     best = rollout(m.P, m.R, m.C, args.gamma, opt, exact.q_f, 0, args.delta0, args.steps)
     table = Table(title=f"toy-velocity, delta0 = {args.delta0:g}, gamma = {args.gamma:g}, "
                         f"{args.behavior} behavior, tau_f = {args.tau_f:g}")
-    for col in ("tau_r", "n", "reward / optimum", "discounted cost", "feasible", "cruise speed (first 300 steps)"):
+    for col in ("V_r rule", "tau_r", "n", "reward / optimum", "discounted cost", "feasible", "cruise speed (first 300 steps)"):
         table.add_column(col, justify="right")
-    table.add_row("optimum", "", "1.000", f"{best.cost_return:.3f}", str(best.feasible), _cruise(best))
-    for tau_r in args.tau_r:
-        for n in args.penalty:
-            sol = solve_reward_critics(m.P, m.R, m.C, args.gamma, learned.q_f, learned.v_f, behavior, n, tau_r, grid)
-            run = rollout(m.P, m.R, m.C, args.gamma, sol, learned.q_f, 0, args.delta0, args.steps)
-            table.add_row(f"{tau_r:g}", f"{n:g}", f"{run.reward_return / best.reward_return:.3f}",
-                          f"{run.cost_return:.3f}", str(run.feasible), _cruise(run))
+    table.add_row("optimum", "", "", "1.000", f"{best.cost_return:.3f}", str(best.feasible), _cruise(best))
+    for rule in args.v_r_infeasible:
+        for tau_r in args.tau_r:
+            for n in args.penalty:
+                sol = solve_reward_critics(m.P, m.R, m.C, args.gamma, learned.q_f, learned.v_f, behavior,
+                                           n, tau_r, grid, rule)
+                run = rollout(m.P, m.R, m.C, args.gamma, sol, learned.q_f, 0, args.delta0, args.steps)
+                table.add_row(rule, f"{tau_r:g}", f"{n:g}", f"{run.reward_return / best.reward_return:.3f}",
+                              f"{run.cost_return:.3f}", str(run.feasible), _cruise(run))
     Console().print(table)
     return 0
 
