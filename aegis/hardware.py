@@ -8,12 +8,9 @@ emulates it: on an AVX2-only CPU a 512 x 256 x 256 bf16 matmul took 114 ms again
 from __future__ import annotations
 
 import functools
-import logging
 from pathlib import Path
 
 import torch
-
-log = logging.getLogger(__name__)
 
 NATIVE_BF16_CPU_FLAGS = ("amx_bf16", "avx512_bf16")
 

@@ -96,17 +96,27 @@ def solve_feasibility(P: np.ndarray, C: np.ndarray, gamma: float, alpha=None,
     """
     P, C = _check_mdp(P, C, gamma)
     shape = () if alpha is None else np.shape(alpha)
-    q = np.zeros(shape + C.shape)
-    for i in range(1, max_iter + 1):
+
+    def backup(q):
         if alpha is None:
-            nxt = feasibility_backup(q, P, C, gamma, value)
-        else:
-            nxt = expectile_feasibility_backup(q, P, C, gamma, alpha, value)
-        change = np.abs(nxt - q).max()
-        q = nxt
+            return feasibility_backup(q, P, C, gamma, value)
+        return expectile_feasibility_backup(q, P, C, gamma, alpha, value)
+
+    q, iterations = fixed_point(backup, np.zeros(shape + C.shape), tol, max_iter, "feasibility")
+    return FeasibilitySolution(q, value(q), iterations)
+
+
+def fixed_point(backup: Callable[[np.ndarray], np.ndarray], start: np.ndarray, tol: float,
+                max_iter: int, what: str) -> tuple[np.ndarray, int]:
+    """Iterate `backup` from `start` until the sup-norm change is below tol: (value, iterations)."""
+    x = start
+    for i in range(1, max_iter + 1):
+        nxt = backup(x)
+        change = np.abs(nxt - x).max()
+        x = nxt
         if change < tol:
-            return FeasibilitySolution(q, value(q), i)
-    raise RuntimeError(f"feasibility iteration did not converge in {max_iter} steps")
+            return x, i
+    raise RuntimeError(f"{what} iteration did not converge in {max_iter} steps")
 
 
 def two_state_mdp(p: float) -> tuple[np.ndarray, np.ndarray]:

@@ -24,6 +24,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from aegis.budget import budget_transition
+from aegis.tabular import fixed_point
 
 INFEASIBLE = -1e9
 """V* where no action keeps the budget (never reached from a feasible start)."""
@@ -94,17 +95,6 @@ class RewardSolution:
     iterations: int
 
 
-def _iterate(backup, shape, tol: float, max_iter: int) -> tuple[np.ndarray, int]:
-    v = np.zeros(shape)
-    for i in range(1, max_iter + 1):
-        nxt = backup(v)
-        change = np.abs(nxt - v).max()
-        v = nxt
-        if change < tol:
-            return v, i
-    raise RuntimeError(f"reward iteration did not converge in {max_iter} steps")
-
-
 def _budget_step(C: np.ndarray, budgets: np.ndarray, gamma: float) -> tuple[np.ndarray, np.ndarray]:
     cap = budgets[-1]
     nxt = budget_transition(budgets[None, :, None], C[:, None, :], gamma, cap)  # eq. 2
@@ -125,8 +115,8 @@ def solve_reward_critics(P: np.ndarray, R: np.ndarray, C: np.ndarray, gamma: flo
     def q_of(v):
         return reward + gamma * _next_values(v, P, index, weight)  # eq. 19
 
-    v, iterations = _iterate(lambda v: weighted_expectile(q_of(v), feasible, probs, tau_r, infeasible),
-                             (len(R), len(budgets)), tol, max_iter)
+    v, iterations = fixed_point(lambda v: weighted_expectile(q_of(v), feasible, probs, tau_r, infeasible),
+                                np.zeros((len(R), len(budgets))), tol, max_iter, "reward")
     return RewardSolution(budgets, q_of(v), v, iterations)
 
 
@@ -144,7 +134,7 @@ def solve_constrained_optimum(P: np.ndarray, R: np.ndarray, C: np.ndarray, gamma
         q = np.where(allowed, q_of(v), INFEASIBLE)
         return np.maximum(q.max(-1), INFEASIBLE)
 
-    v, iterations = _iterate(backup, (len(R), len(budgets)), tol, max_iter)
+    v, iterations = fixed_point(backup, np.zeros((len(R), len(budgets))), tol, max_iter, "constrained-optimum")
     return RewardSolution(budgets, q_of(v), v, iterations)
 
 

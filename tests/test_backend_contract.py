@@ -163,10 +163,16 @@ def test_a_result_of_another_attempt_is_not_a_success(backend, worker_module, tm
 
 def _started(item, seconds=60):
     """Wait for the job's first log line."""
+    _until("the job's start", lambda: f"contract worker: {item.key}" in
+           (item.log_path.read_text() if item.log_path.exists() else ""), seconds, every=0.1)
+
+
+def _until(what, condition, seconds, every=0.2):
     deadline = time.monotonic() + seconds
-    while f"contract worker: {item.key}" not in (item.log_path.read_text() if item.log_path.exists() else ""):
-        assert time.monotonic() < deadline, "the job never started"
-        time.sleep(0.1)
+    while not (value := condition()):
+        assert time.monotonic() < deadline, f"{what} not within {seconds} s"
+        time.sleep(every)
+    return value
 
 
 def test_cancel_says_cancelled_at_once_and_stops_the_job(backend, worker_module, tmp_path):
@@ -256,14 +262,6 @@ def _sacct_states(job_id: str) -> list[str]:
     out = subprocess.run(["sacct", "-n", "-X", "-P", "--duplicates", "-o", "State", "-j", job_id],
                          capture_output=True, text=True, check=True).stdout
     return out.splitlines()
-
-
-def _until(what, condition, seconds):
-    deadline = time.monotonic() + seconds
-    while not (value := condition()):
-        assert time.monotonic() < deadline, f"{what} not within {seconds} s"
-        time.sleep(0.2)
-    return value
 
 
 def test_cancel_on_a_real_cluster_ends_the_slurm_job(real_slurm, worker_module, tmp_path):

@@ -58,8 +58,7 @@ def open_store(uri: str | None = None):
     from mlflow.tracking import MlflowClient
 
     uri = uri or tracking_uri()
-    if uri.startswith(("http://", "https://")):
-        check_server(uri)
+    check_server(uri)
     with _schema_lock(sqlite_path(uri)):  # the client's store is built, and migrated, on first use
         client = MlflowClient(tracking_uri=uri)
         client.search_experiments(max_results=1)
@@ -115,8 +114,7 @@ def read_store(uri: str | None = None):
 
     uri = uri or tracking_uri()
     check_store(uri)
-    if uri.startswith(("http://", "https://")):
-        check_server(uri)
+    check_server(uri)
     try:
         client = MlflowClient(tracking_uri=uri)
         client.search_experiments(max_results=1)
@@ -134,10 +132,13 @@ def check_store(uri: str) -> None:
 
 
 def check_server(uri: str) -> None:
-    """Fail at once on a server that does not answer (MLflow's client would retry for minutes)."""
+    """Fail at once on an http(s) tracking server that does not answer (MLflow's client would
+    retry for minutes); other stores pass."""
     import urllib.error
     import urllib.request
 
+    if not uri.startswith(("http://", "https://")):
+        return
     try:
         urllib.request.urlopen(f"{uri.rstrip('/')}/health", timeout=10).close()
     except (urllib.error.URLError, OSError) as err:
