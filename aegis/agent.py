@@ -95,6 +95,8 @@ class Decision:
     """Q_r's pick differs from the first feasible candidate (the policy's own sample)."""
     v_f: np.ndarray
     """V_f(s) of the row's state (NaN for IDQL-Sauté)."""
+    q_f: np.ndarray | None = None
+    """Q_f of the chosen candidate as the filter read it (NaN for IDQL-Sauté)."""
 
 
 class AegisAgent(nn.Module):
@@ -375,17 +377,23 @@ class AegisAgent(nn.Module):
         q_r = self.q_r(obs_n, inputs_n, cand).min(0).values.view(rows, n)
         nan = np.full(rows, np.nan)
         if self.feasibility:
-            q_f = self.q_f(obs_n, cand).mean(0).view(rows, n)
+            q_f = self.selection_q_f(obs_n, cand).view(rows, n)
             choice = selection_details(q_r, q_f, delta)
             idx = choice.index
             details = dict(fallback=choice.fallback.cpu().numpy(), min_q_f=choice.min_q_f.cpu().numpy(),
-                           disagree=choice.disagree.cpu().numpy(), v_f=v_f.cpu().numpy())
+                           disagree=choice.disagree.cpu().numpy(), v_f=v_f.cpu().numpy(),
+                           q_f=q_f[torch.arange(rows, device=self.device), idx].cpu().numpy())
         else:
             idx = select_highest_reward(q_r)
             details = dict(fallback=np.zeros(rows, bool), min_q_f=nan, disagree=np.zeros(rows, bool),
-                           v_f=nan)
+                           v_f=nan, q_f=nan)
         chosen = cand.view(rows, n, -1)[torch.arange(rows, device=self.device), idx]
         return Decision(actions=self.unnormalize_actions(chosen).cpu().numpy(), **details)
+
+    def selection_q_f(self, obs: torch.Tensor, act: torch.Tensor) -> torch.Tensor:
+        """Q_f as appendix D's filter reads the ensemble (AegisConfig.q_f_select)."""
+        members = self.q_f(obs, act)
+        return members.amax(0) if self.cfg.q_f_select == "max" else members.mean(0)
 
     # ---- critics on raw data (calibration) ------------------------------------------------
 

@@ -26,6 +26,7 @@ REWARD_NORMALIZATIONS = ("returns", "dsrl", "none")
 BUDGET_ENCODINGS = ("linear", "log")
 BUDGET_SAMPLINGS = ("uniform", "mixed")
 V_R_INFEASIBLE = ("retain", "drop")
+Q_F_SELECT = ("mean", "max")
 
 
 @dataclass(frozen=True)
@@ -119,8 +120,12 @@ class AegisConfig:
     point on toy-velocity 'retain' earns 0.785 of the constrained optimum (tau_r 0.9, n 8),
     'drop' 1.000 (`aegis oracle reward`)."""
     critic_ensemble: int = 2
-    """Members of each Q ensemble: Q_r takes the min (pessimistic reward), Q_f the mean (its
-    backup is already worst-case through alpha)."""
+    """Members of each Q ensemble: Q_r takes the min (pessimistic reward), Q_f the mean in
+    training (its backup is already worst-case through alpha)."""
+    q_f_select: str = "mean"
+    """How appendix D's filter Q_f(s, a) <= delta reads the Q_f ensemble: 'mean', or 'max'
+    (the most pessimistic member). Picking the best Q_r among candidates that pass the filter
+    favours those whose Q_f is underestimated; 'max' is the cost-side counterpart of Q_r's min."""
     target_tau: float = 0.005
     """Polyak rate of the Q_f and Q_r target networks used by the V losses (IQL)."""
     actor_ema_tau: float = 0.001
@@ -190,7 +195,7 @@ class AegisConfig:
 _NOT_IN_DIGEST = ("compile",)
 # Fields added after runs were recorded, with the value that reproduces those runs: at that
 # value a field stays out of the digest, so adding an option never orphans a stored run.
-_ADDED_LATER = {"budget_sampling": "uniform", "v_r_infeasible": "retain"}
+_ADDED_LATER = {"budget_sampling": "uniform", "v_r_infeasible": "retain", "q_f_select": "mean"}
 _UNIT = ("alpha", "tau_f", "tau_r", "gamma")
 _AT_LEAST_ONE = ("num_candidates", "diffusion_steps", "critic_batch_size", "actor_batch_size",
                  "steps", "critic_hidden", "actor_hidden", "actor_blocks",
@@ -198,7 +203,8 @@ _AT_LEAST_ONE = ("num_candidates", "diffusion_steps", "critic_batch_size", "acto
 _NON_NEGATIVE = ("penalty", "beta", "eval_every", "checkpoint_every", "actor_dropout")
 _CHOICES = {"method": METHODS, "precision": PRECISIONS, "compile": COMPILE_SETTINGS,
             "reward_normalization": REWARD_NORMALIZATIONS, "budget_encoding": BUDGET_ENCODINGS,
-            "budget_sampling": BUDGET_SAMPLINGS, "v_r_infeasible": V_R_INFEASIBLE}
+            "budget_sampling": BUDGET_SAMPLINGS, "v_r_infeasible": V_R_INFEASIBLE,
+            "q_f_select": Q_F_SELECT}
 
 
 def validate(cfg: AegisConfig) -> None:

@@ -80,6 +80,22 @@ def test_idql_saute_switch_drops_the_feasibility_critics():
     assert saute.feasibility_of(obs, act, torch.zeros(5)).all()
 
 
+def test_q_f_select_reads_the_ensemble_as_its_mean_or_its_most_pessimistic_member():
+    obs, act = torch.randn(6, 4), torch.randn(6, 2).clamp(-1, 1)
+    agents = {rule: AegisAgent(make_config("smoke", critic_ensemble=3, q_f_select=rule), _spec())
+              for rule in ("mean", "max")}
+    agents["max"].q_f.load_state_dict(agents["mean"].q_f.state_dict())
+    members = agents["mean"].q_f(obs, act)
+    assert members.shape[0] == 3 and not torch.allclose(members[0], members[1])
+    assert torch.allclose(agents["mean"].selection_q_f(obs, act), members.mean(0))
+    assert torch.allclose(agents["max"].selection_q_f(obs, act), members.max(0).values)
+    # Added after runs were stored: the default keeps their digests, 'max' is another experiment.
+    assert make_config("smoke").digest() == make_config("smoke", q_f_select="mean").digest()
+    assert make_config("smoke").digest() != make_config("smoke", q_f_select="max").digest()
+    with pytest.raises(Exception, match="q_f_select"):
+        make_config("smoke", q_f_select="min")
+
+
 def test_act_returns_actions_in_the_env_space():
     agent = AegisAgent(make_config("smoke", num_candidates=3), _spec())
     out = agent.act(np.random.randn(6, 4).astype(np.float32), np.full(6, 2.0, np.float32))

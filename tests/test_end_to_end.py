@@ -74,7 +74,17 @@ def test_smoke_train_then_eval(tmp_path, data_dir):
     res = _aegis("eval", str(out / "checkpoint.pt"), "--episodes", "1", "--candidates", "1",
                  "--out", str(evald), env=env)
     assert res.returncode == 0, res.stderr
-    assert {r["disagree_decisions"] for r in csv.DictReader(open(evald / "eval.csv"))} == {"0"}
+    mean_rows = list(csv.DictReader(open(evald / "eval.csv")))
+    assert {r["disagree_decisions"] for r in mean_rows} == {"0"}
+    # The most pessimistic Q_f member can only fail the filter more often; with one candidate
+    # the action, and so the episode, is the same.
+    res = _aegis("eval", str(out / "checkpoint.pt"), "--episodes", "1", "--candidates", "1",
+                 "--q-f-select", "max", "--out", str(evald), env=env)
+    assert res.returncode == 0, res.stderr
+    max_rows = list(csv.DictReader(open(evald / "eval.csv")))
+    for lo, hi in zip(mean_rows, max_rows):
+        assert hi["reward_return"] == lo["reward_return"]
+        assert int(hi["fallback_decisions"]) >= int(lo["fallback_decisions"])
     res = _aegis("eval", str(out / "checkpoint.pt"), "--candidates", "0", env=env)
     assert res.returncode == 2 and res.stderr.strip() == "aegis eval: error: --candidates must be >= 1, got 0"
 

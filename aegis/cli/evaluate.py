@@ -26,6 +26,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--candidates", type=int, default=None, metavar="N",
                    help="action candidates per decision (default: the run's num_candidates); "
                         "N = 1 acts with the diffusion policy's own sample")
+    p.add_argument("--q-f-select", choices=("mean", "max"), default=None,
+                   help="how the Q_f <= delta filter reads the Q_f ensemble: its mean or its most "
+                        "pessimistic member (default: the run's q_f_select)")
     p.add_argument("--dataset", default=None,
                    help="DSRL file whose return range normalizes CRR (default: the run's data)")
     p.add_argument("--out", type=Path, default=None,
@@ -53,6 +56,8 @@ def handle(args: argparse.Namespace) -> int:
     cfg, agent = load_agent(args.checkpoint, args.device)
     if args.candidates is not None:
         agent.cfg = cfg = cfg.replace(num_candidates=args.candidates)
+    if args.q_f_select is not None:
+        agent.cfg = cfg = cfg.replace(q_f_select=args.q_f_select)
     if is_toy(cfg.task):
         raise ConfigError(f"'{args.checkpoint}' was trained on the toy task {cfg.task}; "
                           "aegis eval needs a MuJoCo task")
