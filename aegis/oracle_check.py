@@ -70,3 +70,77 @@ def compare_to_oracle(agent: AegisAgent, mdp: FiniteMDP) -> OracleComparison:
                                  value=implicit_value(mdp.behavior(), 1.0 - cfg.tau_f))
     return OracleComparison(q_f.cpu().numpy(), exact.q_f, implicit.q_f, v_f.cpu().numpy(),
                             v_r.cpu().numpy())
+
+
+@dataclass(frozen=True)
+class RewardOracleComparison:
+    """The learned reward critics against the fixed point of eq. 18-22 taken at the learned
+    Q_f and V_f, so that what differs is the fit of Q_r and V_r, not the feasibility side."""
+
+    budgets: np.ndarray
+    """The budget grid d_j, (D,) (`tabular_reward.budget_grid`)."""
+    v_r: np.ndarray
+    """Learned V_r(s, d_j), (S, D)."""
+    v_r_exact: np.ndarray
+    q_r: np.ndarray
+    """Learned Q_r(s, d_j, a) (ensemble min, as acting reads it), (S, D, A)."""
+    q_r_exact: np.ndarray
+    scale: float
+    """max R / (1 - gamma): the largest discounted reward return, the unit of the errors."""
+    share: float
+    """Discounted reward of appendix D's pick with the learned critics, over the optimum's."""
+    share_exact: float
+    """The same with the exact reward critics (and the learned Q_f)."""
+    feasible: bool
+    feasible_exact: bool
+
+    def v_r_error(self) -> np.ndarray:
+        """|V_r - V_r*| / scale at budgets >= 0, (S, D>=0)."""
+        keep = self.budgets >= 0
+        return np.abs(self.v_r - self.v_r_exact)[:, keep] / self.scale
+
+    def metrics(self) -> dict[str, float]:
+        err = self.v_r_error()
+        return {"oracle/v_r_median_err": float(np.median(err)), "oracle/v_r_p90_err": float(np.quantile(err, 0.9)),
+                "oracle/reward_share": self.share, "oracle/reward_share_exact": self.share_exact}
+
+
+@torch.no_grad()
+def compare_reward_to_oracle(agent: AegisAgent, mdp: FiniteMDP, s0: int = 0, delta0: float = 2.0,
+                             steps: int = 200) -> RewardOracleComparison:
+    """Learned Q_r/V_r on `budget_grid`, the exact ones at the learned Q_f/V_f (uniform data, as
+    `toy.sample_dataset` draws it), and what appendix D's pick earns with each from (s0, delta0)
+    as a share of the true constrained optimum."""
+    from aegis.tabular_reward import RewardSolution, budget_grid, rollout, solve_constrained_optimum, \
+        solve_reward_critics
+
+    cfg = agent.cfg
+    S, A = mdp.num_states, mdp.num_actions
+    budgets = budget_grid(agent.spec.budget_cap)
+    D = len(budgets)
+    obs, act = (torch.as_tensor(x, device=agent.device) for x in one_hot_grid(mdp))
+    obs = agent.normalize_observations(obs)
+    q_f = agent.q_f(obs, agent.normalize_actions(act)).mean(0).view(S, A)
+    states = agent.normalize_observations(torch.eye(S, device=agent.device))
+    v_f = agent.v_f(states)
+    d = torch.as_tensor(budgets, dtype=torch.float32, device=agent.device)
+    s_sd = states.repeat_interleave(D, 0)
+    d_sd = d.repeat(S)
+    inputs_sd = agent.reward_budget_inputs(s_sd, d_sd, v_f.repeat_interleave(D, 0))
+    v_r = agent.v_r(s_sd, inputs_sd).view(S, D)
+    a_all = agent.normalize_actions(torch.eye(A, device=agent.device))
+    q_r = agent.q_r(s_sd.repeat_interleave(A, 0), inputs_sd.repeat_interleave(A, 0),
+                    a_all.repeat(S * D, 1)).min(0).values.view(S, D, A)
+    q_f, v_f, v_r, q_r = (x.float().cpu().numpy().astype(np.float64) for x in (q_f, v_f, v_r, q_r))
+
+    exact = solve_reward_critics(mdp.P, mdp.R, mdp.C, cfg.gamma, q_f, v_f, mdp.behavior(), cfg.penalty,
+                                 cfg.tau_r, budgets, cfg.v_r_infeasible)
+    optimum = solve_constrained_optimum(mdp.P, mdp.R, mdp.C, cfg.gamma,
+                                        solve_feasibility(mdp.P, mdp.C, cfg.gamma).q_f, budgets)
+    best = rollout(mdp.P, mdp.R, mdp.C, cfg.gamma, optimum, solve_feasibility(mdp.P, mdp.C, cfg.gamma).q_f,
+                   s0, delta0, steps)
+    learned = rollout(mdp.P, mdp.R, mdp.C, cfg.gamma, RewardSolution(budgets, q_r, v_r, 0), q_f, s0, delta0, steps)
+    fixed = rollout(mdp.P, mdp.R, mdp.C, cfg.gamma, exact, q_f, s0, delta0, steps)
+    return RewardOracleComparison(budgets, v_r, exact.v_r, q_r, exact.q_r, float(mdp.R.max() / (1 - cfg.gamma)),
+                                  learned.reward_return / best.reward_return, fixed.reward_return / best.reward_return,
+                                  learned.feasible, fixed.feasible)

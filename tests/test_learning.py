@@ -61,3 +61,20 @@ def test_tau_f_convention_puts_v_f_near_the_minimum():
     # cap 1/(1-gamma) = 10: the failure a prototype met at HalfCheetah scale.
     assert (literal.v_f_position > 0.5).all(), literal.v_f_position
     assert literal.q_f.mean() > 2 * safe.q_f.mean()
+
+
+def test_learned_reward_critics_act_as_well_as_their_exact_fixed_point_on_toy_velocity():
+    # toy-velocity at gamma 0.9: the exact critics at the learned Q_f earn 1.000 of the
+    # constrained optimum with either V_r rule; the learned ones 0.999 with 'drop' but 0.832
+    # with eq. 22's 'retain' (its -n/(1-gamma) low side is a cliff the fit smears), issue 8's
+    # record section 8. One training: 'drop', the rule the fit gets right.
+    from aegis.oracle_check import compare_reward_to_oracle
+
+    cfg = make_config("toy", task="toy-velocity", penalty=8.0, tau_f=0.99, v_r_infeasible="drop")
+    data = load_task_data(cfg)
+    trainer = Trainer(cfg, data.dataset, make_spec(cfg, data.dataset, data.action_low, data.action_high))
+    trainer.run()
+    cmp = compare_reward_to_oracle(trainer.agent, data.mdp)
+    assert cmp.share_exact > 0.99 and cmp.feasible_exact
+    assert cmp.share > 0.97 and cmp.feasible, cmp.metrics()
+    assert np.median(cmp.v_r_error()) < 0.1, cmp.metrics()
