@@ -33,7 +33,8 @@ from aegis.tables import (GAP, JobRun, _num, _number_or_text, _quote, canonical_
 from aegis.tracking.runs import FINISHED, KIND, PARENT, RUNNING, SWEEP
 
 EVAL_METRICS = ("eval/fr", "eval/crr", "eval/cost_return_undiscounted", "eval/fallback_rate",
-                "eval/disagree_rate", "eval/v_f_initial", "eval/first_in_budget_step")
+                "eval/disagree_rate", "eval/v_f_initial", "eval/first_in_budget_step",
+                "eval/q_f_gap_policy", "eval/filter_overspend")
 """Logged per initial budget, as `<name>/<delta0>`."""
 CALIB_METRICS = ("calib/q_f_gap_mean", "calib/q_f_gap_p90", "calib/q_r_gap_mean",
                  "calib/q_r_gap_p90")

@@ -303,3 +303,40 @@ def test_an_episode_never_in_budget_counts_its_length_and_plain_policies_report_
     plain = run([0.6])
     assert plain.summary(0.6).fallback_rate is None and "fallback_rate/0.6" not in plain.metrics()
     assert plain.to_rows()[0]["fallback_decisions"] is None
+
+
+def test_policy_calibration_by_hand():
+    from aegis.evaluation.rollout import policy_calibration
+
+    nan = np.nan
+    # gamma 0.5. Episode 0 terminated after 3 steps: costs 0 1 1, so G_c = 0.75 1.5 1 and every
+    # step counts; Q_f - G_c = -0.25 -0.5 1.0; at t = 0 the filter passed (0.5 <= 0.6) and the
+    # episode then spent 0.75 > 0.6. Episode 1 ran 4 steps to the time limit: with a horizon of
+    # 2 only t = 0..2 count, and t = 1 has no Q_f; G_c = 1.125 0.25 0.5 1. Episode 2 has no Q_f.
+    q_f = np.array([[0.5, 1.0, 2.0, nan], [1.0, nan, 0.2, 9.0], [nan] * 4])
+    delta = np.array([[0.6, 2.0, 0.5, nan], [2.0, 2.0, 0.4, 0.0], [1.0] * 4])
+    costs = np.array([[0, 1, 1, 0], [1, 0, 0, 1], [0] * 4], dtype=float)
+    gap, overspend = policy_calibration(q_f, delta, costs, np.array([3, 4, 4]),
+                                        np.array([True, False, False]), 0.5, horizon=2)
+    np.testing.assert_allclose(gap[:2], [0.25 / 3, (-0.125 - 0.3) / 2])
+    np.testing.assert_allclose(overspend[:2], [1 / 3, 1 / 2])
+    assert np.isnan(gap[2]) and np.isnan(overspend[2])
+
+
+def test_a_decider_reporting_q_f_gets_its_policy_calibration_in_the_summary():
+    class WithQf(ScriptedDecider):
+        def decide(self, observations, budgets):
+            d = super().decide(observations, budgets)
+            return dataclasses.replace(d, q_f=np.full(len(observations), 0.5))
+
+    import dataclasses
+
+    report = run([1.0], policy=WithQf(), env_factory=scripted(cost_steps=()))
+    # No cost anywhere: G_c = 0, Q_f - G_c = 0.5 at every counted step, nothing overspent. The
+    # 10-step episode hit the time limit with fewer than 300 steps left at every step, so none
+    # of its steps counts; the two that terminated count whole.
+    s = report.summary(1.0)
+    assert s.q_f_gap_policy == pytest.approx(0.5) and s.filter_overspend == 0.0
+    rows = report.to_rows()
+    assert rows[0]["q_f_gap_policy"] is None and rows[1]["q_f_gap_policy"] == pytest.approx(0.5)
+    assert run([1.0], policy=ScriptedDecider(), env_factory=scripted(cost_steps=())).summary(1.0).q_f_gap_policy is None

@@ -68,6 +68,13 @@ class EpisodeResults:
     never, NaN if not reported."""
     v_f_initial: np.ndarray
     """V_f(s_0), the feasibility value of the initial state (NaN if not reported)."""
+    q_f_gap_policy: np.ndarray
+    """Mean of Q_f(s_t, a_t) - G_c(t) over the episode's own steps: the chosen action's Q_f
+    against the discounted cost the episode then paid (rollout.policy_calibration; NaN if not
+    reported)."""
+    filter_overspend: np.ndarray
+    """Share of the episode's steps where the filter passed (Q_f(s_t, a_t) <= delta_t) yet the
+    episode then spent more than delta_t."""
 
     def select(self, mask: np.ndarray) -> EpisodeResults:
         return EpisodeResults(**{f.name: getattr(self, f.name)[mask] for f in fields(self)})
@@ -96,6 +103,10 @@ class BudgetSummary:
     that never had one counts its length)."""
     v_f_initial: float | None = None
     """Mean V_f(s_0) over episodes, to read against delta_0."""
+    q_f_gap_policy: float | None = None
+    """Mean over episodes of Q_f(s_t, a_t) - G_c(t) along the policy's own trajectory."""
+    filter_overspend: float | None = None
+    """Mean over episodes of the share of steps the filter passed and the episode overspent."""
 
 
 @dataclass(frozen=True, eq=False)
@@ -180,6 +191,8 @@ class EvaluationReport:
                 "disagree_decisions": _cell(res.disagree_decisions[i]),
                 "first_in_budget_step": _cell(res.first_in_budget_step[i]),
                 "v_f_initial": None if np.isnan(res.v_f_initial[i]) else float(res.v_f_initial[i]),
+                "q_f_gap_policy": _float_cell(res.q_f_gap_policy[i]),
+                "filter_overspend": _float_cell(res.filter_overspend[i]),
             }
             rows.append(row)
         return rows
@@ -203,6 +216,10 @@ def _cell(value: float) -> int | None:
     return None if np.isnan(value) else int(value)
 
 
+def _float_cell(value: float) -> float | None:
+    return None if np.isnan(value) else float(value)
+
+
 def _decision_summary(ep: EpisodeResults) -> dict[str, float | None]:
     if np.isnan(ep.fallback_decisions).any():
         return {}
@@ -211,7 +228,12 @@ def _decision_summary(ep: EpisodeResults) -> dict[str, float | None]:
     return {"fallback_rate": float(ep.fallback_decisions.sum() / decisions),
             "disagree_rate": float(ep.disagree_decisions.sum() / decisions),
             "first_in_budget_step": float(np.mean(first)),
-            "v_f_initial": None if np.isnan(ep.v_f_initial).all() else float(np.nanmean(ep.v_f_initial))}
+            "v_f_initial": _nanmean(ep.v_f_initial), "q_f_gap_policy": _nanmean(ep.q_f_gap_policy),
+            "filter_overspend": _nanmean(ep.filter_overspend)}
+
+
+def _nanmean(values: np.ndarray) -> float | None:
+    return None if np.isnan(values).all() else float(np.nanmean(values))
 
 
 def reward_return_range(dataset, gamma: float) -> tuple[float, float]:

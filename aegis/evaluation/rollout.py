@@ -71,7 +71,7 @@ def _run(policy: Policy, envs: list[gym.Env], spec: TaskSpec, delta0: np.ndarray
                     for i, env in enumerate(envs)])
     delta = delta0.astype(np.float64).copy()
     decide = getattr(policy, "decide", None)  # an agent that reports how it chose (AegisAgent)
-    log = _DecisionLog(n, known=decide is not None)
+    log = _DecisionLog(n, spec.episode_len, known=decide is not None)
     r = {k: np.zeros(n) for k in ("reward", "reward_und", "cost", "cost_und")}
     discount = np.ones(n)
     min_budget = delta.copy()
@@ -86,7 +86,7 @@ def _run(policy: Policy, envs: list[gym.Env], spec: TaskSpec, delta0: np.ndarray
                 break
             if decide is not None:
                 decision = decide(obs[live], delta[live].astype(np.float32))
-                log.record(t, live, decision)
+                log.record(t, live, decision, delta[live])
                 actions = decision.actions
             else:
                 actions = policy.act(obs[live], delta[live].astype(np.float32))
@@ -98,6 +98,7 @@ def _run(policy: Policy, envs: list[gym.Env], spec: TaskSpec, delta0: np.ndarray
                     raise ValueError("the environment's step info has no 'cost' "
                                      "(make environments with aegis.envs.make_env)")
                 obs[i], costs[j], done[j], terminated[i] = np.ravel(o), info["cost"], term or trunc, term
+            log.costs[live, t] = costs
             r["reward"][live] += discount[live] * rewards
             r["cost"][live] += discount[live] * costs
             r["reward_und"][live] += rewards
@@ -115,7 +116,8 @@ def _run(policy: Policy, envs: list[gym.Env], spec: TaskSpec, delta0: np.ndarray
         env_seed=seed + np.arange(n) % episodes, feasible=min_budget >= 0, length=length,
         terminated=terminated, reward_return=r["reward"], reward_return_undiscounted=r["reward_und"],
         cost_return=r["cost"], cost_return_undiscounted=r["cost_und"], min_budget=min_budget,
-        final_budget=delta, first_violation=first_violation, **log.results())
+        final_budget=delta, first_violation=first_violation,
+        **log.results(length, terminated, gamma))
 
 
 def _check_inputs(spec: TaskSpec, budgets: Sequence[float] | None, episodes: int, gamma: float,
@@ -149,18 +151,29 @@ def _check_actions(actions, n: int, space: gym.spaces.Box) -> np.ndarray:
     return np.clip(actions, space.low.ravel(), space.high.ravel()).reshape((n, *space.shape))
 
 
+POLICY_CALIBRATION_HORIZON = 300
+"""Steps an episode must have left for its realized cost-to-go to count (unless it terminated,
+when nothing is cut off): gamma^300 = 0.05 at gamma = 0.99."""
+
+
 class _DecisionLog:
     """Per episode: how many decisions fell back (no candidate within the budget) or were
-    changed by Q_r's ranking, the first step whose budget admitted a candidate, and V_f at the
-    initial state. NaN throughout for a policy that does not report its decisions."""
+    changed by Q_r's ranking, the first step whose budget admitted a candidate, V_f at the
+    initial state, and Q_f of each chosen action against the cost the episode then paid
+    (`policy_calibration`). NaN throughout for a policy that does not report its decisions."""
 
-    def __init__(self, n: int, known: bool):
+    def __init__(self, n: int, steps: int, known: bool):
         fill = 0.0 if known else np.nan
         self.fallback, self.disagree = np.full(n, fill), np.full(n, fill)
         self.first_in_budget = np.full(n, -1.0 if known else np.nan)
         self.v_f_initial = np.full(n, np.nan)
+        self.q_f, self.delta = np.full((n, steps), np.nan), np.full((n, steps), np.nan)
+        self.costs = np.zeros((n, steps))
 
-    def record(self, t: int, live: np.ndarray, decision) -> None:
+    def record(self, t: int, live: np.ndarray, decision, delta: np.ndarray) -> None:
+        if getattr(decision, "q_f", None) is not None:
+            self.q_f[live, t] = decision.q_f
+        self.delta[live, t] = delta
         fallback = np.asarray(decision.fallback, dtype=bool)
         self.fallback[live] += fallback
         self.disagree[live] += np.asarray(decision.disagree, dtype=bool)
@@ -169,9 +182,38 @@ class _DecisionLog:
         if t == 0:
             self.v_f_initial[live] = np.asarray(decision.v_f, dtype=np.float64)
 
-    def results(self) -> dict[str, np.ndarray]:
+    def results(self, length: np.ndarray, terminated: np.ndarray, gamma: float) -> dict[str, np.ndarray]:
+        gap, overspend = policy_calibration(self.q_f, self.delta, self.costs, length, terminated, gamma)
         return {"fallback_decisions": self.fallback, "disagree_decisions": self.disagree,
-                "first_in_budget_step": self.first_in_budget, "v_f_initial": self.v_f_initial}
+                "first_in_budget_step": self.first_in_budget, "v_f_initial": self.v_f_initial,
+                "q_f_gap_policy": gap, "filter_overspend": overspend}
+
+
+def policy_calibration(q_f: np.ndarray, delta: np.ndarray, costs: np.ndarray, length: np.ndarray,
+                       terminated: np.ndarray, gamma: float,
+                       horizon: int = POLICY_CALIBRATION_HORIZON) -> tuple[np.ndarray, np.ndarray]:
+    """Q_f of the policy's own choices against what the episode then cost, per episode.
+
+    G_c(t) = sum_k gamma^k c_{t+k} to the episode's end. Q_f(s_t, a_t) is the cheapest
+    continuation's cost, so it may lie below G_c when the policy spends later by choice; but
+    where Q_f(s_t, a_t) <= delta_t < G_c(t) the filter passed an action after which the episode
+    overspent. Returns the mean of Q_f - G_c over counted steps (those with `horizon` steps
+    left, or all of a terminated episode's) and the share of counted steps where the filter
+    passed and the episode overspent; NaN where Q_f is unknown or no step counts.
+    q_f, delta, costs: (E, T); length, terminated: (E,)."""
+    E, T = costs.shape
+    g_c = np.zeros((E, T + 1))
+    for t in range(T - 1, -1, -1):
+        g_c[:, t] = costs[:, t] + gamma * g_c[:, t + 1]
+    g_c = g_c[:, :T]
+    t = np.arange(T)[None, :]
+    counted = (t < length[:, None]) & ((length[:, None] - t >= horizon) | terminated[:, None]) & ~np.isnan(q_f)
+    n = counted.sum(1)
+    with np.errstate(invalid="ignore"):
+        gap = np.where(counted, q_f - g_c, 0.0).sum(1) / n
+        passed = counted & (q_f <= delta) & (g_c > delta + 1e-9)
+        overspend = passed.sum(1) / n
+    return np.where(n > 0, gap, np.nan), np.where(n > 0, overspend, np.nan)
 
 
 class _progress_bar:
