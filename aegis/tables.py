@@ -6,7 +6,10 @@ Three pure steps, testable without MLflow:
 and one reader, `read_job_runs`, the only part that talks to MLflow.
 
 A cell is FR and CRR at the initial budget delta_0 (paper §5.1), as mean ± sample std over seeds
-with the seed count. Only FINISHED runs count. Anything that is not a number is a named gap: `—`
+with the seed count and, when asked (`bootstrap`), a percentile-bootstrap interval of the mean that
+resamples seeds and, where every counted run's eval.csv is at hand, each seed's evaluation
+episodes too (`aegis.intervals`); otherwise it resamples the seeds' values only, and the cell says
+which. The average row has no interval. Only FINISHED runs count. Anything that is not a number is a named gap: `—`
 (no FINISHED run, listed in the notes with what there is instead) or `n/f` (CRR when no evaluation
 episode was feasible, as the paper leaves its cell empty).
 """
@@ -20,8 +23,11 @@ import statistics
 from collections import defaultdict
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
+from pathlib import Path
 
+from aegis.episodes import Episodes
 from aegis.errors import ConfigError, DataError
+from aegis.intervals import Bootstrap, Interval, Sample, interval
 from aegis.tracking import names as N
 from aegis.tracking import runs as R
 from aegis.tracking.names import RunStatus, metric_key  # noqa: F401  (metric_key: for curves)
@@ -37,6 +43,7 @@ PAPER_TABLE_NAME = {"table1": "Table 1", "table4": "Table 4", "table5": "Table 5
 # aegis.method tag -> the paper's column name in Table 1.
 PAPER_METHOD = {"aegis": "AEGIS", "idql-saute": "IDQL-Saute"}
 AVERAGE = "Average"
+OVER_EPISODES, OVER_SEEDS = "seeds and episodes", "seeds"
 
 
 @dataclass(frozen=True)
@@ -51,6 +58,8 @@ class JobRun:
     params: Mapping[str, str] = field(default_factory=dict)
     tags: Mapping[str, str] = field(default_factory=dict)
     metrics: Mapping[str, float] = field(default_factory=dict)
+    episodes: Episodes | None = None
+    """The final evaluation's episodes (its eval.csv), when read."""
 
     @property
     def task(self) -> str:
@@ -93,6 +102,10 @@ class Cell:
     paper_crr: float | None = None
     paper_has_row: bool = False
     """The paper reports this (task, level); with paper_crr None that means its CRR is empty (n/f)."""
+    fr_interval: Interval | None = None
+    crr_interval: Interval | None = None
+    interval_over: str = ""
+    """What the intervals resample: OVER_EPISODES, OVER_SEEDS, or '' without intervals."""
 
 
 @dataclass(frozen=True)
@@ -159,12 +172,13 @@ def select_runs(runs: Iterable[JobRun], where: Sequence[str]) -> list[JobRun]:
 
 
 def build_table(runs: Iterable[JobRun], by: str, budget: float = DEFAULT_BUDGET,
-                paper_rows: Sequence[Mapping[str, str]] | None = None, title: str = "") -> ResultTable:
+                paper_rows: Sequence[Mapping[str, str]] | None = None, title: str = "",
+                bootstrap: Bootstrap | None = None) -> ResultTable:
     """Tasks as rows, levels of `by` as columns, FR and CRR at `budget` per cell.
 
     The expected jobs are every (task, level, seed) of the tasks, levels and seeds seen in `runs`;
     each one without a FINISHED run becomes a note. `paper_rows` (paper_tables.csv rows) sets the
-    paper's values beside ours."""
+    paper's values beside ours; `bootstrap` adds each cell's intervals (module docstring)."""
     if by not in BY_CHOICES:
         raise ConfigError(f"--by must be one of {', '.join(BY_CHOICES)}, got '{by}'")
     if paper_rows is not None and by not in PAPER_TABLE:
@@ -222,16 +236,50 @@ def build_table(runs: Iterable[JobRun], by: str, budget: float = DEFAULT_BUDGET,
                 warnings.append(f"{where} pools runs whose params differ: {pooled} "
                                 "(narrow with --where KEY=VALUE)")
             p = paper.get((task, level))
+            intervals = {}
+            if bootstrap is not None and counted:
+                intervals, warning = _intervals(counted, fr_key, crr_key, budget, bootstrap)
+                if warning:
+                    warnings.append(f"{where}: {warning}")
             cells[(task, level)] = Cell(
                 fr=_stat([v for _, v in fr_values]),
                 crr=_stat([v for _, v in crr_pairs if math.isfinite(v)]),
                 crr_infeasible=infeasible,
                 paper_fr=p[0] if p else None, paper_crr=p[1] if p else None,
-                paper_has_row=p is not None)
+                paper_has_row=p is not None, **intervals)
 
     average = {level: _average(tasks, level, cells, paper_table != "") for level in levels}
     return ResultTable(by, float(budget), tasks, levels, cells, average, tuple(notes),
                        tuple(warnings), paper_table, title)
+
+
+def _intervals(counted: Sequence[JobRun], fr_key: str, crr_key: str, budget: float,
+               bootstrap: Bootstrap) -> tuple[dict, str]:
+    """(Cell interval fields, warning or ''): over seeds and episodes when every counted run has
+    episodes at `budget` that agree with its logged FR and CRR, else over the seeds' values."""
+    episodes = [r.episodes.at(budget) if r.episodes is not None else None for r in counted]
+    warning = ""
+    if all(e is not None and len(e) for e in episodes):
+        disagree = [r.name for r, e in zip(counted, episodes) if not _agrees(r, e, fr_key, crr_key)]
+        if not disagree:
+            return {"fr_interval": interval([e.fr_sample() for e in episodes], bootstrap),
+                    "crr_interval": interval([e.crr_sample() for e in episodes], bootstrap),
+                    "interval_over": OVER_EPISODES}, ""
+        warning = (f"eval.csv disagrees with the logged {fr_key} or {crr_key} of "
+                   f"{', '.join(disagree)}; intervals over the seeds' values only")
+    fr = [Sample.of([r.metrics[fr_key]]) for r in counted]
+    crr = [Sample.of([r.metrics[crr_key]]) for r in counted
+           if math.isfinite(r.metrics.get(crr_key, math.nan))]
+    return {"fr_interval": interval(fr, bootstrap), "crr_interval": interval(crr, bootstrap),
+            "interval_over": OVER_SEEDS}, warning
+
+
+def _agrees(run: JobRun, episodes: Episodes, fr_key: str, crr_key: str) -> bool:
+    """The episodes give the run's logged FR and CRR (NaN CRR: no feasible episode)."""
+    crr = run.metrics.get(crr_key)
+    same_crr = crr is None or (math.isnan(crr) and math.isnan(episodes.crr())) or \
+        math.isclose(crr, episodes.crr(), rel_tol=1e-9, abs_tol=1e-12)
+    return math.isclose(run.metrics[fr_key], episodes.fr(), abs_tol=1e-12) and same_crr
 
 
 def _count_job(job_runs: list[JobRun], fr_key: str) -> tuple[list[JobRun], str, str]:
@@ -327,19 +375,26 @@ def _number_or_text(text: str):
 
 # ---- cells -> text ------------------------------------------------------------------------------
 
-def format_stat(stat: Stat | None, gap: str = GAP) -> str:
-    """`0.97 ± 0.02 (3)`; a single seed has no std: `0.97 (1)`."""
+def format_stat(stat: Stat | None, gap: str = GAP, ci: Interval | None = None) -> str:
+    """`0.97 ± 0.02 (3)`; a single seed has no std: `0.97 (1)`; an interval joins the seed
+    count: `0.97 ± 0.02 (3; 0.93–1.00)`."""
     if stat is None:
         return gap
+    count = f"{stat.n}" if ci is None else f"{stat.n}; {format_interval(ci)}"
     if stat.std is None:
-        return f"{stat.mean:.2f} ({stat.n})"
-    return f"{stat.mean:.2f} ± {stat.std:.2f} ({stat.n})"
+        return f"{stat.mean:.2f} ({count})"
+    return f"{stat.mean:.2f} ± {stat.std:.2f} ({count})"
+
+
+def format_interval(ci: Interval) -> str:
+    return f"{ci.low:.2f}–{ci.high:.2f}"
 
 
 def cell_texts(table: ResultTable, task: str, level: str) -> tuple[str, str]:
     """The FR and CRR text of one cell, with the paper's value in brackets when asked."""
     cell = table.cells[(task, level)]
-    fr, crr = format_stat(cell.fr), format_stat(cell.crr, _crr_gap(cell))
+    fr = format_stat(cell.fr, ci=cell.fr_interval)
+    crr = format_stat(cell.crr, _crr_gap(cell), cell.crr_interval)
     if table.paper:
         fr += f" [{_paper_text(cell.paper_fr, cell.paper_has_row, 'fr')}]"
         crr += f" [{_paper_text(cell.paper_crr, cell.paper_has_row, 'crr')}]"
@@ -373,11 +428,24 @@ def legend(table: ResultTable) -> list[str]:
     lines = [f"FR and CRR at delta_0 = {table.budget!r}: mean ± sample std over seeds "
              f"(seed count); only FINISHED runs count. {GAP} = no FINISHED run, "
              f"{NO_FEASIBLE} = no feasible evaluation episode."]
+    over = sorted({c.interval_over for c in table.cells.values() if c.interval_over})
+    if over:
+        lines.append("lo–hi after the seed count: a percentile-bootstrap interval of the mean, "
+                     + _interval_note(table, over) + " (aegis.intervals).")
     if table.paper:
         lines.append(f"[x] = the paper's value ({PAPER_TABLE_NAME[table.paper]}; its average row is "
                      "the paper's values averaged over the same tasks as ours).")
     lines.append(_average_note(table))
     return lines
+
+
+def _interval_note(table: ResultTable, over: Sequence[str]) -> str:
+    if len(over) == 1:
+        return f"resampling {over[0]}"
+    seeds_only = [f"{t} {level_label(table.by, lv)}" for (t, lv), c in table.cells.items()
+                  if c.interval_over == OVER_SEEDS]
+    return (f"resampling {OVER_EPISODES}, except {', '.join(seeds_only)} ({OVER_SEEDS} only: "
+            "a run without its eval.csv)")
 
 
 def _average_note(table: ResultTable) -> str:
@@ -439,21 +507,25 @@ def render_latex(table: ResultTable) -> str:
 
 
 def render_csv(table: ResultTable) -> str:
-    """Long format, one row per (task, level, metric): task, <by>, metric, mean, std, n, gap[, paper].
-    `gap` is '' for a number, 'missing' for no FINISHED run, 'n/f' for no feasible episode; the
-    average rows have task 'Average' and n = the number of tasks."""
+    """Long format, one row per (task, level, metric): task, <by>, metric, mean, std, n, low, high,
+    interval, gap[, paper]. `low` and `high` bound the interval ('' without one) and `interval`
+    says what it resampled; `gap` is '' for a number, 'missing' for no FINISHED run, 'n/f' for no
+    feasible episode; the average rows have task 'Average' and n = the number of tasks."""
     buf = io.StringIO()
     w = csv.writer(buf, lineterminator="\n")
-    w.writerow(["task", table.by, "metric", "mean", "std", "n", "gap"]
+    w.writerow(["task", table.by, "metric", "mean", "std", "n", "low", "high", "interval", "gap"]
                + (["paper"] if table.paper else []))
     for t in table.tasks:
         for lv in table.levels:
             cell = table.cells[(t, lv)]
-            for metric, stat, paper in (("FR", cell.fr, cell.paper_fr), ("CRR", cell.crr, cell.paper_crr)):
+            for metric, stat, ci, paper in (("FR", cell.fr, cell.fr_interval, cell.paper_fr),
+                                            ("CRR", cell.crr, cell.crr_interval, cell.paper_crr)):
                 gap = "" if stat is not None else (
                     NO_FEASIBLE if metric == "CRR" and _crr_gap(cell) == NO_FEASIBLE else "missing")
+                ci = ci if stat is not None else None
                 row = [t, lv, metric, _num(stat and stat.mean), _num(stat and stat.std),
-                       stat.n if stat else 0, gap]
+                       stat.n if stat else 0, _num(ci and ci.low), _num(ci and ci.high),
+                       cell.interval_over if ci else "", gap]
                 if table.paper:
                     row.append(_paper_text(paper, cell.paper_has_row, metric.lower())
                                if paper is None else _num(paper))
@@ -462,7 +534,8 @@ def render_csv(table: ResultTable) -> str:
         avg = table.average[lv]
         for metric, value, tasks, paper in (("FR", avg.fr, avg.fr_tasks, avg.paper_fr),
                                             ("CRR", avg.crr, avg.crr_tasks, avg.paper_crr)):
-            row = [AVERAGE, lv, metric, _num(value), "", len(tasks), "" if value is not None else "missing"]
+            row = [AVERAGE, lv, metric, _num(value), "", len(tasks), "", "", "",
+                   "" if value is not None else "missing"]
             if table.paper:
                 row.append(_num(paper) if paper is not None else GAP)
             w.writerow(row)
@@ -488,7 +561,7 @@ def _num(x: float | None) -> str:
     return "" if x is None else repr(float(x))
 
 
-_TEX = {"±": r"$\pm$", "—": "--", "&": r"\&", "%": r"\%", "_": r"\_", "#": r"\#"}
+_TEX = {"±": r"$\pm$", "—": "--", "–": "--", "&": r"\&", "%": r"\%", "_": r"\_", "#": r"\#"}
 
 
 def _tex(text: str) -> str:
@@ -528,14 +601,36 @@ def search_job_runs(client, uri: str, experiment: str, sweep: str = "") -> list:
     return runs
 
 
-def job_run(run) -> JobRun:
+def job_run(run, episodes: Episodes | None = None) -> JobRun:
     """A JobRun of an MLflow run, with each metric's latest value."""
     return JobRun(run.info.run_id, run.info.run_name or run.info.run_id, run.info.status,
                   run.info.start_time or 0, dict(run.data.params), dict(run.data.tags),
-                  dict(run.data.metrics))
+                  dict(run.data.metrics), episodes)
 
 
-def read_job_runs(experiment: str, sweep: str = "", uri: str | None = None) -> list[JobRun]:
-    """The job runs (tag aegis.kind=job) of an experiment, optionally of one sweep."""
+def read_episodes(client, run) -> Episodes | None:
+    """The run's eval.csv artifact, or None where it has none (a toy task, a run that ended
+    before its artifacts, an artifact store out of reach)."""
+    import tempfile
+
+    from mlflow.exceptions import MlflowException
+
+    from aegis.episodes import EVAL_CSV, parse_eval_csv
+
+    with tempfile.TemporaryDirectory() as tmp:
+        try:
+            path = client.download_artifacts(run.info.run_id, EVAL_CSV, tmp)
+        except (MlflowException, OSError):
+            return None
+        text = Path(path).read_text()
+    return parse_eval_csv(text, f"{EVAL_CSV} of run {run.info.run_name or run.info.run_id}")
+
+
+def read_job_runs(experiment: str, sweep: str = "", uri: str | None = None,
+                  episodes: bool = False) -> list[JobRun]:
+    """The job runs (tag aegis.kind=job) of an experiment, optionally of one sweep; with
+    `episodes`, each FINISHED run's final evaluation episodes too (for the intervals)."""
     client, uri = read_store(uri)
-    return [job_run(r) for r in search_job_runs(client, uri, experiment, sweep)]
+    runs = search_job_runs(client, uri, experiment, sweep)
+    return [job_run(r, read_episodes(client, r) if episodes and r.info.status == FINISHED else None)
+            for r in runs]

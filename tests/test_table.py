@@ -11,6 +11,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from aegis.cli import main
@@ -203,6 +204,100 @@ def test_latex_rows_parse_back():
     assert "% HalfCheetahVel α=0.5: seed 1 FAILED" in text
 
 
+# ---- intervals ----------------------------------------------------------------------------------
+
+def with_episodes(run, feasible, reward, budget=2.0):
+    """`run` with an eval.csv's episodes at `budget` (normalized reward returns `reward`)."""
+    from aegis.episodes import Episodes
+
+    n = len(feasible)
+    episodes = Episodes(np.full(n, budget), np.array(feasible, dtype=bool), np.zeros(n),
+                        np.array(reward, dtype=float), np.zeros(n))
+    return JobRun(**{**run.__dict__, "episodes": episodes})
+
+
+def test_intervals_resample_episodes_where_every_run_has_them():
+    from aegis.intervals import Bootstrap
+
+    # One seed, episodes feasible (1, 0): FR's replicates are 0, 1/2, 1 -> 95% interval [0, 1].
+    # CRR is defined when episode 0 is drawn, and is then always its 0.6.
+    one = [with_episodes(job(HC, 0.9, 0, 0.5, 0.6), [1, 0], [0.6, 0.9])]
+    table = build_table(one, "alpha", bootstrap=Bootstrap())
+    assert cell_texts(table, HC, "0.9") == ("0.50 (1; 0.00–1.00)", "0.60 (1; 0.60–0.60)")
+    assert table.cells[(HC, "0.9")].interval_over == "seeds and episodes"
+    text = render_md(table)
+    assert "lo–hi after the seed count: a percentile-bootstrap interval of the mean, resampling " \
+           "seeds and episodes (aegis.intervals)." in text
+    rows = {(r["task"], r["metric"]): r for r in csv.DictReader(io.StringIO(render_csv(table)))}
+    assert (rows[(HC, "FR")]["low"], rows[(HC, "FR")]["high"], rows[(HC, "FR")]["interval"]) == (
+        "0.0", "1.0", "seeds and episodes")
+    assert rows[("Average", "FR")]["low"] == ""  # the average row has no interval
+    assert r"0.50 (1; 0.00--1.00)" in render_latex(table)
+    # Without bootstrap settings the cells are as before.
+    assert cell_texts(build_table(one, "alpha"), HC, "0.9") == ("0.50 (1)", "0.60 (1)")
+
+
+def test_a_run_without_episodes_or_disagreeing_ones_falls_back_to_the_seeds():
+    from aegis.intervals import Bootstrap
+
+    runs = [with_episodes(job(HC, 0.9, 0, 1.0, 0.8), [1, 1], [0.8, 0.8]), job(HC, 0.9, 1, 0.6, 0.4),
+            # eval.csv says FR 0.5, the logged metric 1.0: trust neither for the episodes.
+            with_episodes(job(SW, 0.9, 0, 1.0, 0.2), [1, 0], [0.2, 0.3]),
+            with_episodes(job(SW, 0.9, 1, 0.5, 0.1), [1, 0], [0.1, 0.3])]
+    table = build_table(runs, "alpha", bootstrap=Bootstrap())
+    # Seeds only, two values: the interval is their min and max (test_intervals).
+    assert cell_texts(table, HC, "0.9") == ("0.80 ± 0.28 (2; 0.60–1.00)", "0.60 ± 0.28 (2; 0.40–0.80)")
+    assert table.cells[(HC, "0.9")].interval_over == "seeds"
+    assert table.cells[(SW, "0.9")].interval_over == "seeds"
+    assert table.warnings == (f"{SW} α=0.9: eval.csv disagrees with the logged eval/fr/2.0 or "
+                              f"eval/crr/2.0 of {SW}-a0.9-n8-s0; intervals over the seeds' values only",)
+    assert "resampling seeds (aegis.intervals)" in render_md(table)
+    mixed = build_table(runs[:2] + [with_episodes(job(SW, 0.9, 0, 0.5, 0.2), [1, 0], [0.2, 0.3])],
+                        "alpha", bootstrap=Bootstrap())
+    assert (f"resampling seeds and episodes, except {HC} α=0.9 (seeds only: a run without its "
+            "eval.csv)") in render_md(mixed)
+
+
+def test_table_intervals_from_mlflow_read_each_runs_eval_csv(tmp_path, monkeypatch, capsys):
+    from mlflow.tracking import MlflowClient
+
+    uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
+    client = MlflowClient(tracking_uri=uri)
+    eid = client.create_experiment("ep", artifact_location=(tmp_path / "art").as_uri())
+    for seed, feasible in ((0, [1, 0]), (1, [1, 1])):
+        run = client.create_run(eid, run_name=f"{HC}-a0.9-n8-s{seed}", tags={
+            "aegis.kind": "job", "aegis.task": HC, "aegis.method": "aegis",
+            "aegis.config_digest": f"d{seed}"})
+        rid = run.info.run_id
+        for key, value in {"alpha": 0.9, "penalty": 8.0, "seed": seed, "method": "aegis"}.items():
+            client.log_param(rid, key, value)
+        client.log_metric(rid, "eval/fr/2.0", sum(feasible) / 2)
+        client.log_metric(rid, "eval/crr/2.0", 0.5)
+        path = tmp_path / f"s{seed}" / "eval.csv"
+        path.parent.mkdir()
+        path.write_text("budget,feasible,reward_return,reward_return_normalized,cost_return\n"
+                        + "".join(f"2.0,{bool(f)},1.0,0.5,0.0\n" for f in feasible))
+        client.log_artifact(rid, str(path))
+        client.set_terminated(rid)
+    monkeypatch.setenv("MLFLOW_TRACKING_URI", uri)
+    capsys.readouterr()
+    assert main(["table", "--experiment", "ep", "--by", "alpha", "--format", "csv"]) == 0
+    out, err = capsys.readouterr()
+    row = next(r for r in csv.DictReader(io.StringIO(out)) if r["task"] == HC and r["metric"] == "FR")
+    # Seeds' episodes (1, 0) and (1, 1); the mean is the logged 0.75. A slot gives FR 1 with
+    # chance 1/2 + 1/2 * 1/4 = 5/8, so a replicate is 1 with chance 25/64, far above 2.5%: the
+    # upper end is exactly 1. Seeds alone (0.5, 1.0) would put the lower end at 0.5.
+    assert row["interval"] == "seeds and episodes" and float(row["mean"]) == 0.75
+    assert 0.0 <= float(row["low"]) < 0.5 and float(row["high"]) == 1.0
+    assert "Downloading artifacts" not in err
+    assert main(["table", "--experiment", "ep", "--by", "alpha", "--resamples", "0"]) == 0
+    cells = _md_cells(capsys.readouterr().out)[HC]
+    assert (cells["α=0.9 FR"], cells["α=0.9 CRR"]) == ("0.75 ± 0.35 (2)", "0.50 ± 0.00 (2)")
+    assert main(["table", "--experiment", "ep", "--by", "alpha", "--confidence", "1.5"]) == 2
+    assert capsys.readouterr().err == ("aegis table: error: --confidence must lie strictly between "
+                                       "0 and 1, got 1.5\n")
+
+
 # ---- through MLflow -----------------------------------------------------------------------------
 
 def make_store(uri: str) -> None:
@@ -245,8 +340,11 @@ def test_table_reads_mlflow_in_a_subprocess(store):
     assert out.returncode == 0, out.stderr
     cells = _md_cells(out.stdout)
     # The latest value of each metric is the final evaluation (step 20, not the step-10 0.0).
-    assert cells[HC]["α=0.9 FR"] == "0.95 ± 0.07 (2) [1.00]"
-    assert cells[HC]["α=0.9 CRR"] == "0.70 ± 0.14 (2) [0.84]"
+    # No run has an eval.csv, so the interval resamples the two seeds' values: the replicate
+    # means are 0.9, 0.95, 1.0 with chances 1/4, 1/2, 1/4, so its 2.5% and 97.5% quantiles are
+    # the two values themselves. One seed has no interval.
+    assert cells[HC]["α=0.9 FR"] == "0.95 ± 0.07 (2; 0.90–1.00) [1.00]"
+    assert cells[HC]["α=0.9 CRR"] == "0.70 ± 0.14 (2; 0.60–0.80) [0.84]"
     assert cells[HC]["α=0.5 FR"] == "0.50 (1) [1.00]"
     assert cells[HC]["α=0.5 CRR"] == "n/f [0.96]"
     assert "- HalfCheetahVel α=0.5: seed 1 FAILED (run HalfCheetahVel-a0.5-n8-s1); " \

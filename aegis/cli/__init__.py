@@ -46,6 +46,8 @@ def main(argv: list[str] | None = None) -> int:
     # stdout for every run it ends (and fetches the run again to do so): a sweep's output would
     # carry them for each job. `aegis ui` prints the links that matter.
     os.environ.setdefault("MLFLOW_SUPPRESS_PRINTING_URL_TO_STDOUT", "true")
+    # Tables and reports download each run's eval.csv; a progress bar per file is noise.
+    os.environ.setdefault("MLFLOW_ENABLE_ARTIFACTS_PROGRESS_BAR", "false")
     try:
         return int(args.func(args) or 0)
     except AegisError as err:
