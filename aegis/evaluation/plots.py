@@ -14,6 +14,21 @@ def plot_budgets(report: EvaluationReport, path: str | os.PathLike) -> Path:
     """PNG: per delta_0, a box of the discounted cost return (orange, left axis) and one of
     the discounted reward return (blue, right axis), normalized as in CRR when the report has
     a return_range. A black tick marks delta_0 on the cost axis."""
+    costs, rewards = [], []
+    for b in report.budgets:
+        ep = report.for_budget(b)
+        costs.append(ep.cost_return)
+        norm = report.normalize(ep.reward_return)
+        rewards.append(ep.reward_return if norm is None else norm)
+    title = f"{report.task.short}: {report.episodes} episodes per δ0, γ = {report.gamma:g}"
+    return plot_budget_boxes(report.budgets, costs, rewards, path, title,
+                             normalized=report.return_range is not None)
+
+
+def plot_budget_boxes(budgets, costs, rewards, path: str | os.PathLike, title: str,
+                      normalized: bool) -> Path:
+    """`plot_budgets` from arrays: `costs[i]` and `rewards[i]` are the episodes' discounted
+    returns at `budgets[i]` (aegis report pools a config's seeds this way)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -21,26 +36,19 @@ def plot_budgets(report: EvaluationReport, path: str | os.PathLike) -> Path:
 
     from aegis.atomic import atomic_write
 
-    positions = np.arange(len(report.budgets), dtype=float)
-    costs, rewards = [], []
-    for b in report.budgets:
-        ep = report.for_budget(b)
-        costs.append(ep.cost_return)
-        norm = report.normalize(ep.reward_return)
-        rewards.append(ep.reward_return if norm is None else norm)
-
+    budgets = tuple(float(b) for b in budgets)
+    positions = np.arange(len(budgets), dtype=float)
     fig, ax_cost = plt.subplots(figsize=(max(4.5, 1.3 * len(positions) + 2), 4), constrained_layout=True)
     ax_reward = ax_cost.twinx()
     width = 0.32
     _boxes(ax_cost, costs, positions - width / 2 - 0.02, width, "tab:orange")
     _boxes(ax_reward, rewards, positions + width / 2 + 0.02, width, "tab:blue")
-    ax_cost.hlines(report.budgets, positions - width - 0.04, positions + 0.0, colors="black",
+    ax_cost.hlines(budgets, positions - width - 0.04, positions + 0.0, colors="black",
                    linestyles="--", linewidth=1, label="δ0")
-    ax_cost.set_xticks(positions, [f"{b:g}" for b in report.budgets])
+    ax_cost.set_xticks(positions, [f"{b:g}" for b in budgets])
     ax_cost.set_xlim(-0.6, len(positions) - 0.4)
     ax_cost.set_xlabel("initial budget δ0")
     ax_cost.set_ylabel("discounted cost return", color="tab:orange")
-    normalized = report.return_range is not None
     ax_reward.set_ylabel("normalized discounted reward return" if normalized
                          else "discounted reward return", color="tab:blue")
     from matplotlib.patches import Patch
@@ -49,7 +57,7 @@ def plot_budgets(report: EvaluationReport, path: str | os.PathLike) -> Path:
                Patch(color="tab:blue", alpha=0.6, label="reward return"),
                *ax_cost.get_legend_handles_labels()[0]]
     ax_cost.legend(handles=handles, loc="upper left", fontsize="small")
-    ax_cost.set_title(f"{report.task.short}: {report.episodes} episodes per δ0, γ = {report.gamma:g}")
+    ax_cost.set_title(title)
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     atomic_write(path, lambda tmp: fig.savefig(tmp, format="png", dpi=120))
