@@ -554,11 +554,12 @@ def test_a_launcher_error_still_stops_the_workers_and_records_them_killed(mlflow
     backend = Breaks(python=fake_worker(tmp_path, 'echo "aegis worker pid $$:"; exec sleep 300'),
                      grace_seconds=1)
     sweep = load_sweep(toy_sweep(tmp_path, "breaks", seeds=(0,)))
+    opts = LaunchOptions.from_sweep(sweep, out=tmp_path / "runs", threads=3)
     with pytest.raises(RuntimeError, match="lost the cluster"):
-        run_sweep(sweep, LaunchOptions.from_sweep(sweep, out=tmp_path / "runs"), backend=backend,
-                  live=False)
+        run_sweep(sweep, opts, backend=backend, live=False)
     (pid,) = worker_pids(tmp_path / "runs")
     assert not alive(pid)
     client, (run,) = job_runs(mlflow_uri, "breaks")
     assert run.info.status == R.KILLED and run.data.tags[R.ERROR] == "the launcher failed"
     assert client.get_run(run.data.tags[R.PARENT]).info.status == R.KILLED
+    assert run.data.tags[R.THREADS] == "3"  # what aegis report's CPU-hours count

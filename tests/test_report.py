@@ -11,7 +11,7 @@ from pathlib import Path
 import pytest
 
 from aegis.cli import main
-from aegis.report.claims import Comparison, Estimate, Verdict, combine, compare, judge
+from aegis.report.claims import Estimate, Verdict, combine, compare, judge
 from aegis.report.data import parse
 from aegis.report.sources import Sources
 
@@ -70,7 +70,7 @@ def figure1_csv(points):
 
 def hand_made(**files):
     base = {"meta.csv": "key,value\n", "notes.csv": "section,kind,text\n",
-            "jobs.csv": "run,experiment,sweep,task,status,start_ms,end_ms,host\n"}
+            "jobs.csv": "run,experiment,sweep,task,status,start_ms,end_ms,host,threads\n"}
     return parse(Sources({**base, **files}))
 
 
@@ -177,7 +177,9 @@ def make_store(uri: str, artifacts: Path) -> dict[str, str]:
         rid = client.create_run(eid, run_name=name, start_time=start, tags={
             "mlflow.parentRunId": parents[sweep], "aegis.kind": "job", "aegis.sweep": sweep,
             "aegis.task": task, "aegis.method": method, "aegis.host": "box-a",
-            "aegis.config_digest": f"{task}/{method}/{alpha}/{penalty}/{seed}"}).info.run_id
+            "aegis.config_digest": f"{task}/{method}/{alpha}/{penalty}/{seed}",
+            # Table 1's launcher recorded 2 threads a job; the others predate the tag.
+            **({"aegis.threads": "2"} if sweep == "t1" else {})}).info.run_id
         params = {"task": TASK[task], "method": method, "alpha": alpha, "penalty": float(penalty),
                   "seed": seed, "uniform_weights": False}
         metrics = []
@@ -295,6 +297,9 @@ def test_report_figures_compute_and_parent_artifacts(report, store):
     # 21 job runs of half an hour each, one after another, on one host.
     assert "- Job runs: 21 (1 FAILED, 20 FINISHED), in experiments repro." in text
     assert "- Job wall time: 10.50 hours in all" in text
+    # The 9 Table 1 runs at 2 threads, the 12 others at one core: 9 + 6 CPU-hours.
+    assert ("- CPU-hours: 15.00, each run's wall time times its torch threads (tag aegis.threads); "
+            "12 run(s) without a count, or with torch's default (0), counted as one core.") in text
     assert "- Elapsed: 2026-09-21 14:13 to 2026-09-22 00:43 UTC, 10.50 hours." in text
     assert "- Machine: box-a (21 job runs) (tag aegis.host)." in text
     uri, parents = store
@@ -386,4 +391,4 @@ def test_missing_store_and_malformed_csv_are_one_line(tmp_path, monkeypatch, cap
     (bad / "jobs.csv").write_text("run,status\n")
     assert main(["report", "--from-csv", str(bad)]) == 2
     assert capsys.readouterr().err == ("aegis report: error: the report's jobs.csv lacks column(s) "
-                                       "experiment, sweep, task, start_ms, end_ms, host\n")
+                                       "experiment, sweep, task, start_ms, end_ms, host, threads\n")

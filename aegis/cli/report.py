@@ -18,7 +18,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         description="Read the job runs of one or more MLflow experiments and write a markdown "
                     "report: Table 4 (AEGIS at n = 8 by alpha), Table 5 (AEGIS at alpha = 0.9 "
                     "by n) and Table 1 (AEGIS at 0.9/8 against IDQL-Sauté) with the paper's "
-                    "values beside ours and 95%% intervals, FR and CRR against alpha and n per "
+                    "values beside ours and 95% intervals, FR and CRR against alpha and n per "
                     "task (PNG), Figure 1's returns against delta_0 from the alpha = 0.9, n = 8 "
                     "runs' eval.csv, a verdict per claim by the rule it states, and the compute "
                     "used. The figures and every CSV it was made from go to a folder named "

@@ -15,7 +15,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "table", help="FR/CRR table of a sweep's runs, by alpha, penalty, method or uniform_weights",
         description="Read the job runs (tag aegis.kind=job) of an MLflow experiment and print "
                     "tasks as rows and the levels of --by as columns, FR and CRR at the initial "
-                    "budget in each cell as mean ± std over seeds (seed count; 95%% interval), "
+                    "budget in each cell as mean ± std over seeds (seed count; 95% interval), "
                     "plus the average over tasks. The interval is a percentile bootstrap of the "
                     "mean that resamples seeds and each seed's evaluation episodes (from its "
                     "eval.csv artifact; the seeds' values alone where a run has none), with a "

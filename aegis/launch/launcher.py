@@ -328,7 +328,7 @@ class _Run:
         job_dir.mkdir(parents=True, exist_ok=True)
         run_id = R.create_job_run(self.client, self.experiment_id, self.parent_id, self.sweep.name,
                                   job.key, job.config, task_short(job.config.task), attempt,
-                                  self.tags)
+                                  {**self.tags, R.THREADS: str(self.opts.threads)})
         tracker = MlflowTracker(self.client, run_id)
         tracker.log_params(job.config.to_dict())
         item = WorkItem(job.key, job_dir, run_id, self.opts.threads)

@@ -11,7 +11,7 @@ from dataclasses import dataclass
 
 from aegis.errors import DataError
 from aegis.report.sources import EPISODES, FIGURE1, JOBS, META, NOTES, TABLES, Sources
-from aegis.tables import AVERAGE, _number_or_text
+from aegis.tables import AVERAGE
 
 
 @dataclass(frozen=True)
@@ -90,6 +90,13 @@ class JobRow:
     start_ms: int
     end_ms: int | None
     host: str
+    threads: int | None
+    """None where not recorded; 0 is torch's default (all cores)."""
+
+    @property
+    def cores(self) -> int:
+        """Cores its hours count for: its thread count, else one."""
+        return self.threads if self.threads else 1
 
 
 @dataclass(frozen=True)
@@ -149,9 +156,10 @@ def parse(sources: Sources) -> ReportData:
                                             "reward_return", "reward_normalized"), True))
     jobs = tuple(_parsed(JOBS, lambda r=r: JobRow(
         r["run"], r["experiment"], r["sweep"], r["task"], r["status"], int(r["start_ms"]),
-        int(r["end_ms"]) if r["end_ms"] else None, r["host"]))
+        int(r["end_ms"]) if r["end_ms"] else None, r["host"],
+        int(r["threads"]) if r["threads"] else None))
         for r in _rows(sources, JOBS, ("run", "experiment", "sweep", "task", "status",
-                                        "start_ms", "end_ms", "host")))
+                                        "start_ms", "end_ms", "host", "threads")))
     notes = tuple(Note(r["section"], r["kind"], r["text"])
                   for r in _rows(sources, NOTES, ("section", "kind", "text")))
     return ReportData(meta, tables, figure1, episodes, jobs, notes)
@@ -183,7 +191,3 @@ def _float(text: str) -> float | None:
         return None
     value = float(text)
     return None if math.isnan(value) else value
-
-
-def sort_levels(levels: Sequence[str]) -> list[str]:
-    return sorted(levels, key=_number_or_text)

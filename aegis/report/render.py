@@ -191,6 +191,8 @@ def _compute_section(data: ReportData) -> list[str]:
     statuses = Counter(j.status for j in jobs)
     ended = [j for j in jobs if j.end_ms is not None]
     job_hours = sum(j.end_ms - j.start_ms for j in ended) / 3.6e6
+    cpu_hours = sum((j.end_ms - j.start_ms) * j.cores for j in ended) / 3.6e6
+    guessed = sum(1 for j in ended if not j.threads)
     first = min(j.start_ms for j in jobs)
     last = max((j.end_ms for j in ended), default=first)
     hosts = Counter(j.host or "?" for j in jobs)
@@ -201,8 +203,9 @@ def _compute_section(data: ReportData) -> list[str]:
         + ", ".join(sorted({j.experiment for j in jobs})) + ".",
         f"- Job wall time: {job_hours:.2f} hours in all, from each run's MLflow start to its end"
         + (f" ({running} RUNNING run(s) not counted)" if running else "") + ".",
-        f"- CPU-hours: {job_hours:.2f}, taking one core per job: the store records no thread "
-        "count, and the `-cpu` sweeps run one torch thread per job.",
+        f"- CPU-hours: {cpu_hours:.2f}, each run's wall time times its torch threads (tag "
+        "aegis.threads)" + (f"; {guessed} run(s) without a count, or with torch's default (0), "
+                            "counted as one core" if guessed else "") + ".",
         f"- Elapsed: {_utc(first)} to {_utc(last)} UTC, {(last - first) / 3.6e6:.2f} hours.",
         "- Machine: " + ", ".join(f"{h} ({n} job run{'s' * (n != 1)})"
                                   for h, n in sorted(hosts.items())) + " (tag aegis.host).",

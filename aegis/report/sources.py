@@ -75,6 +75,8 @@ class JobTime:
     end_ms: int | None
     """None while RUNNING."""
     host: str
+    threads: str = ""
+    """The tag aegis.threads ('' where the launcher did not record it)."""
 
 
 @dataclass(frozen=True)
@@ -115,9 +117,10 @@ def build_sources(runs: Sequence[JobRun], jobs: Sequence[JobTime], meta: Mapping
                                     "episodes", "reward_normalized"], summary)
     files[NOTES] = _rows_csv(["section", "kind", "text"], notes)
     files[JOBS] = _rows_csv(["run", "experiment", "sweep", "task", "status", "start_ms",
-                             "end_ms", "host"],
+                             "end_ms", "host", "threads"],
                             [(j.run, j.experiment, j.sweep, j.task, j.status, j.start_ms,
-                              "" if j.end_ms is None else j.end_ms, j.host) for j in jobs])
+                              "" if j.end_ms is None else j.end_ms, j.host, j.threads)
+                             for j in jobs])
     return Sources(files)
 
 

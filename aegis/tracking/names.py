@@ -42,6 +42,8 @@ TASK, METHOD, ATTEMPT, ERROR = "aegis.task", "aegis.method", "aegis.attempt", "a
 GIT_COMMIT, GIT_DIRTY, HOST = "aegis.git_commit", "aegis.git_dirty", "aegis.host"
 LAUNCHER_HOST, LAUNCHER_PID, LAUNCHER_STARTED = ("aegis.launcher_host", "aegis.launcher_pid",
                                                  "aegis.launcher_started")
+THREADS = "aegis.threads"
+"""On a job run: the torch threads its worker was limited to (0: torch's default, all cores)."""
 COMMAND, OVERRIDES = "aegis.command", "aegis.overrides"
 """On a sweep's or study's parent run: the command line that started it, and its overrides."""
 STUDY, STUDY_FILE, STORAGE, OBJECTIVE = ("aegis.study", "aegis.study_file", "aegis.storage",

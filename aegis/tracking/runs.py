@@ -11,7 +11,8 @@ from typing import Any
 from aegis.tracking.names import (ATTEMPT, COMMAND, DIGEST, ERROR, GIT_COMMIT,  # noqa: F401
                                   GIT_DIRTY, HOST, JOB_KEY, KIND, LAUNCHER_HOST, LAUNCHER_PID,
                                   LAUNCHER_STARTED, MAX_TAG_CHARS, METHOD, NOTE, OVERRIDES, PARENT,
-                                  SWEEP, SWEEP_FILE, TASK, Kind, RunStatus, status_is, tag_is)
+                                  SWEEP, SWEEP_FILE, TASK, THREADS, Kind, RunStatus, status_is,
+                                  tag_is)
 from aegis.tracking.provenance import git_commit, host
 from aegis.tracking.tracker import with_lock_retries
 
