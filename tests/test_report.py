@@ -392,3 +392,54 @@ def test_missing_store_and_malformed_csv_are_one_line(tmp_path, monkeypatch, cap
     assert main(["report", "--from-csv", str(bad)]) == 2
     assert capsys.readouterr().err == ("aegis report: error: the report's jobs.csv lacks column(s) "
                                        "experiment, sweep, task, start_ms, end_ms, host, threads\n")
+
+
+def test_figure1_counts_a_job_once_and_warns_when_its_runs_differ():
+    import math
+
+    import numpy as np
+
+    from aegis.episodes import Episodes
+    from aegis.intervals import Bootstrap
+    from aegis.report.sources import build_sources
+    from aegis.tables import JobRun
+
+    def run(seed, start, cost, steps="5000", digest=None):
+        n = 2
+        ep = Episodes(np.array([1.0, 1.0, 4.0, 4.0]), np.ones(2 * n, bool), np.zeros(2 * n),
+                      np.full(2 * n, 0.5), np.array([cost, cost, 2 * cost, 2 * cost]))
+        return JobRun(f"r{seed}-{start}", f"{SW}-a0.9-n8-s{seed}", "FINISHED", start,
+                      {"alpha": "0.9", "penalty": "8.0", "seed": str(seed), "method": "aegis",
+                       "steps": steps},
+                      {"aegis.task": SW, "aegis.method": "aegis",
+                       "aegis.config_digest": digest or f"d{seed}"},
+                      {"eval/fr/1.0": 1.0, "eval/crr/1.0": 0.5}, ep)
+
+    # Seed 0 ran twice (one digest): only its later run (cost 3) counts, so the mean cost at
+    # delta_0 = 1 is (3 + 1) / 2 = 2, not (5 + 3 + 1) / 3.
+    runs = [run(0, 1, 5.0), run(0, 2, 3.0), run(1, 1, 1.0)]
+    data = parse(build_sources(runs, [], {}, 1.0, Bootstrap(200), []))
+    cost = data.budget_points(SW, "cost_return")
+    assert [(p.budget, p.mean, p.seeds) for p in cost] == [(1.0, 2.0, 2), (4.0, 4.0, 2)]
+    assert not data.notes_of("figure1", "warning")
+    assert not math.isnan(data.budget_points(SW, "reward_return")[0].mean)
+    mixed = parse(build_sources(runs + [run(2, 1, 1.0, steps="9000")], [], {}, 1.0,
+                                Bootstrap(200), []))
+    assert mixed.notes_of("figure1", "warning") == [
+        f"{SW} pools runs whose params differ: steps (5000, 9000)"]
+
+
+def test_a_store_that_cannot_take_the_files_is_a_note_not_a_failure(store, tmp_path, monkeypatch,
+                                                                    capsys):
+    uri, _ = store
+    monkeypatch.setenv("MLFLOW_TRACKING_URI", uri)
+
+    def refuse(*args, **kwargs):
+        raise PermissionError(13, "Permission denied", "/artifacts")
+
+    monkeypatch.setattr("aegis.report.store.log_on_parents", refuse)
+    assert main(["report", "--experiment", "repro", "--resamples", "100",
+                 "--out", str(tmp_path / "r.md")]) == 0
+    assert capsys.readouterr().err.endswith(
+        "not logged on the sweeps' parent runs: [Errno 13] Permission denied: '/artifacts'\n")
+    assert (tmp_path / "r.md").is_file()

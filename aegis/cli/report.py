@@ -116,12 +116,13 @@ def _from_store(args: argparse.Namespace):
 def _log(runs, experiments, markdown: Path, assets) -> None:
     """Log on the parents; a store that cannot be written is a note, not a failure."""
     from mlflow.exceptions import MlflowException
+    from sqlalchemy.exc import SQLAlchemyError
 
     from aegis.report.store import ARTIFACT_DIR, log_on_parents
 
     try:
         parents = log_on_parents(runs, experiments, markdown, assets)
-    except (MlflowException, OSError) as err:
+    except (MlflowException, SQLAlchemyError, OSError) as err:
         first = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
         print(f"not logged on the sweeps' parent runs: {first}", file=sys.stderr)
         return

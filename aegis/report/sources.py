@@ -16,7 +16,7 @@ from pathlib import Path
 
 from aegis.errors import DataError
 from aegis.intervals import Bootstrap, Sample, interval, seed_mean
-from aegis.tables import (FINISHED, JobRun, _num, _number_or_text, build_table,
+from aegis.tables import (FINISHED, JobRun, _num, _number_or_text, _varying_params, build_table,
                           canonical_number, render_csv)
 
 META, NOTES, JOBS, EPISODES, FIGURE1 = ("meta.csv", "notes.csv", "jobs.csv", "episodes.csv",
@@ -129,7 +129,7 @@ def _figure1(runs: Sequence[JobRun], bootstrap: Bootstrap):
     task and delta_0, the mean over seeds of the discounted cost and reward returns, with the
     interval resampling seeds and episodes. Rewards are normalized as in CRR where every run of
     the task has the range."""
-    chosen = [r for r in runs if figure1_run(r) and r.status == FINISHED]
+    chosen = _latest_per_job([r for r in runs if figure1_run(r) and r.status == FINISHED])
     with_episodes = [r for r in chosen if r.episodes is not None and len(r.episodes)]
     notes = []
     if not chosen:
@@ -144,6 +144,9 @@ def _figure1(runs: Sequence[JobRun], bootstrap: Bootstrap):
     for task in sorted({r.task for r in with_episodes}):
         task_runs = sorted((r for r in with_episodes if r.task == task),
                            key=lambda r: _number_or_text(r.seed))
+        pooled = _varying_params(task_runs, exclude=("seed",))
+        if pooled:
+            notes.append(("warning", f"{task} pools runs whose params differ: {pooled}"))
         normalized = all(not math.isnan(v) for r in task_runs for v in r.episodes.reward_normalized)
         for r in task_runs:
             ep = r.episodes
@@ -163,6 +166,14 @@ def _figure1(runs: Sequence[JobRun], bootstrap: Bootstrap):
                                 _num(ci and ci.low), _num(ci and ci.high), len(at),
                                 sum(len(e) for e in at), normalized))
     return episode_rows, summary, notes
+
+
+def _latest_per_job(runs: Sequence[JobRun]) -> list[JobRun]:
+    """One run per config digest, the latest, as the tables count a job once."""
+    latest: dict[str, JobRun] = {}
+    for r in sorted(runs, key=lambda r: r.start_time):
+        latest[r.digest] = r
+    return list(latest.values())
 
 
 def _rows_csv(header: Sequence[str], rows) -> str:
