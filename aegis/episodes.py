@@ -73,7 +73,8 @@ def parse_eval_csv(text: str, where: str = EVAL_CSV) -> Episodes:
             budget=np.array([float(r["budget"]) for r in rows]),
             feasible=np.array([_bool(r["feasible"]) for r in rows]),
             reward_return=np.array([float(r["reward_return"]) for r in rows]),
-            reward_normalized=np.array([float(r["reward_return_normalized"] or "nan") for r in rows]),
+            reward_normalized=np.array([float(r["reward_return_normalized"] or "nan")
+                                        for r in rows]),
             cost_return=np.array([float(r["cost_return"]) for r in rows]))
     except ValueError as err:
         raise DataError(f"{where}: {err}") from None

@@ -28,7 +28,7 @@ DEFAULT_RESAMPLES = 10_000
 DEFAULT_CONFIDENCE = 0.95
 DEFAULT_SEED = 0
 CHUNK = 1000
-"""Replicates drawn at a time: the draws of a chunk hold chunk x seeds x episodes indices per seed."""
+"""Replicates drawn at a time: a chunk's draws hold chunk x seeds x episodes indices per seed."""
 
 
 @dataclass(frozen=True, eq=False)
@@ -133,6 +133,6 @@ def interval(samples: Sequence[Sample], settings: Bootstrap = Bootstrap()) -> In
         return None
     rng = np.random.default_rng(settings.seed)
     sizes = [len(s.values) for s in samples]
-    replicates = [replicate_estimates(samples, draw(sizes, min(CHUNK, settings.resamples - start), rng))
-                  for start in range(0, settings.resamples, CHUNK)]
+    chunks = [min(CHUNK, settings.resamples - start) for start in range(0, settings.resamples, CHUNK)]
+    replicates = [replicate_estimates(samples, draw(sizes, n, rng)) for n in chunks]
     return percentile_interval(np.concatenate(replicates), settings.confidence)

@@ -9,9 +9,9 @@ A cell is FR and CRR at the initial budget delta_0 (paper §5.1), as mean ± sam
 with the seed count and, when asked (`bootstrap`), a percentile-bootstrap interval of the mean that
 resamples seeds and, where every counted run's eval.csv is at hand, each seed's evaluation
 episodes too (`aegis.intervals`); otherwise it resamples the seeds' values only, and the cell says
-which. The average row has no interval. Only FINISHED runs count. Anything that is not a number is a named gap: `—`
-(no FINISHED run, listed in the notes with what there is instead) or `n/f` (CRR when no evaluation
-episode was feasible, as the paper leaves its cell empty).
+which. The average row has no interval. Only FINISHED runs count. Anything that is not a number
+is a named gap: `—` (no FINISHED run, listed in the notes with what there is instead) or `n/f`
+(CRR when no evaluation episode was feasible, as the paper leaves its cell empty).
 """
 
 from __future__ import annotations
@@ -445,7 +445,7 @@ def _interval_note(table: ResultTable, over: Sequence[str]) -> str:
     seeds_only = [f"{t} {level_label(table.by, lv)}" for (t, lv), c in table.cells.items()
                   if c.interval_over == OVER_SEEDS]
     return (f"resampling {OVER_EPISODES}, except {', '.join(seeds_only)} ({OVER_SEEDS} only: "
-            "a run without its eval.csv)")
+            "a run there lacks its eval.csv or disagrees with it)")
 
 
 def _average_note(table: ResultTable) -> str:

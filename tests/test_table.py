@@ -254,8 +254,8 @@ def test_a_run_without_episodes_or_disagreeing_ones_falls_back_to_the_seeds():
     assert "resampling seeds (aegis.intervals)" in render_md(table)
     mixed = build_table(runs[:2] + [with_episodes(job(SW, 0.9, 0, 0.5, 0.2), [1, 0], [0.2, 0.3])],
                         "alpha", bootstrap=Bootstrap())
-    assert (f"resampling seeds and episodes, except {HC} α=0.9 (seeds only: a run without its "
-            "eval.csv)") in render_md(mixed)
+    assert (f"resampling seeds and episodes, except {HC} α=0.9 (seeds only: a run there lacks "
+            "its eval.csv or disagrees with it)") in render_md(mixed)
 
 
 def test_table_intervals_from_mlflow_read_each_runs_eval_csv(tmp_path, monkeypatch, capsys):

@@ -127,6 +127,7 @@ def _log(runs, experiments, markdown: Path, assets) -> None:
         print(f"not logged on the sweeps' parent runs: {first}", file=sys.stderr)
         return
     if parents:
-        print(f"logged on the sweeps' parent run(s) {', '.join(parents)} (artifacts {ARTIFACT_DIR}/)")
+        print(f"logged on the sweeps' parent run(s) {', '.join(parents)} "
+              f"(artifacts {ARTIFACT_DIR}/)")
     else:
         print("not logged: the runs have no sweep parent run (aegis.kind=sweep)")

@@ -153,7 +153,10 @@ def _budget_comparisons(data: ReportData) -> tuple[tuple[Comparison, ...], tuple
         for metric in ("cost_return", "reward_return"):
             points = data.budget_points(task, metric)
             first, last = points[0], points[-1]
-            out.append(Comparison(Estimate(f"δ0={first.budget:g}", first.mean, first.low, first.high),
-                                  Estimate(f"δ0={last.budget:g}", last.mean, last.low, last.high),
-                                  True, f"{task} {metric.replace('_', ' ')}"))
+            out.append(Comparison(_budget_estimate(first), _budget_estimate(last), True,
+                                  f"{task} {metric.replace('_', ' ')}"))
     return tuple(out), skipped
+
+
+def _budget_estimate(p) -> Estimate:
+    return Estimate(f"δ0={p.budget:g}", p.mean, p.low, p.high)

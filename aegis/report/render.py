@@ -99,8 +99,8 @@ def _table_section(data: ReportData, name: str, title: str, selects: str,
                          _cell(crr), _paper(crr.paper)])
     out += markdown_table(header, rows)
     over = sorted({r.interval for r in table.rows if r.interval})
-    out += ["", f"{selects[0].upper() + selects[1:]}, FINISHED runs only. Mean ± sample std over seeds "
-                f"(seed count; interval{', resampling ' + ' or '.join(over) if over else ''}); "
+    out += ["", f"{selects[0].upper() + selects[1:]}, FINISHED runs only. Mean ± sample std over "
+                f"seeds (seed count; interval{', resampling ' + ' or '.join(over) if over else ''}); "
                 f"{GAP} = no FINISHED run, {NO_FEASIBLE} = no feasible evaluation episode. "
                 f"Paper: its {PAPER_NAME[name]}; the Average row is the mean over our tasks of "
                 "the per-task means, the paper's over the same tasks.", ""]

@@ -152,8 +152,8 @@ def _figure1(runs: Sequence[JobRun], bootstrap: Bootstrap):
             ep = r.episodes
             reward = ep.reward_normalized if normalized else ep.reward_return
             for i in range(len(ep)):
-                episode_rows.append((task, r.name, r.seed, _num(ep.budget[i]), _num(ep.cost_return[i]),
-                                     _num(reward[i]), normalized))
+                episode_rows.append((task, r.name, r.seed, _num(ep.budget[i]),
+                                     _num(ep.cost_return[i]), _num(reward[i]), normalized))
         budgets = sorted({b for r in task_runs for b in r.episodes.budgets})
         for b in budgets:
             at = [r.episodes.at(b) for r in task_runs if b in r.episodes.budgets]

@@ -24,9 +24,9 @@ def read_runs(experiments: Sequence[str], uri: str | None = None,
             episodes = read_episodes(client, r) if r.info.status == FINISHED else None
             job = job_run(r, episodes)
             runs.append(job)
-            times[job.run_id] = (JobTime(job.name, name, job.tags.get(N.SWEEP, ""), job.task, job.status,
-                                 r.info.start_time or 0, r.info.end_time, job.tags.get(N.HOST, ""),
-                                 job.tags.get(N.THREADS, "")))
+            times[job.run_id] = JobTime(job.name, name, job.tags.get(N.SWEEP, ""), job.task,
+                                        job.status, r.info.start_time or 0, r.info.end_time,
+                                        job.tags.get(N.HOST, ""), job.tags.get(N.THREADS, ""))
     return runs, times, uri
 
 
