@@ -15,6 +15,7 @@ The job's directory holds:
 from __future__ import annotations
 
 import json
+import sys
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -175,12 +176,19 @@ def run_job(cfg: AegisConfig, out_dir: str | Path, tracker: Tracker | None = Non
     ckpt = out / "checkpoint.pt"
     atomic_write(out / "config.json", lambda tmp: tmp.write_text(json.dumps(cfg.to_dict(), indent=2)))
     tracker.log_params(cfg.to_dict())
-    if resume and ckpt.exists():
+    start = ckpt if resume and ckpt.exists() else (shorter_run(out, cfg) if resume else None)
+    if start == ckpt:
         previous = config_from_dict(load_checkpoint(ckpt)["config"])
         if previous.digest() != cfg.digest():
             raise ConfigError(f"'{ckpt}' holds a run of another config (digest {previous.digest()}, "
                               f"this one is {cfg.digest()}); use another output directory")
         trainer = Trainer.resume(ckpt, data.dataset, all_hooks, device, progress)
+    elif start is not None:
+        print(f"aegis: training on from {start} (the same config, fewer steps) to step {cfg.steps}",
+              file=sys.stderr, flush=True)
+        atomic_write(out / "continued_from.txt", lambda tmp: tmp.write_text(f"{start}\n"))
+        trainer = Trainer.resume(start, data.dataset, all_hooks, device, progress, cfg=cfg)
+        trainer.checkpoint_path = ckpt
     else:
         task = data.task
         reward_range = (task.max_reward_return, task.min_reward_return) if task is not None else None
@@ -194,6 +202,28 @@ def run_job(cfg: AegisConfig, out_dir: str | Path, tracker: Tracker | None = Non
     return JobResult(cfg, out, result.step, result.seconds, result.steps_per_second, metrics, ckpt,
                      evaluation=evaluation.report if data.task is not None else None,
                      oracle=evaluation.report if data.mdp is not None else None)
+
+
+def shorter_run(out: Path, cfg: AegisConfig) -> Path | None:
+    """The checkpoint, among `out`'s sibling directories, of the same config with fewer steps
+    that trained furthest (a sweep keeps each config of a job in its own directory), so that
+    a run with more steps trains on from it instead of from scratch; None if there is none."""
+    from aegis.trainer import continues
+
+    best, best_step = None, -1
+    for sibling in sorted(out.parent.glob("*/config.json")):
+        if sibling.parent == out or not (sibling.parent / "checkpoint.pt").exists():
+            continue
+        try:
+            saved = config_from_dict(json.loads(sibling.read_text()))
+        except (ValueError, ConfigError, TypeError):
+            continue
+        if saved.steps >= cfg.steps or saved.replace(steps=cfg.steps).digest() != cfg.digest():
+            continue
+        step = int(load_checkpoint(sibling.parent / "checkpoint.pt")["step"])
+        if continues(saved, cfg, step) and step > best_step:
+            best, best_step = sibling.parent / "checkpoint.pt", step
+    return best
 
 
 def _write_artifacts(out: Path, report, tracker: Tracker) -> None:

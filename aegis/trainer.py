@@ -75,6 +75,13 @@ class TrainResult:
     """The last value of every metric published during the run."""
 
 
+def continues(saved: AegisConfig, cfg: AegisConfig, step: int) -> bool:
+    """A checkpoint of `saved` at `step` can start `cfg` when the two differ in `steps` alone
+    and it has trained no further than cfg.steps: nothing in a step depends on the total, so
+    training on from it is the longer run itself (`test_resume_reproduces_the_uninterrupted_run`)."""
+    return saved.replace(steps=cfg.steps).digest() == cfg.digest() and step <= cfg.steps
+
+
 class Trainer:
     def __init__(self, cfg: AegisConfig, data: OfflineDataset, spec: AgentSpec,
                  hooks: Sequence[Hook] = (), device: str = "cpu", progress: bool = False,
@@ -92,10 +99,14 @@ class Trainer:
 
     @classmethod
     def resume(cls, checkpoint_path: str | Path, data: OfflineDataset, hooks: Sequence[Hook] = (),
-               device: str = "cpu", progress: bool = False) -> Trainer:
-        """Continue a run from its checkpoint; the rest of the run is as if never interrupted."""
+               device: str = "cpu", progress: bool = False, cfg: AegisConfig | None = None) -> Trainer:
+        """Continue a run from its checkpoint; the rest of the run is as if never interrupted.
+        `cfg`: train on to cfg.steps instead of the checkpoint's own (`continues`)."""
         state = load_checkpoint(checkpoint_path, device)
-        trainer = cls(config_from_dict(state["config"]), data, AgentSpec.from_dict(state["spec"]),
+        saved = config_from_dict(state["config"])
+        if cfg is not None and not continues(saved, cfg, int(state["step"])):
+            raise ValueError(f"'{checkpoint_path}' cannot start {cfg.digest()}: it is another config")
+        trainer = cls(cfg or saved, data, AgentSpec.from_dict(state["spec"]),
                       hooks, device, progress, checkpoint_path)
         trainer.agent.load_full_state(state["agent"])
         trainer.step = int(state["step"])

@@ -120,3 +120,39 @@ def test_the_training_loop_makes_its_tensors_on_the_trainer_device():
     with torch.device("meta"):
         result = trainer.run()
     assert result.step == 30 and np.isfinite(result.metrics["loss/q_r"])
+
+
+def test_a_longer_run_trains_on_from_the_shorter_one_without_touching_it(tmp_path):
+    data = _data()
+    cfg = _cfg()
+    spec = make_spec(cfg, data, -1.0, 1.0)
+    full = Recorder()
+    Trainer(cfg, data, spec, [full]).run()
+    short = tmp_path / "short.pt"
+    Trainer(dataclasses.replace(cfg, steps=20), data, spec, [Recorder()], checkpoint_path=short).run()
+    before = short.read_bytes()
+    second = Recorder()
+    longer = Trainer.resume(short, data, [second], cfg=cfg)
+    longer.checkpoint_path = tmp_path / "long.pt"
+    longer.run()
+    assert _losses(second) == _losses(full)[4:]
+    assert short.read_bytes() == before and torch.load(tmp_path / "long.pt", weights_only=True)["step"] == 40
+    with pytest.raises(ValueError, match="another config"):
+        Trainer.resume(short, data, cfg=dataclasses.replace(cfg, alpha=0.7))
+    with pytest.raises(ValueError, match="another config"):
+        Trainer.resume(tmp_path / "long.pt", data, cfg=dataclasses.replace(cfg, steps=30))
+
+
+def test_run_job_finds_the_shorter_sibling_run(tmp_path):
+    from aegis.run import run_job, shorter_run
+
+    cfg = make_config("smoke", task="toy-random-mdp", steps=40, eval_every=0, log_every=10)
+    job = tmp_path / "job"
+    run_job(dataclasses.replace(cfg, steps=20), job / "a", progress=False)
+    run_job(dataclasses.replace(cfg, steps=10, alpha=0.7), job / "b", progress=False)
+    assert shorter_run(job / "c", cfg) == job / "a" / "checkpoint.pt"
+    assert shorter_run(job / "c", dataclasses.replace(cfg, steps=20)) is None  # not fewer steps
+    assert shorter_run(job / "c", dataclasses.replace(cfg, seed=1)) is None
+    result = run_job(cfg, job / "c", progress=False)
+    assert result.steps == 40 and (job / "c" / "continued_from.txt").read_text().strip() == str(job / "a" / "checkpoint.pt")
+    assert torch.load(job / "a" / "checkpoint.pt", weights_only=True)["step"] == 20
