@@ -27,7 +27,7 @@ from aegis.atomic import atomic_write
 from aegis.checkpoint import load_checkpoint
 from aegis.config import AegisConfig, config_from_dict
 from aegis.data.dataset import OfflineDataset
-from aegis.errors import ConfigError
+from aegis.errors import ConfigError, DataError
 from aegis.hooks import Hook, NullTracker, PeriodicHook, Tracker, TrackingHook
 from aegis.toy import FiniteMDP, is_toy, make_toy, sample_dataset
 from aegis.trainer import Trainer, make_spec
@@ -220,7 +220,10 @@ def shorter_run(out: Path, cfg: AegisConfig) -> Path | None:
             continue
         if saved.steps >= cfg.steps or saved.replace(steps=cfg.steps).digest() != cfg.digest():
             continue
-        step = int(load_checkpoint(sibling.parent / "checkpoint.pt")["step"])
+        try:
+            step = int(load_checkpoint(sibling.parent / "checkpoint.pt")["step"])
+        except DataError:  # not a checkpoint (a damaged file): start from scratch rather than fail
+            continue
         if continues(saved, cfg, step) and step > best_step:
             best, best_step = sibling.parent / "checkpoint.pt", step
     return best
