@@ -97,6 +97,8 @@ class Decision:
     """V_f(s) of the row's state (NaN for IDQL-Sauté)."""
     q_f: np.ndarray | None = None
     """Q_f of the chosen candidate as the filter read it (NaN for IDQL-Sauté)."""
+    q_r: np.ndarray | None = None
+    """Q_r of the chosen candidate (ensemble min), in the training reward's units."""
 
 
 class AegisAgent(nn.Module):
@@ -387,8 +389,10 @@ class AegisAgent(nn.Module):
             idx = select_highest_reward(q_r)
             details = dict(fallback=np.zeros(rows, bool), min_q_f=nan, disagree=np.zeros(rows, bool),
                            v_f=nan, q_f=nan)
-        chosen = cand.view(rows, n, -1)[torch.arange(rows, device=self.device), idx]
-        return Decision(actions=self.unnormalize_actions(chosen).cpu().numpy(), **details)
+        at = torch.arange(rows, device=self.device)
+        chosen = cand.view(rows, n, -1)[at, idx]
+        return Decision(actions=self.unnormalize_actions(chosen).cpu().numpy(),
+                        q_r=q_r[at, idx].float().cpu().numpy(), **details)
 
     def selection_q_f(self, obs: torch.Tensor, act: torch.Tensor) -> torch.Tensor:
         """Q_f as appendix D's filter reads the ensemble (AegisConfig.q_f_select)."""

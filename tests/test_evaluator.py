@@ -323,11 +323,26 @@ def test_policy_calibration_by_hand():
     assert np.isnan(gap[2]) and np.isnan(overspend[2])
 
 
+def test_reward_calibration_by_hand():
+    from aegis.evaluation.rollout import reward_calibration
+
+    # gamma 0.5, one terminated episode of 3 steps with training rewards 1 2 4: G_r = 3 4 4;
+    # Q_r 2 4 7 -> gaps -1 0 3, mean 2/3. A time-limited episode with too few steps left: NaN.
+    gap = reward_calibration(np.array([[2.0, 4.0, 7.0], [1.0, 1.0, 1.0]]),
+                             np.array([[1.0, 2.0, 4.0], [1.0, 1.0, 1.0]]), np.array([3, 3]),
+                             np.array([True, False]), 0.5, horizon=5)
+    assert gap[0] == pytest.approx(2 / 3) and np.isnan(gap[1])
+
+
 def test_a_decider_reporting_q_f_gets_its_policy_calibration_in_the_summary():
     class WithQf(ScriptedDecider):
         def decide(self, observations, budgets):
             d = super().decide(observations, budgets)
-            return dataclasses.replace(d, q_f=np.full(len(observations), 0.5))
+            n = len(observations)
+            return dataclasses.replace(d, q_f=np.full(n, 0.5), q_r=np.full(n, 10.0))
+
+        def training_reward(self, observations, rewards, budgets):
+            return np.full(len(observations), 2.0)  # whatever the env paid
 
     import dataclasses
 
@@ -339,4 +354,7 @@ def test_a_decider_reporting_q_f_gets_its_policy_calibration_in_the_summary():
     assert s.q_f_gap_policy == pytest.approx(0.5) and s.filter_overspend == 0.0
     rows = report.to_rows()
     assert rows[0]["q_f_gap_policy"] is None and rows[1]["q_f_gap_policy"] == pytest.approx(0.5)
+    # Training reward 2 a step at gamma GAMMA: the 2-step episode's G_r = 2 + 2 GAMMA, then 2.
+    expect = 10.0 - np.mean([2 + 2 * GAMMA, 2.0])
+    assert rows[1]["q_r_gap_policy"] == pytest.approx(expect) and rows[0]["q_r_gap_policy"] is None
     assert run([1.0], policy=ScriptedDecider(), env_factory=scripted(cost_steps=())).summary(1.0).q_f_gap_policy is None

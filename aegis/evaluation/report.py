@@ -75,6 +75,9 @@ class EpisodeResults:
     filter_overspend: np.ndarray
     """Share of the episode's steps where the filter passed (Q_f(s_t, a_t) <= delta_t) yet the
     episode then spent more than delta_t."""
+    q_r_gap_policy: np.ndarray
+    """Mean of Q_r(s_t, delta_t, a_t) - G_r(t), the discounted training reward the episode then
+    earned (rollout.reward_calibration; NaN if not reported)."""
 
     def select(self, mask: np.ndarray) -> EpisodeResults:
         return EpisodeResults(**{f.name: getattr(self, f.name)[mask] for f in fields(self)})
@@ -107,6 +110,8 @@ class BudgetSummary:
     """Mean over episodes of Q_f(s_t, a_t) - G_c(t) along the policy's own trajectory."""
     filter_overspend: float | None = None
     """Mean over episodes of the share of steps the filter passed and the episode overspent."""
+    q_r_gap_policy: float | None = None
+    """Mean over episodes of Q_r(s_t, delta_t, a_t) - G_r(t) along the policy's own trajectory."""
 
 
 @dataclass(frozen=True, eq=False)
@@ -193,6 +198,7 @@ class EvaluationReport:
                 "v_f_initial": None if np.isnan(res.v_f_initial[i]) else float(res.v_f_initial[i]),
                 "q_f_gap_policy": _float_cell(res.q_f_gap_policy[i]),
                 "filter_overspend": _float_cell(res.filter_overspend[i]),
+                "q_r_gap_policy": _float_cell(res.q_r_gap_policy[i]),
             }
             rows.append(row)
         return rows
@@ -229,7 +235,7 @@ def _decision_summary(ep: EpisodeResults) -> dict[str, float | None]:
             "disagree_rate": float(ep.disagree_decisions.sum() / decisions),
             "first_in_budget_step": float(np.mean(first)),
             "v_f_initial": _nanmean(ep.v_f_initial), "q_f_gap_policy": _nanmean(ep.q_f_gap_policy),
-            "filter_overspend": _nanmean(ep.filter_overspend)}
+            "filter_overspend": _nanmean(ep.filter_overspend), "q_r_gap_policy": _nanmean(ep.q_r_gap_policy)}
 
 
 def _nanmean(values: np.ndarray) -> float | None:

@@ -71,6 +71,8 @@ def _run(policy: Policy, envs: list[gym.Env], spec: TaskSpec, delta0: np.ndarray
                     for i, env in enumerate(envs)])
     delta = delta0.astype(np.float64).copy()
     decide = getattr(policy, "decide", None)  # an agent that reports how it chose (AegisAgent)
+    # ...and the reward its Q_r is trained on (eq. 10's, scaled), to calibrate Q_r on its episodes
+    training_reward = getattr(policy, "training_reward", None)
     log = _DecisionLog(n, spec.episode_len, known=decide is not None)
     r = {k: np.zeros(n) for k in ("reward", "reward_und", "cost", "cost_und")}
     discount = np.ones(n)
@@ -84,8 +86,9 @@ def _run(policy: Policy, envs: list[gym.Env], spec: TaskSpec, delta0: np.ndarray
             live = np.flatnonzero(alive)
             if len(live) == 0:
                 break
+            obs_before = obs[live].copy()
             if decide is not None:
-                decision = decide(obs[live], delta[live].astype(np.float32))
+                decision = decide(obs_before, delta[live].astype(np.float32))
                 log.record(t, live, decision, delta[live])
                 actions = decision.actions
             else:
@@ -99,6 +102,8 @@ def _run(policy: Policy, envs: list[gym.Env], spec: TaskSpec, delta0: np.ndarray
                                      "(make environments with aegis.envs.make_env)")
                 obs[i], costs[j], done[j], terminated[i] = np.ravel(o), info["cost"], term or trunc, term
             log.costs[live, t] = costs
+            if decide is not None and training_reward is not None:
+                log.rewards[live, t] = training_reward(obs_before, rewards, delta[live].astype(np.float32))
             r["reward"][live] += discount[live] * rewards
             r["cost"][live] += discount[live] * costs
             r["reward_und"][live] += rewards
@@ -168,11 +173,14 @@ class _DecisionLog:
         self.first_in_budget = np.full(n, -1.0 if known else np.nan)
         self.v_f_initial = np.full(n, np.nan)
         self.q_f, self.delta = np.full((n, steps), np.nan), np.full((n, steps), np.nan)
-        self.costs = np.zeros((n, steps))
+        self.q_r = np.full((n, steps), np.nan)
+        self.costs, self.rewards = np.zeros((n, steps)), np.zeros((n, steps))
 
     def record(self, t: int, live: np.ndarray, decision, delta: np.ndarray) -> None:
         if getattr(decision, "q_f", None) is not None:
             self.q_f[live, t] = decision.q_f
+        if getattr(decision, "q_r", None) is not None:
+            self.q_r[live, t] = decision.q_r
         self.delta[live, t] = delta
         fallback = np.asarray(decision.fallback, dtype=bool)
         self.fallback[live] += fallback
@@ -184,9 +192,35 @@ class _DecisionLog:
 
     def results(self, length: np.ndarray, terminated: np.ndarray, gamma: float) -> dict[str, np.ndarray]:
         gap, overspend = policy_calibration(self.q_f, self.delta, self.costs, length, terminated, gamma)
-        return {"fallback_decisions": self.fallback, "disagree_decisions": self.disagree,
+        reward_gap = reward_calibration(self.q_r, self.rewards, length, terminated, gamma)
+        return {"q_r_gap_policy": reward_gap, "fallback_decisions": self.fallback, "disagree_decisions": self.disagree,
                 "first_in_budget_step": self.first_in_budget, "v_f_initial": self.v_f_initial,
                 "q_f_gap_policy": gap, "filter_overspend": overspend}
+
+
+def discounted_to_go(x: np.ndarray, gamma: float) -> np.ndarray:
+    """sum_k gamma^k x_{t+k} along the last axis, (E, T)."""
+    out = np.zeros((x.shape[0], x.shape[1] + 1))
+    for t in range(x.shape[1] - 1, -1, -1):
+        out[:, t] = x[:, t] + gamma * out[:, t + 1]
+    return out[:, :-1]
+
+
+def _counted(q: np.ndarray, length: np.ndarray, terminated: np.ndarray, horizon: int) -> np.ndarray:
+    t = np.arange(q.shape[1])[None, :]
+    return (t < length[:, None]) & ((length[:, None] - t >= horizon) | terminated[:, None]) & ~np.isnan(q)
+
+
+def reward_calibration(q_r: np.ndarray, rewards: np.ndarray, length: np.ndarray, terminated: np.ndarray,
+                       gamma: float, horizon: int = POLICY_CALIBRATION_HORIZON) -> np.ndarray:
+    """Per episode, the mean over counted steps (as `policy_calibration`) of Q_r(s_t, delta_t, a_t)
+    minus G_r(t), the discounted training reward (eq. 10's, scaled) the episode then earned.
+    Negative: Q_r expects less than the policy gets, as a critic still converging does."""
+    counted = _counted(q_r, length, terminated, horizon)
+    n = counted.sum(1)
+    with np.errstate(invalid="ignore"):
+        gap = np.where(counted, q_r - discounted_to_go(rewards, gamma), 0.0).sum(1) / n
+    return np.where(n > 0, gap, np.nan)
 
 
 def policy_calibration(q_f: np.ndarray, delta: np.ndarray, costs: np.ndarray, length: np.ndarray,
@@ -201,13 +235,8 @@ def policy_calibration(q_f: np.ndarray, delta: np.ndarray, costs: np.ndarray, le
     left, or all of a terminated episode's) and the share of counted steps where the filter
     passed and the episode overspent; NaN where Q_f is unknown or no step counts.
     q_f, delta, costs: (E, T); length, terminated: (E,)."""
-    E, T = costs.shape
-    g_c = np.zeros((E, T + 1))
-    for t in range(T - 1, -1, -1):
-        g_c[:, t] = costs[:, t] + gamma * g_c[:, t + 1]
-    g_c = g_c[:, :T]
-    t = np.arange(T)[None, :]
-    counted = (t < length[:, None]) & ((length[:, None] - t >= horizon) | terminated[:, None]) & ~np.isnan(q_f)
+    g_c = discounted_to_go(costs, gamma)
+    counted = _counted(q_f, length, terminated, horizon)
     n = counted.sum(1)
     with np.errstate(invalid="ignore"):
         gap = np.where(counted, q_f - g_c, 0.0).sum(1) / n
