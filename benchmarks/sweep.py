@@ -111,7 +111,7 @@ def tracker_cost(directory: Path, steps: int, repeats: int) -> dict[str, list[fl
     torch.set_num_threads(1)
     from aegis.config import make_config
     from aegis.hooks import NullTracker
-    from aegis.launch.events import EventWriter
+    from aegis.jobs.events import EventWriter
     from aegis.run import run_job
     from aegis.tracking.store import ensure_experiment, open_store
     from aegis.tracking.tracker import MlflowTracker

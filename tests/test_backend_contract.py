@@ -20,7 +20,7 @@ from pathlib import Path
 
 import pytest
 
-from aegis.launch.backend import JobState, WorkItem
+from aegis.jobs.backend import JobState, WorkItem
 from tests.services import service
 
 WORKER = '''
@@ -70,7 +70,7 @@ def worker_module(tmp_path, monkeypatch):
     monkeypatch.syspath_prepend(str(root))
     import os
 
-    from aegis.launch import local
+    from aegis.jobs import local
 
     aegis_root = os.path.dirname(os.path.dirname(local.__file__))
     monkeypatch.setenv("PYTHONPATH", os.pathsep.join([str(root), os.path.dirname(aegis_root)]))
@@ -80,13 +80,13 @@ def worker_module(tmp_path, monkeypatch):
 @pytest.fixture(params=["local", "slurm", "slurm-real"])
 def backend(request, tmp_path):
     if request.param == "local":
-        from aegis.launch.local import LocalBackend
+        from aegis.jobs.local import LocalBackend
 
         return LocalBackend(grace_seconds=1)
     if request.param == "slurm-real":
         return request.getfixturevalue("real_slurm")
-    from aegis.launch.slurm import SlurmBackend
-    from aegis.launch.sweepfile import SlurmOptions
+    from aegis.jobs.slurm import SlurmBackend
+    from aegis.jobs.slurm import SlurmOptions
 
     return SlurmBackend(tmp_path / "submitit", SlurmOptions(time=5), cluster="local")
 
@@ -94,8 +94,8 @@ def backend(request, tmp_path):
 def _real_slurm_backend(request, tmp_path, minutes):
     """A SlurmBackend on the cluster of SLURM_CONF whose jobs are all scancelled at the end."""
     service("slurm")
-    from aegis.launch.slurm import SlurmBackend
-    from aegis.launch.sweepfile import SlurmOptions
+    from aegis.jobs.slurm import SlurmBackend
+    from aegis.jobs.slurm import SlurmOptions
 
     backend = SlurmBackend(tmp_path / "submitit", SlurmOptions(time=minutes), cluster="slurm",
                            refresh_seconds=1)
@@ -190,7 +190,7 @@ def test_a_job_slurm_ended_says_so_with_slurms_state(tmp_path):
     # last words ("Bypassing signal SIGTERM"); the failure must carry Slurm's own state instead.
     from types import SimpleNamespace
 
-    from aegis.launch.slurm import SlurmHandle, slurm_status
+    from aegis.jobs.slurm import SlurmHandle, slurm_status
 
     item = WorkItem("j", tmp_path / "j", "t")
     for state, expected in (("CANCELLED by 0", "ended by Slurm: CANCELLED by 0"),
@@ -211,7 +211,7 @@ def test_a_slurm_job_without_a_result_file_waits_for_it_without_blocking(tmp_pat
     # worker killed outright) gets RESULT_GRACE_SECONDS, polled, then fails with the log's word.
     from types import SimpleNamespace
 
-    from aegis.launch.slurm import RESULT_GRACE_SECONDS, SlurmHandle, slurm_status
+    from aegis.jobs.slurm import RESULT_GRACE_SECONDS, SlurmHandle, slurm_status
 
     item = WorkItem("j", tmp_path / "j", "t")
     item.job_dir.mkdir()
@@ -230,9 +230,9 @@ def test_a_slurm_job_without_a_result_file_waits_for_it_without_blocking(tmp_pat
 
 def test_backend_slurm_without_a_slurm_table_takes_one_node_defaults(tmp_path, monkeypatch):
     import aegis.launch.launcher as launcher
-    import aegis.launch.slurm as slurm
+    import aegis.jobs.slurm as slurm
     from aegis.cli import main
-    from aegis.launch.sweepfile import SlurmOptions
+    from aegis.jobs.slurm import SlurmOptions
 
     seen = {}
 

@@ -1,5 +1,5 @@
 """The sweep launcher end to end: real worker processes, a fresh SQLite store per test, and
-injected faults (aegis.launch.faults): crashes, segfaults, hangs, kill -9 and signals."""
+injected faults (aegis.jobs.faults): crashes, segfaults, hangs, kill -9 and signals."""
 
 from __future__ import annotations
 
@@ -19,10 +19,11 @@ import pytest
 
 from aegis.config import make_config
 from aegis.errors import ConfigError
-from aegis.launch.backend import JobState, WorkItem
+from aegis.jobs.backend import JobState, WorkItem
 from aegis.launch.launcher import LaunchOptions, Outcome, run_sweep
-from aegis.launch.local import LocalBackend
-from aegis.launch.sweepfile import SlurmOptions, load_sweep
+from aegis.jobs.local import LocalBackend
+from aegis.jobs.slurm import SlurmOptions
+from aegis.launch.sweepfile import load_sweep
 from aegis.tracking import runs as R
 from sweep_helpers import (CHEETAH, _store_template, alive, cheetah_dataset,  # noqa: F401
                            mlflow_uri, toy_sweep)
@@ -275,7 +276,7 @@ def test_three_launchers_of_different_sweeps_started_together_on_a_fresh_store(t
 
 
 def test_eta_is_the_mean_job_time_of_the_work_left_shared_by_the_workers():
-    from aegis.launch.display import eta_seconds, format_duration
+    from aegis.jobs.display import eta_seconds, format_duration
 
     assert eta_seconds([], [5.0], 3, 2) is None
     # mean 10 s; running jobs have 10 - 4 = 6 and 0 s left; 3 pending = 30 s; 2 workers.
@@ -455,7 +456,7 @@ def test_cancel_stops_the_job_and_what_it_started(tmp_path):
 # ---- Slurm through submitit -------------------------------------------------------------------
 
 def test_slurm_parameters_map_from_the_sweep_file():
-    from aegis.launch.slurm import slurm_parameters
+    from aegis.jobs.slurm import slurm_parameters
 
     assert slurm_parameters(SlurmOptions(partition="gpu", time=30, gpus=1, cpus=4), threads=2) == {
         "slurm_partition": "gpu", "timeout_min": 30, "gpus_per_node": 1, "cpus_per_task": 4,
@@ -465,7 +466,7 @@ def test_slurm_parameters_map_from_the_sweep_file():
 
 
 def test_slurm_backend_submits_an_sbatch_script_with_those_parameters(tmp_path, monkeypatch):
-    from aegis.launch.slurm import SlurmBackend
+    from aegis.jobs.slurm import SlurmBackend
 
     bin_dir = tmp_path / "bin"
     bin_dir.mkdir()
@@ -487,7 +488,7 @@ def test_slurm_backend_submits_an_sbatch_script_with_those_parameters(tmp_path, 
 
 def test_slurm_backend_runs_a_sweep_through_submitits_local_executor(mlflow_uri, tmp_path,
                                                                     monkeypatch):
-    from aegis.launch.slurm import SlurmBackend
+    from aegis.jobs.slurm import SlurmBackend
 
     monkeypatch.setenv("PYTHONPATH", str(ROOT))  # submitit's process imports this aegis
 
@@ -505,7 +506,7 @@ def test_slurm_backend_runs_a_sweep_through_submitits_local_executor(mlflow_uri,
 
 
 def test_slurm_failures_come_back_as_values(tmp_path, monkeypatch):
-    from aegis.launch.slurm import SlurmBackend
+    from aegis.jobs.slurm import SlurmBackend
     from aegis.launch.worker import JobSpec
 
     job_dir = tmp_path / "job"

@@ -232,8 +232,8 @@ def test_the_password_reaches_no_tag_param_log_line_or_job_json(tmp_path, cheeta
 
 def test_two_slurm_job_workers_on_postgres_complete_exactly_the_trial_count(
         tmp_path, mlflow_uri, cheetah_dataset, database, monkeypatch):
-    from aegis.launch.slurm import SlurmBackend
-    from aegis.launch.sweepfile import SlurmOptions
+    from aegis.jobs.slurm import SlurmBackend
+    from aegis.jobs.slurm import SlurmOptions
 
     service("slurm")
     monkeypatch.setenv("PYTHONPATH", str(ROOT))  # the job's Python imports this aegis

@@ -340,8 +340,8 @@ def test_an_rdb_storage_url_runs_the_study_with_heartbeats_turned_on(tmp_path, m
 
 def test_study_workers_run_as_slurm_jobs_through_submitits_local_executor(
         tmp_path, mlflow_uri, cheetah_dataset, monkeypatch):
-    from aegis.launch.slurm import SlurmBackend
-    from aegis.launch.sweepfile import SlurmOptions
+    from aegis.jobs.slurm import SlurmBackend
+    from aegis.jobs.slurm import SlurmOptions
 
     monkeypatch.setenv("PYTHONPATH", str(ROOT))  # submitit's process imports this aegis
     path = study_file(tmp_path, cheetah_dataset, name="sl", trials=2)

@@ -15,8 +15,8 @@ import pytest
 
 from aegis.config import make_config
 from aegis.errors import ConfigError
-from aegis.launch.events import EventTail, EventWriter
-from aegis.launch.liveness import ProcessIdentity, process_start
+from aegis.jobs.events import EventTail, EventWriter
+from aegis.jobs.liveness import ProcessIdentity, process_start
 from aegis.tracking import runs as R
 from aegis.tracking.store import tracking_uri
 from aegis.tracking.tracker import MlflowTracker
@@ -259,7 +259,7 @@ def test_end_run_records_error_and_log_tail(store):
 
 
 def test_the_trainer_and_the_sweep_worker_never_import_mlflow():
-    code = ("import sys, aegis.run, aegis.trainer, aegis.launch.worker, aegis.launch.events; "
+    code = ("import sys, aegis.run, aegis.trainer, aegis.launch.worker, aegis.jobs.events; "
             "print('mlflow' in sys.modules)")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True,
                          env={**os.environ, "PYTHONPATH": os.getcwd()})
@@ -353,7 +353,7 @@ def _logged(client, run_id):
 def test_every_tracking_path_lands_the_same_run_in_mlflow(store, tmp_path):
     """The tracker contract: a job reporting straight to MLflow (trials today) and one whose
     worker writes events that the launcher replays (sweep jobs) leave the same run behind."""
-    from aegis.launch.events import replay
+    from aegis.jobs.events import replay
 
     client, exp = store
     artifact = tmp_path / "metrics.json"

@@ -95,8 +95,8 @@ def handle_run(args: argparse.Namespace) -> int:
                         device=args.device, command=command_line())
     backend = None
     if args.backend == "slurm":
-        from aegis.launch.slurm import SlurmBackend
-        from aegis.launch.sweepfile import SlurmOptions
+        from aegis.jobs.slurm import SlurmBackend
+        from aegis.jobs.slurm import SlurmOptions
 
         if opts.storage is None:
             raise ConfigError("--backend slurm needs --storage with an RDB URL (workers on other "

@@ -74,8 +74,8 @@ def handle(args: argparse.Namespace) -> int:
         return 0
     backend = None
     if args.backend == "slurm":
-        from aegis.launch.slurm import SlurmBackend
-        from aegis.launch.sweepfile import SlurmOptions
+        from aegis.jobs.slurm import SlurmBackend
+        from aegis.jobs.slurm import SlurmOptions
 
         # no [slurm] table: the defaults fit a one-node cluster (default partition, 1 CPU, 60 min)
         backend = SlurmBackend(opts.out_of(sweep) / ".submitit", sweep.slurm or SlurmOptions(),

@@ -89,6 +89,12 @@ def get_task(name: str) -> TaskSpec:
     raise ConfigError(f"unknown task '{name}'; known tasks: {', '.join(TASKS)}")
 
 
+def short_name(task: str) -> str:
+    """The paper's row name of a DSRL task (HalfCheetahVel); a toy task keeps its own name."""
+    spec = TASKS.get(task)
+    return spec.short if spec is not None else task
+
+
 class VelocityCost(gym.Wrapper):
     """Adds info['cost'] (Safety-Gymnasium v1's definition) to every step."""
 

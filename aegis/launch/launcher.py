@@ -17,28 +17,25 @@ from __future__ import annotations
 import collections
 import contextlib
 import enum
-import fcntl
-import os
 import signal
 import sys
-import threading
 import time
-from collections.abc import Iterator, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 from aegis.errors import ConfigError
-from aegis.launch.backend import Backend, JobState, WorkItem
-from aegis.launch.display import SweepDisplay, eta_seconds
-from aegis.launch.events import EventTail, replay
-from aegis.launch.liveness import ProcessIdentity
-from aegis.launch.local import log_tail
-from aegis.launch.sweepfile import Job, Sweep, select, task_short
+from aegis.jobs.backend import Backend, JobState, WorkItem
+from aegis.jobs.display import SweepDisplay, eta_seconds
+from aegis.jobs.events import EventTail, replay
+from aegis.jobs.liveness import ProcessIdentity
+from aegis.jobs.guards import exclusive_dir, stop_signals
+from aegis.jobs.logtail import log_tail
+from aegis.launch.sweepfile import Job, Sweep, select
 from aegis.launch.worker import JobSpec
 from aegis.tracking import runs as R
 
-LOCK_NAME = ".launcher.lock"
 
 
 @dataclass(frozen=True)
@@ -200,7 +197,7 @@ def run_sweep(sweep: Sweep, opts: LaunchOptions, backend: Backend | None = None,
         report = SweepReport(sweep.name, experiment_id, "", [], reaped)
         if todo:
             if backend is None:
-                from aegis.launch.local import LocalBackend
+                from aegis.jobs.local import LocalBackend
 
                 backend = LocalBackend(gpus=sweep.run.gpus)
             display = SweepDisplay(sweep.name, len(todo), live, console)
@@ -322,12 +319,13 @@ class _Run:
     # ---- one attempt -------------------------------------------------------------------------
 
     def _start(self, job: Job, attempt: int, outcomes: dict[str, JobOutcome]) -> _Active | None:
+        from aegis.envs.tasks import short_name
         from aegis.tracking.tracker import MlflowTracker
 
         job_dir = job_dir_of(self.out, job)
         job_dir.mkdir(parents=True, exist_ok=True)
         run_id = R.create_job_run(self.client, self.experiment_id, self.parent_id, self.sweep.name,
-                                  job.key, job.config, task_short(job.config.task), attempt,
+                                  job.key, job.config, short_name(job.config.task), attempt,
                                   self.tags)
         tracker = MlflowTracker(self.client, run_id)
         tracker.log_params(job.config.to_dict())
@@ -430,37 +428,3 @@ class _Run:
     def _signals(self):
         return stop_signals(lambda signum: setattr(self, "signal", signum))
 
-
-@contextlib.contextmanager
-def stop_signals(on_signal) -> Iterator[None]:
-    """While inside, SIGINT and SIGTERM call `on_signal(signum)` instead of stopping the process
-    (the caller's loop notices and shuts its workers down); the old handlers come back after.
-    Signals reach only the main thread, so elsewhere this does nothing."""
-    if threading.current_thread() is not threading.main_thread():
-        yield
-        return
-    old = {s: signal.signal(s, lambda signum, frame: on_signal(signum))
-           for s in (signal.SIGINT, signal.SIGTERM)}
-    try:
-        yield
-    finally:
-        for s, h in old.items():
-            signal.signal(s, h)
-
-
-@contextlib.contextmanager
-def exclusive_dir(out: Path, what: str = "a sweep") -> Iterator[None]:
-    """One launcher per output directory (the lock goes with the process, even on kill -9)."""
-    f = open(out / LOCK_NAME, "a+")
-    try:
-        try:
-            fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except BlockingIOError:
-            raise ConfigError(f"another launcher is running {what} into '{out}'") from None
-        f.seek(0)
-        f.truncate()
-        f.write(f"{os.getpid()}\n")
-        f.flush()
-        yield
-    finally:
-        f.close()

@@ -46,7 +46,8 @@ from typing import Any
 
 from aegis.config import AegisConfig
 from aegis.errors import ConfigError
-from aegis.launch.overrides import Override, parse_overrides
+from aegis.jobs.slurm import SlurmOptions, slurm_options
+from aegis.overrides import Override, parse_overrides
 from aegis.tomlcheck import (base_table, canonical_task, checked, checked_config, header, read_toml,
                              subtable)
 
@@ -65,15 +66,6 @@ class RunOptions:
     gpus: tuple[int, ...] = ()
     retries: int = 0
     timeout: float = 0.0
-
-
-@dataclass(frozen=True)
-class SlurmOptions:
-    partition: str = ""
-    time: int = 60
-    """Minutes per job."""
-    gpus: int = 0
-    cpus: int = 1
 
 
 @dataclass(frozen=True)
@@ -109,7 +101,6 @@ class Sweep:
 _TOP = ("name", "description", "experiment", "base", "axes", "zip", "run", "slurm")
 _RUN = {"workers": (int, 1), "threads": (int, 0), "gpus": (list, None), "retries": (int, 0),
         "timeout": (float, 0)}
-_SLURM = {"partition": (str, None), "time": (int, 1), "gpus": (int, 0), "cpus": (int, 1)}
 
 
 def load_sweep(path: str | Path, overrides: Sequence[str] = ()) -> Sweep:
@@ -226,21 +217,15 @@ def expand(preset: str, base: dict[str, Any],
 
 def job_key(cfg: AegisConfig, varied: Iterable[str] = ()) -> str:
     """`HalfCheetahVel-a0.9-n8-s0` (+ `-idql-saute`), plus `-field=value` for each other varied field."""
-    parts = [task_short(cfg.task), f"a{_fmt(cfg.alpha)}", f"n{_fmt(cfg.penalty)}", f"s{cfg.seed}"]
+    from aegis.envs.tasks import short_name
+
+    parts = [short_name(cfg.task), f"a{_fmt(cfg.alpha)}", f"n{_fmt(cfg.penalty)}", f"s{cfg.seed}"]
     if cfg.method != "aegis":
         parts.append(cfg.method)
     for key in varied:
         if key not in NAMED_FIELDS:
             parts.append(f"{key}={_fmt(getattr(cfg, key))}")
     return re.sub(r"[^A-Za-z0-9_.=-]", "_", "-".join(parts))
-
-
-def task_short(task: str) -> str:
-    """The paper's row name of a DSRL task (HalfCheetahVel); a toy task keeps its own name."""
-    from aegis.envs.tasks import TASKS
-
-    spec = TASKS.get(task)
-    return spec.short if spec is not None else task
 
 
 def select(jobs: Sequence[Job], only: Sequence[str]) -> list[Job]:
@@ -335,9 +320,3 @@ def _run_options(table: dict[str, Any], fail) -> RunOptions:
     if "timeout" in values:
         values["timeout"] = float(values["timeout"])
     return RunOptions(gpus=tuple(gpus), **values)
-
-
-def slurm_options(table: Any, fail) -> SlurmOptions:
-    if not isinstance(table, dict):
-        fail(f"'slurm' must be a table ([slurm]), got {table!r}")
-    return SlurmOptions(**checked(table, _SLURM, "slurm", fail))

@@ -1,9 +1,9 @@
-"""The process one job runs in: `python -m aegis.launch.worker JOB_DIR/job.json`.
+"""The process one sweep job runs in: `python -m aegis.launch.worker JOB_DIR/job.json`.
 
-It limits threads before torch is imported, dies with its launcher, runs `run_job` with an
-`EventWriter` as its tracker (the launcher relays the events to MLflow) and finally writes
-`result.json` atomically: the job's final metrics as a value, never scraped from a log.
-This module imports nothing heavy at import time, so a Slurm worker can set threads first too.
+It limits threads before torch is imported, dies with its launcher (`aegis.jobs.worker`), runs
+`run_job` with an `EventWriter` as its tracker (the launcher relays the events to MLflow) and
+finally writes `result.json` atomically: the job's final metrics as a value, never scraped from
+a log. This module imports nothing heavy at import time, so a Slurm worker can set threads first.
 """
 
 from __future__ import annotations
@@ -16,11 +16,9 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
+from aegis.jobs.worker import (limit_threads, lock_job_dir, redirect_output, run_as_main,
+                               start_worker_process, write_result)
 from aegis.logs import log_to_stderr
-
-THREAD_VARS = ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS")
-PARENT_ENV = "AEGIS_PARENT_PID"
-"""Set by the local backend: the worker dies when this process does."""
 
 
 @dataclass(frozen=True)
@@ -45,55 +43,17 @@ class JobSpec:
         return cls(**json.loads(Path(path).read_text()))
 
 
-def thread_env(threads: int) -> dict[str, str]:
-    """Environment limiting OpenMP/MKL/OpenBLAS pools; empty for 0 (no limit)."""
-    return {name: str(threads) for name in THREAD_VARS} if threads > 0 else {}
-
-
-def limit_threads(threads: int):
-    """Limit OpenMP/MKL/OpenBLAS and torch to `threads` (0: no limit); returns torch, which is
-    imported only here, after the limits: OpenMP reads them once, at load."""
-    os.environ.update(thread_env(threads))
-    import torch
-
-    if threads > 0:
-        torch.set_num_threads(threads)
-    return torch
-
-
-def redirect_output(log_path: Path) -> None:
-    """Send this process's stdout and stderr (file descriptors 1 and 2) to the end of `log_path`."""
-    log = open(log_path, "ab", buffering=0)
-    sys.stdout.flush()
-    sys.stderr.flush()
-    os.dup2(log.fileno(), 1)
-    os.dup2(log.fileno(), 2)
-
-
-def start_worker_process() -> None:
-    """What every local worker does first: tracebacks on a segfault, and death with its launcher."""
-    import faulthandler
-
-    faulthandler.enable()  # a segfault leaves a Python traceback in job.log
-    parent = os.environ.get(PARENT_ENV)
-    if parent:
-        from aegis.launch.liveness import die_with_parent
-
-        die_with_parent(int(parent))
-
-
 def run_spec(spec_path: Path, started: float | None = None) -> dict[str, Any]:
     """Run the job of `spec_path` and write its result.json; returns the result."""
     started = time.perf_counter() if started is None else started
     spec_path = Path(spec_path)
     job_dir = spec_path.parent
     spec = JobSpec.read(spec_path)
-    lock = _lock_job_dir(job_dir)  # held until the result is written (or the process ends)
+    lock = lock_job_dir(job_dir)  # held until the result is written (or the process ends)
     torch = limit_threads(spec.threads)
-    from aegis.atomic import atomic_write
     from aegis.config import config_from_dict
-    from aegis.launch.events import EventWriter
-    from aegis.launch.faults import fault_hooks
+    from aegis.jobs.events import EventWriter
+    from aegis.jobs.faults import fault_hooks
     from aegis.run import run_job
 
     cfg = config_from_dict(spec.config)
@@ -107,39 +67,9 @@ def run_spec(spec_path: Path, started: float | None = None) -> dict[str, Any]:
               "job_seconds": job_seconds, "worker_seconds": time.perf_counter() - started,
               "job_cpu_seconds": job_cpu, "worker_cpu_seconds": time.process_time(),
               "torch_threads": torch.get_num_threads()}
-    atomic_write(job_dir / "result.json",
-                 lambda tmp: tmp.write_text(json.dumps(result, indent=2, allow_nan=True)))
+    write_result(job_dir / "result.json", result)
     lock.close()
     return result
-
-
-def _lock_job_dir(job_dir: Path):
-    """One worker per job directory: a second one (say a Slurm job still running after its
-    launcher died, and its rerun) fails at once instead of sharing the checkpoint."""
-    import fcntl
-
-    f = open(job_dir / ".worker.lock", "a+")
-    try:
-        fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
-    except BlockingIOError:
-        f.seek(0)
-        holder = f.read().strip() or "?"
-        f.close()
-        raise RuntimeError(f"job directory {job_dir} is in use by another worker (pid {holder})") from None
-    f.seek(0)
-    f.truncate()
-    f.write(f"{os.getpid()}\n")
-    f.flush()
-    return f
-
-
-def read_result(path: Path, token: str) -> dict[str, Any] | None:
-    """The result in `path` if it belongs to the attempt `token`, else None."""
-    try:
-        result = json.loads(Path(path).read_text())
-    except (OSError, ValueError):
-        return None
-    return result if isinstance(result, dict) and result.get("token") == token else None
 
 
 def run_redirected(spec_path: str) -> dict[str, Any]:
@@ -170,28 +100,6 @@ def main(argv: list[str] | None = None) -> int:
     result = run_spec(Path(argv[0]), started)
     print(f"aegis worker: done in {result['worker_seconds']:.1f} s", flush=True)
     return 0
-
-
-def exit_now(code: int) -> None:
-    """Leave without the interpreter's teardown: with torch loaded it takes ~1.5 s here, and
-    everything the job produced is already written (result.json atomically, logs flushed)."""
-    sys.stdout.flush()
-    sys.stderr.flush()
-    os._exit(code)
-
-
-def run_as_main(main) -> None:
-    """`main()`'s exit status (a traceback in the log for an exception), then `exit_now`."""
-    try:
-        status = main()
-    except SystemExit as stop:
-        status = stop.code if isinstance(stop.code, int) else 1
-    except BaseException:
-        import traceback
-
-        traceback.print_exc()
-        status = 1
-    exit_now(status)
 
 
 if __name__ == "__main__":

@@ -118,7 +118,7 @@ class TrialObjective:
     def __call__(self, trial):
         import optuna
 
-        from aegis.launch.liveness import ProcessIdentity
+        from aegis.jobs.liveness import ProcessIdentity
 
         if self.before_trial is not None:
             self.before_trial(trial)
@@ -182,11 +182,11 @@ class TrialObjective:
         return fr, crr
 
     def _create_run(self, trial, cfg) -> str:
-        from aegis.launch.sweepfile import task_short
+        from aegis.envs.tasks import short_name
 
         ctx = self.context
         tags = {R.PARENT: ctx.parent_run_id, R.KIND: KIND_TRIAL, STUDY_TAG: self.study.name,
-                TRIAL_TAG: str(trial.number), STATE_TAG: "RUNNING", R.TASK: task_short(cfg.task),
+                TRIAL_TAG: str(trial.number), STATE_TAG: "RUNNING", R.TASK: short_name(cfg.task),
                 R.METHOD: cfg.method, N.STORAGE: ctx.storage_label,
                 **R.provenance_tags()}
         run = with_lock_retries(lambda: self.client.create_run(
@@ -199,8 +199,8 @@ class TrialObjective:
 
 
 def _fault_hooks(study: str, number: int, seed: int, job_dir: Path) -> list[Hook]:
-    """Test-only faults (aegis.launch.faults), matched against `<study>-trial<number>-s<seed>`."""
-    from aegis.launch.faults import fault_hooks
+    """Test-only faults (aegis.jobs.faults), matched against `<study>-trial<number>-s<seed>`."""
+    from aegis.jobs.faults import fault_hooks
 
     return fault_hooks(f"{study}-trial{number}-s{seed}", job_dir)
 

@@ -28,10 +28,10 @@ from pathlib import Path
 from typing import Any
 
 from aegis.errors import ConfigError
-from aegis.launch.backend import Backend, JobState, WorkItem
-from aegis.launch.display import SweepDisplay, eta_seconds
-from aegis.launch.launcher import exclusive_dir, stop_signals
-from aegis.launch.liveness import ProcessIdentity
+from aegis.jobs.backend import Backend, JobState, WorkItem
+from aegis.jobs.display import SweepDisplay, eta_seconds
+from aegis.jobs.guards import exclusive_dir, stop_signals
+from aegis.jobs.liveness import ProcessIdentity
 from aegis.study.objective import RUN_ATTR, STUDY_TAG, WORKER_ATTR
 from aegis.study.studyfile import Study
 from aegis.tracking import names as N
@@ -238,7 +238,7 @@ def run_study(study: Study, opts: StudyOptions, backend: Backend | None = None,
             try:
                 if done < opts.trials:
                     if backend is None:
-                        from aegis.launch.local import LocalBackend
+                        from aegis.jobs.local import LocalBackend
 
                         backend = LocalBackend()
                     display = stack.enter_context(SweepDisplay(study.name, opts.trials, live, console))

@@ -51,7 +51,7 @@
     time = 240
 
 `load_study(path, overrides)` applies command-line overrides of base fields first (`steps=20000`,
-`preset=cpu`; `aegis.launch.overrides`). A study has no axes, so a comma list is an error, and so
+`preset=cpu`; `aegis.overrides`). A study has no axes, so a comma list is an error, and so
 is an override of a field the [space] tunes.
 """
 
@@ -65,8 +65,8 @@ from typing import Any
 
 from aegis.config import AegisConfig
 from aegis.errors import ConfigError
-from aegis.launch.overrides import Override, parse_overrides
-from aegis.launch.sweepfile import SlurmOptions, slurm_options
+from aegis.jobs.slurm import SlurmOptions, slurm_options
+from aegis.overrides import Override, parse_overrides
 from aegis.tomlcheck import (base_table, checked, checked_config, header, read_toml, subtable,
                              unknown_keys)
 

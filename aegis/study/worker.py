@@ -167,7 +167,7 @@ def run_worker(spec: WorkerSpec) -> dict:
 
 
 def run_spec(spec_path: Path) -> dict:
-    from aegis.launch.worker import limit_threads
+    from aegis.jobs.worker import limit_threads
 
     spec = WorkerSpec.read(spec_path)
     limit_threads(spec.threads)
@@ -181,7 +181,7 @@ def run_spec(spec_path: Path) -> dict:
 
 def run_redirected(spec_path: str) -> dict:
     """Entry point for submitit (Slurm): output goes to the worker's job.log."""
-    from aegis.launch.worker import redirect_output
+    from aegis.jobs.worker import redirect_output
 
     redirect_output(Path(spec_path).parent / "job.log")
     log_to_stderr()
@@ -193,7 +193,7 @@ def main(argv: list[str] | None = None) -> int:
     if len(argv) != 1:
         print("usage: python -m aegis.study.worker WORKER_DIR/job.json", file=sys.stderr)
         return 2
-    from aegis.launch.worker import start_worker_process
+    from aegis.jobs.worker import start_worker_process
     start_worker_process()
     log_to_stderr()
     print(f"aegis study worker pid {os.getpid()}: {argv[0]}", flush=True)
@@ -203,6 +203,6 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    from aegis.launch.worker import run_as_main
+    from aegis.jobs.worker import run_as_main
 
     run_as_main(main)

@@ -1,4 +1,4 @@
-"""The local backend: each job a `python -m aegis.launch.worker` process on this machine.
+"""The local backend: each job a `python -m <worker module>` process on this machine.
 
 A worker gets its own session (so a Ctrl-C at the terminal reaches only the launcher, which then
 stops the workers itself), its output in the job's job.log, thread limits in its environment and,
@@ -20,10 +20,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import aegis
-from aegis.launch.backend import Failure, JobState, JobStatus, WorkItem
-from aegis.launch.worker import PARENT_ENV, read_result, thread_env
-
-TAIL_LINES = 40
+from aegis.jobs.backend import Failure, JobState, JobStatus, WorkItem
+from aegis.jobs.logtail import TAIL_LINES, last_error_line, log_tail
+from aegis.jobs.worker import PARENT_ENV, read_result, thread_env
 
 
 @dataclass
@@ -137,27 +136,3 @@ def _signal_group(process: subprocess.Popen, sig: int) -> None:
     except (ProcessLookupError, PermissionError):
         pass
 
-
-def log_tail(path: Path, offset: int = 0, lines: int = TAIL_LINES, max_chars: int = 6000) -> str:
-    """The last `lines` lines of a log from byte `offset` on (at most `max_chars`)."""
-    try:
-        with open(path, "rb") as f:
-            f.seek(offset)
-            data = f.read()
-    except OSError:
-        return ""
-    text = data.decode("utf-8", errors="replace")
-    tail = "\n".join(text.rstrip("\n").splitlines()[-lines:])
-    return tail[-max_chars:]
-
-
-def last_error_line(tail: str) -> str:
-    """The exception line of a traceback in `tail` (its last line), else the last line."""
-    lines = [line.strip() for line in tail.splitlines() if line.strip()]
-    if not lines:
-        return ""
-    for line in reversed(lines):
-        if not line.startswith(("File ", "^", "~")) and ("Error" in line or "Exception" in line
-                                                        or "error:" in line):
-            return line[:300]
-    return lines[-1][:300]

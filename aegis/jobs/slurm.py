@@ -1,6 +1,6 @@
-"""The Slurm backend: each job one submitit job, from the same sweep file's [slurm] table.
+"""The Slurm backend: each job one submitit job, with a sweep or study file's [slurm] options.
 
-The job function is the work item's `run_redirected` (`aegis.launch.worker`'s for sweep jobs), so a Slurm job writes the same job.log,
+The job function is the work item's `run_redirected` (its worker module's), so a Slurm job writes the same job.log,
 events file and result.json as a local one (the job directories must be on a file system the
 nodes share). submitit's own files go to `folder`.
 
@@ -26,9 +26,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from aegis.launch.backend import Failure, JobState, JobStatus, WorkItem
-from aegis.launch.local import last_error_line, log_tail
-from aegis.launch.sweepfile import SlurmOptions
+from aegis.jobs.backend import Failure, JobState, JobStatus, WorkItem
+from aegis.jobs.logtail import last_error_line, log_tail
 
 
 SLURM_ENDED_IT = ("CANCELLED", "TIMEOUT", "PREEMPTED", "NODE_FAIL", "OUT_OF_MEMORY", "DEADLINE",
@@ -43,6 +42,29 @@ FINAL_STATES = SLURM_ENDED_IT + ("COMPLETED", "FAILED")
 RUNNING_STATES = ("RUNNING", "COMPLETING", "CONFIGURING", "SIGNALING", "STAGE_OUT")
 """Slurm states of a started job; the others before the end (PENDING, REQUEUED, and UNKNOWN,
 which is what submitit says until sacct knows the job) are PENDING."""
+
+_SLURM_KEYS = {"partition": (str, None), "time": (int, 1), "gpus": (int, 0), "cpus": (int, 1)}
+
+
+@dataclass(frozen=True)
+class SlurmOptions:
+    """A file's [slurm] table; the defaults fit a one-node cluster."""
+
+    partition: str = ""
+    time: int = 60
+    """Minutes per job."""
+    gpus: int = 0
+    cpus: int = 1
+
+
+def slurm_options(table: Any, fail) -> SlurmOptions:
+    """The [slurm] table of a sweep or study file, checked (`fail(message)` raises)."""
+    from aegis.tomlcheck import checked
+
+    if not isinstance(table, dict):
+        fail(f"'slurm' must be a table ([slurm]), got {table!r}")
+    return SlurmOptions(**checked(table, _SLURM_KEYS, "slurm", fail))
+
 
 REFRESH_SECONDS = 30.0
 """The longest `poll` lets submitit go without asking sacct (one call covers every job)."""

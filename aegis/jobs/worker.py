@@ -1,0 +1,116 @@
+"""What every worker process does, whatever job it runs: thread limits before torch loads, its
+output into the job's log, death with its parent, one worker per job directory, and the result
+file it leaves as its value (`result.json`, carrying the attempt's token).
+
+A worker module (`aegis.launch.worker` for sweep jobs, `aegis.study.trial` for trials) runs as
+`python -m <module> JOB_DIR/job.json` (local backend) or through its `run_redirected` (Slurm).
+This module imports nothing heavy, so a worker can limit threads before torch is imported.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import sys
+from pathlib import Path
+from typing import Any
+
+THREAD_VARS = ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS")
+PARENT_ENV = "AEGIS_PARENT_PID"
+"""Set by the local backend: the worker dies when this process does."""
+
+
+def thread_env(threads: int) -> dict[str, str]:
+    """Environment limiting OpenMP/MKL/OpenBLAS pools; empty for 0 (no limit)."""
+    return {name: str(threads) for name in THREAD_VARS} if threads > 0 else {}
+
+
+def limit_threads(threads: int):
+    """Limit OpenMP/MKL/OpenBLAS and torch to `threads` (0: no limit); returns torch, which is
+    imported only here, after the limits: OpenMP reads them once, at load."""
+    os.environ.update(thread_env(threads))
+    import torch
+
+    if threads > 0:
+        torch.set_num_threads(threads)
+    return torch
+
+
+def redirect_output(log_path: Path) -> None:
+    """Send this process's stdout and stderr (file descriptors 1 and 2) to the end of `log_path`."""
+    log = open(log_path, "ab", buffering=0)
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os.dup2(log.fileno(), 1)
+    os.dup2(log.fileno(), 2)
+
+
+def start_worker_process() -> None:
+    """What every local worker does first: tracebacks on a segfault, and death with its parent."""
+    import faulthandler
+
+    faulthandler.enable()  # a segfault leaves a Python traceback in job.log
+    parent = os.environ.get(PARENT_ENV)
+    if parent:
+        from aegis.jobs.liveness import die_with_parent
+
+        die_with_parent(int(parent))
+
+
+def lock_job_dir(job_dir: Path):
+    """One worker per job directory: a second one (say a Slurm job still running after its
+    parent died, and its rerun) fails at once instead of sharing the checkpoint. The lock is
+    held while the returned file is open (or the process lives)."""
+    import fcntl
+
+    f = open(job_dir / ".worker.lock", "a+")
+    try:
+        fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        f.seek(0)
+        holder = f.read().strip() or "?"
+        f.close()
+        raise RuntimeError(f"job directory {job_dir} is in use by another worker (pid {holder})") from None
+    f.seek(0)
+    f.truncate()
+    f.write(f"{os.getpid()}\n")
+    f.flush()
+    return f
+
+
+def write_result(path: Path, result: dict[str, Any]) -> None:
+    """The job's value, atomically (NaN kept: CRR with no feasible episode)."""
+    from aegis.atomic import atomic_write
+
+    atomic_write(path, lambda tmp: tmp.write_text(json.dumps(result, indent=2, allow_nan=True)))
+
+
+def read_result(path: Path, token: str) -> dict[str, Any] | None:
+    """The result in `path` if it belongs to the attempt `token`, else None."""
+    try:
+        result = json.loads(Path(path).read_text())
+    except (OSError, ValueError):
+        return None
+    return result if isinstance(result, dict) and result.get("token") == token else None
+
+
+def exit_now(code: int) -> None:
+    """Leave without the interpreter's teardown: with torch loaded it takes ~1.5 s here, and
+    everything the job produced is already written (result.json atomically, logs flushed)."""
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(code)
+
+
+def run_as_main(main) -> None:
+    """`main()`'s exit status (a traceback in the log for an exception), then `exit_now`."""
+    try:
+        status = main()
+    except SystemExit as stop:
+        status = stop.code if isinstance(stop.code, int) else 1
+    except BaseException:
+        import traceback
+
+        traceback.print_exc()
+        status = 1
+    exit_now(status)
