@@ -21,7 +21,7 @@ from __future__ import annotations
 
 import os
 import re
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 from pathlib import Path
 
 from aegis.envs.tasks import TaskSpec, get_task
@@ -106,6 +106,17 @@ def resolve_dataset(task: str | TaskSpec, dataset: str | os.PathLike = "",
     if not built.is_file():
         raise DataError(f"the dataset builder reported {built} for {spec.name}, but no file is there")
     return built
+
+
+def prepare_datasets(configs: Iterable, progress: bool = False) -> None:
+    """Find (or build, once) every dataset the configs' jobs need, before any of them starts: a
+    missing file is one error now instead of one failed job each, and two workers never build
+    the same built-in dataset side by side. Toy tasks sample their data and are skipped."""
+    from aegis.toy import is_toy
+
+    for task, dataset in sorted({(cfg.task, cfg.dataset) for cfg in configs}):
+        if not is_toy(task):
+            resolve_dataset(task, dataset, progress=progress)
 
 
 def _default_builder(spec: TaskSpec, where: str) -> Builder:

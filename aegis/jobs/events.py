@@ -1,8 +1,13 @@
-"""How a worker reports to the launcher: a JSON-lines file of tracker calls in the job directory.
+"""How a worker reports to its parent: a JSON-lines file of tracker calls in the job directory.
 
-Workers never open the experiment store themselves. The launcher tails each running job's
-events file and replays it into that job's MLflow run, so the store has one writer (no SQLite
-lock contention, no schema race) and a worker does not pay MLflow's import (~4 s here).
+Workers never open the experiment store themselves. The parent (a sweep's launcher, a study's
+runner) tails each running job's events file and replays it into that job's MLflow run
+(`aegis.tracking.relay`), so the store has one writer (no SQLite lock contention, no schema
+race) and a worker does not pay MLflow's import (~4 s here).
+
+Kinds: `params`, `metrics`, `artifact`, `dataset` (tracker calls, `replay` makes them again),
+`worker` (who runs the job: host, pid, start time; written first) and whatever a worker adds
+for its parent alone (a trial's `report`); `replay` ignores kinds it does not know.
 """
 
 from __future__ import annotations
@@ -36,6 +41,10 @@ class EventWriter:
         """The data the job learned from (`aegis.run.dataset_input`), for its run's inputs."""
         self._write({"kind": "dataset", "dataset": {k: _jsonable(v) for k, v in dataset.items()}})
 
+    def write_event(self, kind: str, **fields: Any) -> None:
+        """An event of another kind, for the parent (`fields` must be JSON values)."""
+        self._write({"kind": kind, **fields})
+
     def close(self) -> None:
         self._file.close()
 
@@ -49,6 +58,15 @@ class EventWriter:
         # json writes NaN as the token NaN and reads it back: CRR with no feasible episode survives.
         self._file.write(json.dumps(event, allow_nan=True) + "\n")
         self._file.flush()
+
+
+def announce(path: str | Path) -> None:
+    """Write this process's identity to the events file (the parent learns who runs the job,
+    and on Slurm on which node)."""
+    from aegis.jobs.liveness import ProcessIdentity
+
+    with EventWriter(path) as events:
+        events.write_event("worker", **ProcessIdentity.current().as_record())
 
 
 class EventTail:

@@ -1,7 +1,9 @@
-"""Is a process still the one we think it is, and making sure a worker dies with its launcher.
+"""Is a process still the one we think it is, and making sure a worker dies with its parent.
 
-A launcher identifies itself by host, pid and the process's start time (ticks since boot plus the
-boot id, on Linux), so a recycled pid is not mistaken for a live launcher.
+A parent identifies itself by host, pid and the process's start time (ticks since boot plus the
+boot id, on Linux), so a recycled pid is not mistaken for a live parent. `owner_state` is the one
+rule by which a parent decides whether what another parent left RUNNING (a sweep's runs, a
+study's trials) is stale.
 """
 
 from __future__ import annotations
@@ -12,7 +14,9 @@ import signal
 import socket
 import sys
 import threading
-from dataclasses import dataclass
+import enum
+from collections.abc import Mapping
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 PR_SET_PDEATHSIG = 1
@@ -29,6 +33,21 @@ class ProcessIdentity:
     def current(cls) -> ProcessIdentity:
         return cls(socket.gethostname(), os.getpid(), process_start(os.getpid()))
 
+    @classmethod
+    def of_pid(cls, pid: int) -> ProcessIdentity:
+        """A process of this host."""
+        return cls(socket.gethostname(), pid, process_start(pid))
+
+    @classmethod
+    def from_record(cls, record: Mapping | None) -> ProcessIdentity | None:
+        """The identity stored as `as_record` wrote it, None when there is none."""
+        if not record or "pid" not in record:
+            return None
+        return cls(str(record.get("host", "")), int(record["pid"]), str(record.get("started", "")))
+
+    def as_record(self) -> dict[str, object]:
+        return asdict(self)
+
     def is_alive(self) -> bool | None:
         """True or False on this host; None when the process lives on another host."""
         if self.host != socket.gethostname():
@@ -42,6 +61,22 @@ class ProcessIdentity:
         except PermissionError:
             return True
         return True
+
+
+class Owner(enum.Enum):
+    GONE = "gone"
+    """Ended (or is the asking process itself, which is not running the thing now): stale."""
+    ALIVE = "alive"
+    """Running on this host: another parent at work, which the asker must not race."""
+    ELSEWHERE = "elsewhere"
+    """On another host, which this one cannot see: left to that host (or heartbeats)."""
+
+
+def owner_state(owner: ProcessIdentity, me: ProcessIdentity) -> Owner:
+    if owner == me:
+        return Owner.GONE
+    alive = owner.is_alive()
+    return Owner.ELSEWHERE if alive is None else Owner.ALIVE if alive else Owner.GONE
 
 
 def process_start(pid: int) -> str:

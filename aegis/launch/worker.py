@@ -77,11 +77,15 @@ def run_redirected(spec_path: str) -> dict[str, Any]:
     started = time.perf_counter()
     redirect_output(Path(spec_path).parent / "job.log")
     log_to_stderr()
-    _announce(JobSpec.read(Path(spec_path)), "(submitit)")
+    _announce(Path(spec_path), "(submitit)")
     return run_spec(Path(spec_path), started)
 
 
-def _announce(spec: JobSpec, where: str = "") -> None:
+def _announce(spec_path: Path, where: str = "") -> None:
+    from aegis.jobs.events import announce
+
+    spec = JobSpec.read(spec_path)
+    announce(spec_path.parent / "events.jsonl")
     print(f"aegis worker pid {os.getpid()}{' ' + where if where else ''}: job {spec.key}, "
           f"attempt {spec.attempt}, run {spec.token}, threads {spec.threads or 'default'}",
           flush=True)
@@ -95,8 +99,7 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     start_worker_process()
     log_to_stderr()
-    spec = JobSpec.read(Path(argv[0]))
-    _announce(spec)
+    _announce(Path(argv[0]))
     result = run_spec(Path(argv[0]), started)
     print(f"aegis worker: done in {result['worker_seconds']:.1f} s", flush=True)
     return 0
