@@ -1,7 +1,7 @@
 """Optuna studies on a real PostgreSQL server (infra/ci/postgres.sh): the URL forms users type,
-worker processes (and Slurm jobs, where a cluster is up) pulling trials from one database, a
-worker killed mid-trial, a trial whose heartbeat stopped, and a password that stays out of every
-tag, param, log line and job.json.
+trials run as worker processes (and as Slurm jobs, where a cluster is up) by a runner holding
+the study in one database, a worker killed mid-trial, a trial whose heartbeat stopped, and a
+password that stays out of every tag, param, log line and job.json.
 
 Each test makes its own database (and role) on the server and drops it afterwards."""
 
@@ -10,7 +10,6 @@ from __future__ import annotations
 import json
 import os
 import socket
-import stat
 import subprocess
 import sys
 import time
@@ -20,12 +19,12 @@ from pathlib import Path
 import optuna
 import pytest
 
-from aegis.study.runner import StudyOptions, run_study, secrets_path
+from aegis.study.runner import StudyOptions, run_study
 from aegis.study.storage import open_storage
 from aegis.study.studyfile import load_study
 from services import service
 from sweep_helpers import _store_template, cheetah_dataset, mlflow_uri  # noqa: F401
-from test_study import by_state, study_file, trial_runs
+from test_study import by_state, most_at_once, study_file, trial_runs
 
 ROOT = Path(__file__).resolve().parent.parent
 pytestmark = [pytest.mark.timeout(300),
@@ -120,7 +119,8 @@ def test_two_local_workers_on_postgres_complete_exactly_the_trial_count(
     assert result.exit_code == 0 and result.done == 3 and not result.worker_errors
     study = _stored(database, "pg2")
     assert by_state(study) == {"COMPLETE": [0, 1, 2]}  # not one more
-    assert len({t.user_attrs["aegis_worker"]["pid"] for t in study.trials}) == 2
+    assert len({t.user_attrs["aegis_worker"]["pid"] for t in study.trials}) == 3  # a job each
+    assert most_at_once(study.trials) == 2
     _, runs, parents = trial_runs("pg2")
     assert sorted(int(r.data.tags["aegis.trial_number"]) for r in runs) == [0, 1, 2]
     assert {r.info.status for r in runs} == {"FINISHED"}
@@ -142,8 +142,8 @@ def test_a_worker_killed_mid_trial_on_postgres_fails_that_trial_and_the_count_co
     assert run.info.status == "FAILED" and run.data.tags["aegis.trial_state"] == "FAIL"
 
 
-def test_a_trial_whose_heartbeat_stopped_is_failed_by_a_worker_and_retried_with_its_params(
-        tmp_path, mlflow_uri, cheetah_dataset, database):
+def test_a_trial_whose_heartbeat_stopped_is_failed_by_the_runner_and_retried_with_its_params(
+        tmp_path, mlflow_uri, cheetah_dataset, database, capfd):
     """A worker on another node died an hour ago in trial 0: the runner cannot see that
     process, so only the heartbeat says it is gone."""
     from aegis.study.runner import open_optuna_study
@@ -175,8 +175,7 @@ def test_a_trial_whose_heartbeat_stopped_is_failed_by_a_worker_and_retried_with_
     assert retry.user_attrs["mlflow_run_id"] != dead_run
     dead = client.get_run(dead_run)
     assert dead.info.status == "FAILED" and "heartbeat stopped" in dead.data.tags["aegis.error"]
-    logs = "".join(p.read_text() for p in (tmp_path / "runs").rglob("job.log"))
-    assert "trial 0: FAIL (its worker's heartbeat stopped" in logs
+    assert "trial 0: FAIL (its worker's heartbeat stopped" in capfd.readouterr().err
 
 
 def _files_holding(root: Path, needle: bytes) -> list[str]:
@@ -196,24 +195,14 @@ def test_the_password_reaches_no_tag_param_log_line_or_job_json(tmp_path, cheeta
     runner = subprocess.Popen([sys.executable, "-m", "aegis", "study", str(path), "--storage", url,
                                "--no-progress"], cwd=tmp_path, env=env, stdout=subprocess.PIPE,
                               stderr=subprocess.PIPE)
-    secrets = secrets_path(tmp_path / "runs" / "studies" / "pw")
-    mode = None
-    deadline = time.monotonic() + 120
-    while mode is None and runner.poll() is None and time.monotonic() < deadline:
-        try:
-            mode = stat.S_IMODE(secrets.stat().st_mode)
-        except FileNotFoundError:
-            time.sleep(0.1)
     out, err = runner.communicate(timeout=240)
     assert runner.returncode == 0, err.decode()
-    assert mode == 0o600  # the workers' full URLs, readable by this user only
-    assert not secrets.exists()  # and gone once the study ended
 
     assert secret.encode() not in out + err
     assert f"storage {redacted}".encode() in out
-    spec = json.loads((tmp_path / "runs" / "studies" / "pw" / "workers" / "worker0" / "job.json").read_text())
-    assert spec["storage"] == redacted and spec["tracking_uri"] == mlflow_redacted
-    assert spec["secrets"] == str(secrets)
+    for number in (0, 1):  # a trial's worker is told its configs, never a store's URL
+        spec = (tmp_path / "runs" / "studies" / "pw" / f"trial-{number:04d}" / "job.json").read_text()
+        assert "postgresql" not in spec and mlflow_redacted not in spec
     assert _files_holding(tmp_path, secret.encode()) == []  # run dirs, job.json, logs, ./mlruns
 
     client = MlflowClient(tracking_uri=mlflow_url)
@@ -230,7 +219,7 @@ def test_the_password_reaches_no_tag_param_log_line_or_job_json(tmp_path, cheeta
     assert by_state(_stored(url, "pw")) == {"COMPLETE": [0, 1]}
 
 
-def test_two_slurm_job_workers_on_postgres_complete_exactly_the_trial_count(
+def test_trials_as_slurm_jobs_on_postgres_complete_exactly_the_trial_count(
         tmp_path, mlflow_uri, cheetah_dataset, database, monkeypatch):
     from aegis.jobs.slurm import SlurmBackend
     from aegis.jobs.slurm import SlurmOptions
@@ -244,10 +233,9 @@ def test_two_slurm_job_workers_on_postgres_complete_exactly_the_trial_count(
     assert result.done == 3 and not result.worker_errors
     study = _stored(database, "pgs")
     assert by_state(study) == {"COMPLETE": [0, 1, 2]}
-    # Both workers were Slurm jobs that ran to the end, and between them ran every trial.
-    workers = tmp_path / "runs" / "studies" / "pgs" / "workers"
+    # Every trial was a Slurm job that ran to the end.
     job_ids = sorted(p.name.split("_")[0] for p in (tmp_path / "submitit").glob("*_result.pkl"))
-    assert len(job_ids) == 2
+    assert len(job_ids) == 3
     # Slurm's own record (accounting reaches sacct a few seconds after submitit sees the result)
     deadline = time.monotonic() + 60
     while True:
@@ -257,10 +245,8 @@ def test_two_slurm_job_workers_on_postgres_complete_exactly_the_trial_count(
         if not any(s.endswith(("|RUNNING", "|COMPLETING")) for s in states) or time.monotonic() > deadline:
             break
         time.sleep(1)
-    assert states == ["pgs-worker0|COMPLETED", "pgs-worker1|COMPLETED"]
-    logged = set()
-    for index in range(2):
-        assert json.loads((workers / f"worker{index}" / "result.json").read_text())["token"]
-        log = (workers / f"worker{index}" / "job.log").read_text()
-        logged |= {n for n in range(3) if f"trial {n}: COMPLETE" in log}
-    assert logged == {0, 1, 2}
+    assert states == ["pgs-trial0|COMPLETED", "pgs-trial1|COMPLETED", "pgs-trial2|COMPLETED"]
+    trials = tmp_path / "runs" / "studies" / "pgs"
+    for t in study.trials:  # each trial's value came from its own job's result
+        result = json.loads((trials / f"trial-{t.number:04d}" / "result.json").read_text())
+        assert result["token"] == t.user_attrs["mlflow_run_id"]

@@ -1,12 +1,14 @@
-"""Optuna studies end to end: real worker processes pulling trials from one journal file, each
-trial an MLflow child run; exact trial counts, resume, pruning, a worker killed mid-trial and a
-runner killed with -9, and the report's plots."""
+"""Optuna studies end to end: the runner asks for each trial and runs it as one job (a real worker
+process), each trial an MLflow child run fed from the worker's events; exact trial counts,
+resume, pruning as a cancelled job, retries and timeouts, a worker killed mid-trial and a runner
+killed with -9, and the report's plots."""
 
 from __future__ import annotations
 
 import math
 import os
 import signal
+import socket
 import subprocess
 import sys
 import textwrap
@@ -17,7 +19,7 @@ import optuna
 import pytest
 from optuna.trial import TrialState
 
-from aegis.study.objective import ReportHook, objective_keys
+from aegis.study.objective import ReportHook, objective_keys, report
 from aegis.study.report import study_report
 from aegis.study.runner import StudyOptions, run_study
 from aegis.study.storage import default_storage, open_storage
@@ -81,6 +83,12 @@ def trial_runs(name: str):
     return client, runs, parents
 
 
+def most_at_once(trials) -> int:
+    """The most trials that ran at one moment (from Optuna's start and end times)."""
+    spans = [(t.datetime_start, t.datetime_complete) for t in trials]
+    return max(sum(s <= start < e for s, e in spans) for start, _ in spans)
+
+
 def by_state(study) -> dict[str, list[int]]:
     out: dict[str, list[int]] = {}
     for t in study.get_trials(deepcopy=False):
@@ -96,8 +104,11 @@ def test_constrained_study_two_workers_exact_count_runs_report_and_resume(
 
     study = stored(mlflow_uri, "st")
     assert by_state(study) == {"COMPLETE": [0, 1, 2, 3]}  # exactly the asked count, not more
-    workers = {t.user_attrs["aegis_worker"]["pid"] for t in study.trials}
-    assert len(workers) == 2  # both workers took trials
+    assert len({t.user_attrs["aegis_worker"]["pid"] for t in study.trials}) == 4  # a job each
+    assert most_at_once(study.trials) == 2  # two workers: two trials overlap, never three
+    for t in study.trials:  # the worker was told configs, never where the stores are
+        spec = (tmp_path / "runs" / "studies" / "st" / f"trial-{t.number:04d}" / "job.json").read_text()
+        assert mlflow_uri not in spec and "journal" not in spec and "mlflow.db" not in spec
 
     client, runs, parents = trial_runs("st")
     assert len(parents) == 1 and parents[0].info.status == "FINISHED"
@@ -271,37 +282,50 @@ def test_cli_bad_study_file_is_one_line_and_exit_2(tmp_path):
     assert report.returncode == 2 and "no Optuna journal" in report.stderr
 
 
-# ---- the pruning hook, without processes --------------------------------------------------
+# ---- pruning, without processes: the worker's report events, the runner's decision ----------
 
 class _Trainer:
     pass
 
 
-def test_report_hook_reports_crr_at_offset_steps_and_prunes():
-    study = optuna.create_study(direction="maximize",
-                                pruner=optuna.pruners.ThresholdPruner(lower=0.2))
-    trial = study.ask()
+class _Events:
+    def __init__(self):
+        self.written = []
+
+    def write_event(self, kind, **fields):
+        self.written.append((kind, fields))
+
+
+def test_the_report_hook_writes_each_evaluations_crr_at_the_trials_step():
+    events = _Events()
     _, crr_key = objective_keys(2.0)
-    hook = ReportHook(trial, crr_key, offset=1000)
+    hook = ReportHook(events, crr_key, offset=1000)
     hook.on_metrics(_Trainer(), 10, {"loss/q_f": 1.0})  # not an evaluation: nothing reported
     hook.on_metrics(_Trainer(), 50, {"eval/fr/2.0": 1.0, crr_key: 0.5})
-    assert study.trials[0].intermediate_values == {1050: 0.5}
-    # No feasible episode: CRR is absent, reported as 0, below the threshold: pruned.
-    with pytest.raises(optuna.TrialPruned):
-        hook.on_metrics(_Trainer(), 100, {"eval/fr/2.0": 0.0})
-    assert study.trials[0].intermediate_values[1100] == 0.0
-    assert math.isfinite(study.trials[0].intermediate_values[1100])
+    hook.on_metrics(_Trainer(), 100, {"eval/fr/2.0": 0.0})  # no feasible episode: no CRR
+    hook.on_metrics(_Trainer(), 150, {"eval/fr/2.0": 0.0, crr_key: math.nan})
+    assert events.written == [("report", {"step": 1050, "value": 0.5}),
+                              ("report", {"step": 1100, "value": 0.0}),
+                              ("report", {"step": 1150, "value": 0.0})]
 
 
-def test_report_hook_never_prunes_the_final_evaluation():
+def test_the_runner_reports_each_value_and_prunes_where_the_pruner_says():
     study = optuna.create_study(direction="maximize",
                                 pruner=optuna.pruners.ThresholdPruner(lower=0.2))
     trial = study.ask()
-    _, crr_key = objective_keys(2.0)
-    hook = ReportHook(trial, crr_key, offset=100, last_step=200)
-    with pytest.raises(optuna.TrialPruned):
-        hook.on_metrics(_Trainer(), 50, {"eval/fr/2.0": 1.0, crr_key: 0.0})  # step 150 of 200
-    hook.on_metrics(_Trainer(), 100, {"eval/fr/2.0": 1.0, crr_key: 0.0})  # step 200: only reported
+    assert report(trial, 0.5, 1050, last_step=2000) == ""
+    assert study.trials[0].intermediate_values == {1050: 0.5}
+    # CRR 0 (no feasible episode), below the threshold: pruned, with the reason
+    assert report(trial, 0.0, 1100, last_step=2000) == "pruned at step 1100 (CRR 0)"
+    assert study.trials[0].intermediate_values[1100] == 0.0
+
+
+def test_the_final_evaluation_is_reported_never_pruned():
+    study = optuna.create_study(direction="maximize",
+                                pruner=optuna.pruners.ThresholdPruner(lower=0.2))
+    trial = study.ask()
+    assert report(trial, 0.0, 150, last_step=200).startswith("pruned at step 150")
+    assert report(trial, 0.0, 200, last_step=200) == ""  # step 200 of 200: only reported
     assert study.trials[0].intermediate_values == {150: 0.0, 200: 0.0}
 
 
@@ -338,7 +362,7 @@ def test_an_rdb_storage_url_runs_the_study_with_heartbeats_turned_on(tmp_path, m
     assert not Path(default_storage(mlflow_uri)).exists()  # no journal file when an RDB is given
 
 
-def test_study_workers_run_as_slurm_jobs_through_submitits_local_executor(
+def test_trials_run_as_slurm_jobs_through_submitits_local_executor(
         tmp_path, mlflow_uri, cheetah_dataset, monkeypatch):
     from aegis.jobs.slurm import SlurmBackend
     from aegis.jobs.slurm import SlurmOptions
@@ -348,9 +372,13 @@ def test_study_workers_run_as_slurm_jobs_through_submitits_local_executor(
     backend = SlurmBackend(tmp_path / "submitit", SlurmOptions(time=5), cluster="local")
     result = run_study(load_study(path), StudyOptions(workers=1), backend=backend, live=False)
     assert result.done == 2 and not result.worker_errors
-    assert by_state(stored(mlflow_uri, "sl")) == {"COMPLETE": [0, 1]}
+    study = stored(mlflow_uri, "sl")
+    assert by_state(study) == {"COMPLETE": [0, 1]}
     _, runs, _ = trial_runs("sl")
     assert len(runs) == 2 and {r.info.status for r in runs} == {"FINISHED"}
+    assert len(list((tmp_path / "submitit").glob("*_result.pkl"))) == 2  # one Slurm job a trial
+    # the worker's own word (its first event) names who ran each trial, as no pid is known at submit
+    assert {t.user_attrs["aegis_worker"]["host"] for t in study.trials} == {socket.gethostname()}
 
 
 def test_sigterm_stops_the_workers_fails_their_trials_and_marks_runs_killed(
@@ -382,3 +410,53 @@ def test_sigterm_stops_the_workers_fails_their_trials_and_marks_runs_killed(
     assert {r.info.status for r in runs} == {"KILLED"}
     assert {r.data.tags["aegis.trial_state"] for r in runs} == {"FAIL"}
     assert parents[0].info.status == "KILLED"
+
+
+def test_a_trial_the_pruner_stops_has_its_job_cancelled_and_is_pruned(
+        tmp_path, mlflow_uri, cheetah_dataset, monkeypatch):
+    from aegis.jobs.local import LocalBackend
+    from aegis.study.studyfile import PrunerOptions
+
+    class Recording(LocalBackend):
+        cancelled: list[str] = []
+
+        def cancel(self, handle):
+            Recording.cancelled.append(handle.item.key)
+            super().cancel(handle)
+
+    # every value is below the threshold: pruned at the first evaluation that is not the last
+    monkeypatch.setattr(PrunerOptions, "make", lambda self: optuna.pruners.ThresholdPruner(lower=1e9))
+    path = study_file(tmp_path, cheetah_dataset, name="pr", trials=1)
+    path.write_text(path.read_text().replace("eval_every = 0", "eval_every = 5"))  # and at 10
+    result = run_study(load_study(path), StudyOptions(workers=1), backend=Recording(), live=False)
+    assert result.done == 1 and result.exit_code == 0 and not result.worker_errors
+    study = stored(mlflow_uri, "pr")
+    assert by_state(study) == {"PRUNED": [0]}
+    assert set(study.trials[0].intermediate_values) == {5}  # step 10's report came too late
+    assert Recording.cancelled == ["pr-trial0"]  # pruning is Backend.cancel
+    assert not alive(study.trials[0].user_attrs["aegis_worker"]["pid"])
+    _, (run,), _ = trial_runs("pr")
+    assert run.info.status == "FINISHED" and run.data.tags["aegis.trial_state"] == "PRUNED"
+
+
+def test_a_trial_gets_retries_and_a_timeout_like_a_sweep_job(tmp_path, mlflow_uri, cheetah_dataset,
+                                                             monkeypatch):
+    # trial 0 raises on its first attempt only; trial 1 hangs on every attempt. The limit leaves
+    # a trial of this size time to finish on a loaded 2-core machine (8 s did not).
+    monkeypatch.setenv("AEGIS_TEST_FAULT", "rt-trial0-s0:raise-once,rt-trial1-s0:hang")
+    path = study_file(tmp_path, cheetah_dataset, name="rt", trials=2)
+    result = run_study(load_study(path), StudyOptions(retries=1, timeout=60), live=False)
+    assert result.done == 2 and result.exit_code == 0
+    study = stored(mlflow_uri, "rt")
+    assert by_state(study) == {"COMPLETE": [0, 2], "FAIL": [1]}  # the count still completes
+    assert study.trials[1].user_attrs["aegis_error"] == "timed out after 60 s"
+    assert sorted(e.split(": ", 1)[0] for e in result.worker_errors) == [
+        "rt-trial0", "rt-trial1", "rt-trial1"]
+    assert any("InjectedFault" in e for e in result.worker_errors)
+    _, runs, _ = trial_runs("rt")
+    attempts = sorted((r.data.tags["aegis.trial_number"], r.data.tags["aegis.attempt"],
+                       r.info.status) for r in runs)
+    assert attempts == [("0", "1", "FAILED"), ("0", "2", "FINISHED"), ("1", "1", "FAILED"),
+                        ("1", "2", "FAILED"), ("2", "1", "FINISHED")]
+    final = {r.data.tags["aegis.trial_number"]: r for r in runs if r.data.tags["aegis.attempt"] == "2"}
+    assert study.trials[0].user_attrs["mlflow_run_id"] == final["0"].info.run_id  # the last attempt's

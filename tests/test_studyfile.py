@@ -63,7 +63,10 @@ def test_defaults_and_budget_added_to_the_evaluated_ones(tmp_path):
     assert study.objective.kind == "constrained" and study.objective.seeds == (0,)
     assert study.sampler.name == "tpe" and study.pruner.name == "median"
     assert study.run.trials == 8 and study.run.workers == 1
+    assert (study.run.retries, study.run.timeout) == (0, 0.0)  # no retries, no time limit
     assert study.config({}, 0).eval_budgets == (3.0,)
+    timed = load_study(write(tmp_path, GOOD + "[run]\nretries = 2\ntimeout = 600\n"))
+    assert (timed.run.retries, timed.run.timeout) == (2, 600.0)
 
 
 @pytest.mark.parametrize("text, expected", [
@@ -101,6 +104,8 @@ def test_defaults_and_budget_added_to_the_evaluated_ones(tmp_path):
      "'pruner.name' must be \"none\" for a multi-objective study"),
     (GOOD + "[run]\ntrials = 0\n", "'run.trials' must be >= 1"),
     (GOOD + "[run]\nworkers = \"2\"\n", "'run.workers' must be an integer"),
+    (GOOD + "[run]\nretries = -1\n", "'run.retries' must be >= 0"),
+    (GOOD + "[run]\ntimeout = -1\n", "'run.timeout' must be >= 0"),
     (GOOD.replace(f'task = "{CHEETAH}"', 'task = "toy-two-state"'), "'base.task' must be a MuJoCo task"),
     (GOOD.replace("[space.alpha]\ntype = \"float\"\nlow = 0.5\nhigh = 0.9\n", "[space]\n"),
      "[space] is empty"),
@@ -179,27 +184,6 @@ def test_redact_blanks_only_the_password_of_the_netloc_in_any_form():
     assert redact_text("failed for p@ss, p%40ss", url) == "failed for ***, ***"
     assert sqlalchemy_url("postgres://u@h/db") == "postgresql://u@h/db"  # SQLAlchemy refuses postgres://
     assert sqlalchemy_url("postgresql+psycopg2://u@h/db") == "postgresql+psycopg2://u@h/db"
-
-
-def test_workers_get_a_password_through_a_mode_600_file_never_their_job_json(tmp_path):
-    import json
-    import stat
-
-    from aegis.study.storage import write_secrets
-    from aegis.study.worker import WorkerSpec
-
-    url, tracking = "postgresql://aegis:s3cret-pw@h/optuna", "postgresql://aegis:s3cret-pw@h/mlflow"
-    path = write_secrets(tmp_path / "secrets.json", {"storage": url, "tracking_uri": tracking})
-    assert stat.S_IMODE(path.stat().st_mode) == 0o600
-    spec = WorkerSpec("f.toml", "s", redact(url), 2, 0, redact(tracking), "1", "r", str(tmp_path),
-                      "t", secrets=str(path))
-    spec.write(tmp_path / "job.json")
-    assert "s3cret-pw" not in (tmp_path / "job.json").read_text()
-    assert WorkerSpec.read(tmp_path / "job.json").urls() == (url, tracking)
-    assert json.loads(path.read_text()) == {"storage": url, "tracking_uri": tracking}
-    # No password, no file (and a stale one goes): the job.json URLs are the full ones.
-    assert write_secrets(path, {"storage": "postgresql://aegis@h/optuna", "tracking_uri": "x"}) is None
-    assert not path.exists()
 
 
 def test_a_study_on_the_mlflow_stores_own_database_is_refused_before_anything_opens(tmp_path):

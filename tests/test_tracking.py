@@ -291,6 +291,42 @@ def test_a_sweep_worker_runs_a_whole_job_with_mlflow_unimportable(tmp_path):
     assert "mlflow is blocked" in blocked_check.stderr  # the block was real
 
 
+def test_a_sweep_job_and_a_trial_run_with_mlflow_unimportable_in_their_workers(
+        tmp_path, mlflow_uri, cheetah_dataset, monkeypatch):
+    """Through the launcher and the study runner, as users run them: the parent (this process)
+    holds mlflow, every worker process gets a PYTHONPATH whose `mlflow` raises on import. The job
+    and the trial finish, and their metrics reach MLflow through the parent."""
+    from aegis.launch.launcher import LaunchOptions, Outcome, run_sweep
+    from aegis.launch.sweepfile import load_sweep
+    from aegis.study.runner import StudyOptions, run_study
+    from aegis.study.studyfile import load_study
+    from sweep_helpers import toy_sweep
+    from test_study import study_file
+
+    blocked = tmp_path / "blocked" / "mlflow"
+    blocked.mkdir(parents=True)
+    (blocked / "__init__.py").write_text("raise ImportError('mlflow is blocked in this worker')\n")
+    monkeypatch.setenv("PYTHONPATH", str(blocked.parent))  # the workers inherit it
+    sweep = load_sweep(toy_sweep(tmp_path, "blocked", seeds=(0,)))
+    report = run_sweep(sweep, LaunchOptions.from_sweep(sweep, out=tmp_path / "runs"), live=False)
+    assert [o.outcome for o in report.outcomes] == [Outcome.FINISHED], report.outcomes[0].error
+    study = run_study(load_study(study_file(tmp_path, cheetah_dataset, name="bl", trials=1)),
+                      StudyOptions(workers=1), live=False)
+    assert study.done == 1 and not study.worker_errors
+    from aegis.tracking.store import open_store
+
+    store = open_store(mlflow_uri)
+    runs = {r.data.tags[R.KIND]: r for e in store.search_experiments()
+            for r in store.search_runs([e.experiment_id])}
+    assert "loss/q_f" in runs["job"].data.metrics and "objective/fr" in runs["trial"].data.metrics
+    logs = [p.read_text() for p in (tmp_path / "runs").rglob("job.log")]
+    assert len(logs) == 2 and not any("mlflow is blocked" in log for log in logs)
+    env = {**os.environ, "PYTHONPATH": str(blocked.parent)}
+    check = subprocess.run([sys.executable, "-c", "import mlflow"], env=env, capture_output=True,
+                           text=True)
+    assert "mlflow is blocked" in check.stderr  # the block was real
+
+
 def test_three_processes_opening_a_fresh_sqlite_store_at_once_all_succeed(tmp_path):
     # Unguarded, MLflow's schema migration raced itself here: "duplicate column name: step".
     db = tmp_path / "fresh" / "mlflow.db"

@@ -33,8 +33,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     run = ss.add_parser(
         "run", help="run or resume a study (also: aegis study FILE)",
         description="Run the study of a study file until it holds the asked number of COMPLETE or "
-                    "PRUNED trials; rerunning the same file resumes it. Workers are parallel "
-                    "processes pulling trials from one Optuna storage: by default a "
+                    "PRUNED trials; rerunning the same file resumes it. The runner asks Optuna for "
+                    "each trial and runs it as one job (a process here, or a Slurm job), "
+                    "--workers at a time; the study lives in one Optuna storage: by default a "
                     "JournalFileBackend file next to the MLflow store (optuna-journal.log beside "
                     "mlflow.db); any RDB URL works, with heartbeats. Each trial is an MLflow child "
                     "run of the study's parent run. Overrides after FILE set base fields without "
@@ -50,7 +51,8 @@ def register(sub: argparse._SubParsersAction) -> None:
                      help="a base field in place of the file's; a bad key or value is the same "
                           "one-line error as in the file")
     run.add_argument("--workers", type=int, default=None,
-                     help="parallel worker processes (default: the file's run.workers, else 1)")
+                     help="trials at a time, each its own job (default: the file's run.workers, "
+                          "else 1)")
     run.add_argument("--trials", type=int, default=None,
                      help="COMPLETE or PRUNED trials the study ends with (default: the file's "
                           "run.trials)")
@@ -58,12 +60,18 @@ def register(sub: argparse._SubParsersAction) -> None:
                      help="Optuna storage: an RDB URL (postgresql://user:pass@host/db) or a "
                           "journal file path (default: optuna-journal.log next to the MLflow store)")
     run.add_argument("--threads", type=int, default=None,
-                     help="torch threads per worker, 0 = no limit (default: the file's run.threads)")
+                     help="torch threads per trial, 0 = no limit (default: the file's run.threads)")
+    run.add_argument("--retries", type=int, default=None,
+                     help="extra attempts for a trial whose job failed (default: the file's "
+                          "run.retries, else 0)")
+    run.add_argument("--timeout", type=float, default=None, metavar="SECONDS",
+                     help="fail a trial's attempt that runs longer than this (default: the file's "
+                          "run.timeout, else none)")
     run.add_argument("--experiment", default="", help="MLflow experiment (default: the file's)")
     run.add_argument("--out", type=Path, default=None,
                      help="trial directories (default: runs/studies/<name>/)")
     run.add_argument("--backend", choices=("local", "slurm"), default="local",
-                     help="worker processes here (default) or Slurm jobs through submitit")
+                     help="trials as processes here (default) or as Slurm jobs through submitit")
     run.add_argument("--device", default="auto", help="torch device of each trial (default: auto)")
     run.add_argument("--no-progress", action="store_true", help="no live progress display")
     run.set_defaults(func=handle_run)
@@ -91,7 +99,8 @@ def handle_run(args: argparse.Namespace) -> int:
 
     study = load_study(args.file, args.overrides)
     opts = StudyOptions(workers=args.workers, trials=args.trials, storage=args.storage,
-                        threads=args.threads, out=args.out, experiment=args.experiment,
+                        threads=args.threads, retries=args.retries, timeout=args.timeout,
+                        out=args.out, experiment=args.experiment,
                         device=args.device, command=command_line())
     backend = None
     if args.backend == "slurm":
@@ -99,8 +108,8 @@ def handle_run(args: argparse.Namespace) -> int:
         from aegis.jobs.slurm import SlurmOptions
 
         if opts.storage is None:
-            raise ConfigError("--backend slurm needs --storage with an RDB URL (workers on other "
-                              "nodes cannot share a journal file safely)")
+            raise ConfigError("--backend slurm needs --storage with an RDB URL (a study run from a "
+                              "cluster's batch job is resumed from wherever it runs next)")
         # no [slurm] table: the defaults fit a one-node cluster (default partition, 1 CPU, 60 min)
         backend = SlurmBackend(opts.out_of(study) / ".submitit", study.slurm or SlurmOptions(),
                                opts.threads or 1)
@@ -109,9 +118,9 @@ def handle_run(args: argparse.Namespace) -> int:
           f"{result.failed} failed, in {result.seconds:.0f} s; storage {result.storage}; "
           f"parent run {result.parent_run_id}")
     if result.reaped:
-        print(f"marked FAIL trials {result.reaped}: their workers were gone")
+        print(f"marked FAIL trials {result.reaped}: their runner was gone")
     for error in result.worker_errors:
-        print(f"  worker failed: {error}", file=sys.stderr)
+        print(f"  trial failed: {error}", file=sys.stderr)
     if result.done >= result.trials:
         from aegis.study.report import study_report
 

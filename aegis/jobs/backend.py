@@ -41,7 +41,7 @@ class WorkItem:
     """Torch (and OpenMP/MKL) threads; 0 leaves the worker's default (all cores)."""
     module: str = "aegis.launch.worker"
     """The worker's module: run as `python -m <module> <spec_path>`; its `run_redirected(spec_path)`
-    is the Slurm entry point (sweep jobs and study workers differ only here)."""
+    is the Slurm entry point (sweep jobs and trials differ only here)."""
 
     @property
     def spec_path(self) -> Path:

@@ -1,15 +1,16 @@
-"""`aegis study FILE`: an Optuna study over the trainer, its trials pulled by parallel workers.
+"""`aegis study FILE`: an Optuna study over the trainer, each trial one job on `aegis.jobs`'s
+scheduler (the trials themselves: `aegis.study.trials`).
 
 One start:
 1. opens the MLflow store and creates the experiment before any worker starts (the schema race),
    and opens (or creates) the Optuna study in its storage; rerunning the same file resumes it;
-2. fails the study's RUNNING trials whose worker process is gone (a journal file has no
-   heartbeats; an RDB's heartbeats handle workers on other hosts) and ends their MLflow runs;
-3. finds or builds the dataset once, then starts `workers` worker processes through a launcher
-   Backend (the sweeps' machinery), under the study's MLflow parent run; their job.json holds
-   the storage and tracking URLs redacted, and a password reaches them through a file of mode
-   600 (`secrets_path`) that is removed when this start ends;
-4. watches them: a worker that dies has its trial failed at once, and the others go on;
+2. fails the study's RUNNING trials whose runner is gone (a journal file has no heartbeats; an
+   RDB's heartbeats handle runners on other hosts) and ends their MLflow runs; a live runner of
+   the same study on this host is an error;
+3. finds or builds the dataset once, then runs trials `workers` at a time through a Backend,
+   under the study's MLflow parent run; a trial's job.json holds its configs, no store's URL;
+4. a worker that dies, raises or outlives `timeout` fails its trial's attempt (retried
+   `retries` times), and the others go on;
 5. ends when the study holds the asked number of COMPLETE or PRUNED trials, then prints the
    report and logs its plots on the parent run. SIGINT/SIGTERM stop the workers, fail their
    trials and mark their runs KILLED.
@@ -21,19 +22,20 @@ import contextlib
 import signal
 import sys
 import time
-import uuid
 import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 from aegis.errors import ConfigError
-from aegis.jobs.backend import Backend, JobState, WorkItem
-from aegis.jobs.display import SweepDisplay, eta_seconds
-from aegis.jobs.guards import exclusive_dir, stop_signals
-from aegis.jobs.liveness import ProcessIdentity
-from aegis.study.objective import RUN_ATTR, STUDY_TAG, WORKER_ATTR
+from aegis.jobs.backend import Backend
+from aegis.jobs.display import SweepDisplay
+from aegis.jobs.guards import exclusive_dir
+from aegis.jobs.liveness import Owner, ProcessIdentity, owner_state
+from aegis.jobs.scheduler import Scheduler, SchedulerOptions, check_limits, exit_code
+from aegis.study.objective import RUN_ATTR, RUNNER_ATTR, STATE_TAG, STUDY_TAG, WORKER_ATTR
 from aegis.study.studyfile import Study
+from aegis.study.trials import StudyTrials, TrialPlace
 from aegis.tracking import names as N
 from aegis.tracking import runs as R
 from aegis.tracking.tracker import with_lock_retries
@@ -52,6 +54,10 @@ class StudyOptions:
     storage: str | None = None
     """Optuna storage URL or journal path; default: the journal file next to the MLflow store."""
     threads: int | None = None
+    retries: int | None = None
+    """Extra attempts of a trial whose job failed (default: the file's run.retries, else 0)."""
+    timeout: float | None = None
+    """Seconds per trial attempt, 0: none (default: the file's run.timeout, else none)."""
     out: Path | None = None
     """Trial directories; default runs/studies/<name>."""
     experiment: str = ""
@@ -61,15 +67,13 @@ class StudyOptions:
     """The command line that started the study (recorded on the parent run)."""
 
     def resolved(self, study: Study) -> StudyOptions:
-        values = dict(workers=self.workers or study.run.workers,
-                      trials=self.trials or study.run.trials,
-                      threads=study.run.threads if self.threads is None else self.threads)
-        for name in ("workers", "trials"):
-            given = getattr(self, name)
-            if given is not None and given < 1:
-                raise ConfigError(f"--{name} must be >= 1, got {given}")
-        if self.threads is not None and self.threads < 0:
-            raise ConfigError(f"--threads must be >= 0, got {self.threads}")
+        check_limits(workers=self.workers, trials=self.trials, threads=self.threads,
+                     retries=self.retries, timeout=self.timeout)
+        run = study.run
+        values = dict(workers=self.workers or run.workers, trials=self.trials or run.trials,
+                      threads=run.threads if self.threads is None else self.threads,
+                      retries=run.retries if self.retries is None else self.retries,
+                      timeout=run.timeout if self.timeout is None else self.timeout)
         return StudyOptions(**{**self.__dict__, **values})
 
     def out_of(self, study: Study) -> Path:
@@ -89,16 +93,15 @@ class StudyRun:
     done: int = 0
     failed: int = 0
     reaped: list[int] = field(default_factory=list)
-    """Trial numbers failed because their worker was gone."""
+    """Trial numbers failed because their runner was gone."""
     worker_errors: list[str] = field(default_factory=list)
+    """`<trial>: <error>` of every trial attempt that failed (its job raised, died, timed out)."""
     signal: int | None = None
     seconds: float = 0.0
 
     @property
     def exit_code(self) -> int:
-        if self.signal is not None:
-            return 128 + self.signal
-        return 0 if self.done >= self.trials else 1
+        return exit_code(self.signal, self.done >= self.trials)
 
 
 def open_optuna_study(study: Study, storage, create: bool = True):
@@ -137,25 +140,33 @@ def open_optuna_study(study: Study, storage, create: bool = True):
     return created
 
 
-def fail_stale_trials(optuna_study, client, journal: bool) -> list[int]:
-    """FAIL the RUNNING trials whose worker is gone and end their MLflow runs FAILED.
+def fail_stale_trials(optuna_study, client, journal: bool, me: ProcessIdentity | None = None
+                      ) -> list[int]:
+    """FAIL the RUNNING trials whose runner is gone (or is this very process, which is not running
+    them now) and end their MLflow runs FAILED; a live runner of the study on this host is an
+    error (it would ask trials beside this one). The owner is the runner (`aegis_runner`), or, for
+    a trial an earlier aegis held in a worker, that worker.
 
-    A worker on another host is left to the RDB's heartbeats. A trial that never recorded its
-    worker (it died between creating the trial and its first write) is stale on a journal file,
-    whose workers all run on this machine under one runner."""
+    A runner on another host is left to the RDB's heartbeats. A trial that never recorded its
+    owner (the runner died between asking for it and its first write) is stale on a journal file,
+    which only runners on this machine write."""
     from optuna.trial import TrialState
 
-    from aegis.study.objective import end_orphaned_run
-
+    me = me or ProcessIdentity.current()
     failed = []
     for trial in optuna_study.get_trials(deepcopy=False, states=(TrialState.RUNNING,)):
-        worker = trial.user_attrs.get(WORKER_ATTR)
-        if worker:
-            alive = ProcessIdentity(worker.get("host", ""), int(worker.get("pid", -1)),
-                                    worker.get("started", "")).is_alive()
-            if alive is not False:
+        what = "runner" if trial.user_attrs.get(RUNNER_ATTR) else "worker"
+        owner = ProcessIdentity.from_record(trial.user_attrs.get(RUNNER_ATTR)
+                                            or trial.user_attrs.get(WORKER_ATTR))
+        if owner is not None:
+            state = owner_state(owner, me)
+            if state is Owner.ALIVE:
+                raise ConfigError(f"study '{optuna_study.study_name}' is being run by pid "
+                                  f"{owner.pid} on this host (trial {trial.number}); wait for it "
+                                  "or stop it first")
+            if state is Owner.ELSEWHERE:
                 continue
-            why = f"worker pid {worker.get('pid')} on {worker.get('host')} ended during the trial"
+            why = f"{what} pid {owner.pid} on {owner.host} ended during the trial"
         elif journal:
             why = "the trial's worker ended before it started training"
         else:
@@ -166,6 +177,18 @@ def fail_stale_trials(optuna_study, client, journal: bool) -> list[int]:
             end_orphaned_run(client, run_id, "FAIL", R.FAILED, why)
         failed.append(trial.number)
     return failed
+
+
+def end_orphaned_run(client, run_id: str, state: str, status: str, why: str) -> None:
+    """End a trial's run whose runner is gone (stale and heartbeat-stale trials)."""
+    try:
+        run = client.get_run(run_id)
+    except Exception:
+        return
+    if run.info.status != R.RUNNING:
+        return
+    R.set_tags(client, run_id, {STATE_TAG: state})
+    R.end_run(client, run_id, status, error=why)
 
 
 def fail_trial(optuna_study, trial, why: str) -> None:
@@ -202,9 +225,11 @@ def parent_run(client, experiment_id: str, study: Study, storage_label: str) -> 
 def run_study(study: Study, opts: StudyOptions, backend: Backend | None = None,
               live: bool | None = None, uri: str | None = None, console=None) -> StudyRun:
     """Run `study` until it holds `trials` finished trials (module docstring)."""
+    import optuna
+
+    from aegis.data.lookup import prepare_datasets
     from aegis.study.storage import (default_storage, journal_path, open_storage, redact,
                                      redact_text, shares_database)
-    from aegis.study.worker import counts
     from aegis.tracking.store import ensure_experiment, open_store, tracking_uri
 
     started = time.monotonic()
@@ -223,150 +248,56 @@ def run_study(study: Study, opts: StudyOptions, backend: Backend | None = None,
         client = open_store(uri)
         experiment_id = ensure_experiment(client, opts.experiment or study.experiment)
         storage = open_storage(storage_url)
-        optuna_study = open_optuna_study(study, storage)
+        open_optuna_study(study, storage)
+        # the runner alone asks and tells, with the file's sampler and pruner
+        optuna_study = optuna.load_study(study_name=study.name, storage=storage,
+                                         sampler=study.sampler.make(), pruner=study.pruner.make())
         journal = journal_path(storage_url) is not None
         reaped = fail_stale_trials(optuna_study, client, journal)
-        _prepare_dataset(study, progress=sys.stderr.isatty() if live is None else live)
+        prepare_datasets([study.config({}, study.objective.seeds[0])],
+                         progress=sys.stderr.isatty() if live is None else live)
         parent_id = parent_run(client, experiment_id, study, label)
         command = redact_text(redact_text(opts.command, storage_url), uri)  # --storage's password
         for key, value in R.command_tags(command, study.overrides).items():
             with_lock_retries(lambda: client.set_tag(parent_id, key, value))  # the latest start's
         report = StudyRun(study.name, label, experiment_id, parent_id, opts.trials, reaped=reaped)
-        with contextlib.ExitStack() as stack:
-            done, _, _ = counts(optuna_study)
-            ok = False
-            try:
-                if done < opts.trials:
-                    if backend is None:
-                        from aegis.jobs.local import LocalBackend
+        if backend is None:
+            from aegis.jobs.local import LocalBackend
 
-                        backend = LocalBackend()
-                    display = stack.enter_context(SweepDisplay(study.name, opts.trials, live, console))
-                    watch = _Watch(study, opts, backend, optuna_study, client, display, journal)
-                    stack.enter_context(watch.signals())
-                    watch.run(_worker_items(study, opts, out, storage_url, uri, experiment_id,
-                                            parent_id))
-                    report.signal, report.worker_errors = watch.signal, watch.errors
-                ok = True
-            finally:
-                secrets_path(out).unlink(missing_ok=True)  # the workers have ended
-                report.done, _, report.failed = counts(optuna_study)
-                status = (R.FINISHED if report.done >= opts.trials else
-                          R.KILLED if report.signal is not None or not ok else R.FAILED)
-                with contextlib.suppress(*(() if ok else (Exception,))):
-                    _parent_summary(client, parent_id, optuna_study, study)
-                    R.end_run(client, parent_id, status)
+            backend = LocalBackend()
+        place = TrialPlace(out, experiment_id, parent_id, label, opts.trials, opts.workers,
+                           opts.threads, opts.device)
+        display = SweepDisplay(study.name, opts.trials, live, console)
+        trials = StudyTrials(study, place, optuna_study, storage, client, display)
+        scheduler = Scheduler(backend, trials, SchedulerOptions(
+            opts.workers, opts.retries, opts.timeout, opts.poll_seconds, parent="the runner"))
+        ok = False
+        try:
+            with display:
+                scheduler.run()
+            ok = True
+        finally:
+            report.signal, report.worker_errors = scheduler.signal, trials.errors
+            with contextlib.suppress(*(() if ok else (Exception,))):
+                trials.close("interrupted by signal " + signal.Signals(scheduler.signal).name
+                             if scheduler.signal else "the runner failed")
+            report.done, _, report.failed = counts(optuna_study)
+            status = (R.FINISHED if report.done >= opts.trials else
+                      R.KILLED if report.signal is not None or not ok else R.FAILED)
+            with contextlib.suppress(*(() if ok else (Exception,))):
+                _parent_summary(client, parent_id, optuna_study, study)
+                R.end_run(client, parent_id, status)
         report.seconds = time.monotonic() - started
         return report
 
 
-def _prepare_dataset(study: Study, progress: bool) -> None:
-    """Find (or build, once) the dataset before any worker starts (see launcher.prepare_datasets)."""
-    from aegis.data.lookup import resolve_dataset
+def counts(study) -> tuple[int, int, int]:
+    """(COMPLETE + PRUNED, RUNNING, FAIL) trials of `study`."""
+    from optuna.trial import TrialState
 
-    cfg = study.config({}, study.objective.seeds[0])
-    resolve_dataset(cfg.task, cfg.dataset, progress=progress)
-
-
-def secrets_path(out: Path) -> Path:
-    """The workers' full URLs where one holds a password (WorkerSpec.secrets)."""
-    return out / "workers" / "secrets.json"
-
-
-def _worker_items(study: Study, opts: StudyOptions, out: Path, storage_url: str, uri: str,
-                  experiment_id: str, parent_id: str) -> list[WorkItem]:
-    from aegis.study.storage import redact, write_secrets
-    from aegis.study.worker import WorkerSpec
-
-    secrets = write_secrets(secrets_path(out), {"storage": storage_url, "tracking_uri": uri})
-    items = []
-    for index in range(opts.workers):
-        token = uuid.uuid4().hex
-        item = WorkItem(f"{study.name}-worker{index}", out / "workers" / f"worker{index}", token,
-                        opts.threads, module="aegis.study.worker")
-        item.job_dir.mkdir(parents=True, exist_ok=True)
-        item.result_path.unlink(missing_ok=True)
-        WorkerSpec(str(study.path.resolve()), study.name, redact(storage_url), opts.trials, index,
-                   redact(uri), experiment_id, parent_id, str(out), token, opts.threads,
-                   opts.device, study.overrides, str(secrets or "")).write(item.spec_path)
-        items.append(item)
-    return items
-
-
-class _Watch:
-    """The workers of one start and what the runner shows and records while they run."""
-
-    def __init__(self, study: Study, opts: StudyOptions, backend: Backend, optuna_study, client,
-                 display: SweepDisplay, journal: bool):
-        self.study, self.opts, self.backend, self.journal = study, opts, backend, journal
-        self.optuna_study, self.client, self.display = optuna_study, client, display
-        self.signal: int | None = None
-        self.errors: list[str] = []
-        self._seen: set[int] = {t.number for t in optuna_study.get_trials(deepcopy=False)
-                                if t.state.is_finished()}
-
-    def run(self, items: list[WorkItem]) -> None:
-        active = [(item, self.backend.submit(item)) for item in items]
-        try:
-            while active and self.signal is None:
-                for item, handle in list(active):
-                    status = self.backend.poll(handle)
-                    if status.state.done:
-                        active.remove((item, handle))
-                        if status.state is JobState.FAILED:
-                            error = status.failure.error if status.failure else "failed"
-                            self.errors.append(f"{item.key}: {error}")
-                            self.display.message(f"worker {item.key} ended: {error}  "
-                                                 f"log: {item.log_path}")
-                        for number in fail_stale_trials(self.optuna_study, self.client, self.journal):
-                            self.display.message(f"trial {number}: FAIL (its worker is gone)")
-                self._show(len(active))
-                if active and self.signal is None:
-                    time.sleep(self.opts.poll_seconds)
-        finally:
-            if active:
-                for _, handle in active:
-                    with contextlib.suppress(Exception):
-                        self.backend.cancel(handle)
-                why = ("interrupted by signal " + signal.Signals(self.signal).name
-                       if self.signal else "the runner failed")
-                self._fail_running(why)
-            self._show(0)
-
-    def _fail_running(self, why: str) -> None:
-        """After the workers are stopped: their trials FAIL, their runs KILLED."""
-        from optuna.trial import TrialState
-
-        from aegis.study.objective import end_orphaned_run
-
-        for trial in self.optuna_study.get_trials(deepcopy=False, states=(TrialState.RUNNING,)):
-            with contextlib.suppress(Exception):
-                fail_trial(self.optuna_study, trial, why)
-                run_id = trial.user_attrs.get(RUN_ATTR)
-                if run_id:
-                    end_orphaned_run(self.client, run_id, "FAIL", R.KILLED, why)
-
-    def _show(self, workers: int) -> None:
-        from optuna.trial import TrialState
-
-        trials = self.optuna_study.get_trials(deepcopy=False)
-        finished = [t for t in trials if t.state in (TrialState.COMPLETE, TrialState.PRUNED)]
-        running = [t for t in trials if t.state == TrialState.RUNNING]
-        failed = sum(t.state == TrialState.FAIL for t in trials)
-        for t in trials:
-            if t.state.is_finished() and t.number not in self._seen:
-                self._seen.add(t.number)
-                self.display.message(describe_trial(t))
-        durations = [(t.datetime_complete - t.datetime_start).total_seconds() for t in finished
-                     if t.datetime_complete and t.datetime_start]
-        now = time.time()
-        elapsed = [now - t.datetime_start.timestamp() for t in running if t.datetime_start]
-        pending = max(0, self.opts.trials - len(finished) - len(running))
-        eta = eta_seconds(durations, elapsed, pending, self.opts.workers)
-        self.display.update(len(finished), len(running), failed, eta)
-
-    def signals(self):
-        return stop_signals(lambda signum: setattr(self, "signal", signum))
+    states = [t.state for t in study.get_trials(deepcopy=False)]
+    done = sum(s in (TrialState.COMPLETE, TrialState.PRUNED) for s in states)
+    return done, states.count(TrialState.RUNNING), states.count(TrialState.FAIL)
 
 
 def describe_trial(trial) -> str:

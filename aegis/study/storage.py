@@ -12,14 +12,12 @@ PostgreSQL URLs take the forms users type: `postgresql://` (SQLAlchemy 2.1 maps 
 `postgresql+psycopg://`, `postgresql+psycopg2://` (the `[postgres]` extra installs both drivers)
 and `postgres://`, which SQLAlchemy no longer accepts and is read as `postgresql://`.
 
-A URL's password never reaches a log, a tag, a message or a worker's job.json: use `redact`, and
-hand workers the full URL through `write_secrets` (a file of mode 600).
+A URL's password never reaches a log, a tag or a message: use `redact`. Workers never see a
+storage URL at all: only the runner opens the storage (and the MLflow store).
 """
 
 from __future__ import annotations
 
-import json
-import os
 import warnings
 from pathlib import Path
 from urllib.parse import unquote
@@ -169,22 +167,3 @@ def redact_text(text: str, url: str) -> str:
     for form in sorted({secret, unquote(secret)} - {""}, key=len, reverse=True):
         text = text.replace(form, "***")
     return text
-
-
-def write_secrets(path: Path, urls: dict[str, str]) -> Path | None:
-    """Write `urls` (name -> full URL) as JSON to `path` with mode 600 when any of them holds a
-    password, for workers whose job.json holds them redacted; None (and no file) otherwise."""
-    if not any(password(u) for u in urls.values()):
-        path.unlink(missing_ok=True)
-        return None
-    from aegis.atomic import atomic_write
-
-    def write(tmp: Path) -> None:
-        os.chmod(tmp, 0o600)  # before the secret goes in (mkstemp makes it 600 already)
-        tmp.write_text(json.dumps(urls))
-
-    return atomic_write(path, write)
-
-
-def read_secrets(path: str | os.PathLike) -> dict[str, str]:
-    return json.loads(Path(path).read_text())

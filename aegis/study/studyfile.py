@@ -43,10 +43,12 @@
 
     [run]
     trials = 8                          # finished (COMPLETE or PRUNED) trials the study ends with
-    workers = 2
-    threads = 1                         # torch threads per worker (0: no limit)
+    workers = 2                         # trials at a time, each one job
+    threads = 1                         # torch threads per trial (0: no limit)
+    retries = 0                         # extra attempts for a trial whose job failed
+    timeout = 0                         # seconds per attempt (0: none)
 
-    [slurm]                             # optional, for --backend slurm: as in sweep files, per worker
+    [slurm]                             # optional, for --backend slurm: as in sweep files, per trial
     partition = "gpu"
     time = 240
 
@@ -160,6 +162,8 @@ class RunOptions:
     trials: int = 8
     workers: int = 1
     threads: int = 1
+    retries: int = 0
+    timeout: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -176,7 +180,7 @@ class Study:
     pruner: PrunerOptions
     run: RunOptions
     slurm: SlurmOptions | None = None
-    """Used by `aegis study FILE --backend slurm`: each worker one Slurm job (sweep files' keys)."""
+    """Used by `aegis study FILE --backend slurm`: each trial one Slurm job (sweep files' keys)."""
     overrides: tuple[str, ...] = ()
     """The command-line overrides of base fields applied to the file, as typed."""
 
@@ -213,7 +217,8 @@ _OBJECTIVE = {"kind": (str, None), "fr_threshold": (float, None), "budget": (flo
               "seeds": (list, None)}
 _SAMPLER = {"name": (str, None), "seed": (int, None), "startup_trials": (int, 0)}
 _PRUNER = {"name": (str, None), "warmup_steps": (int, 0), "startup_trials": (int, 0)}
-_RUN = {"trials": (int, 1), "workers": (int, 1), "threads": (int, 0)}
+_RUN = {"trials": (int, 1), "workers": (int, 1), "threads": (int, 0), "retries": (int, 0),
+        "timeout": (float, 0)}
 _PARAM = ("type", "low", "high", "log", "step", "choices")
 
 
@@ -275,7 +280,10 @@ def parse_study(data: dict[str, Any], path: Path, overrides: tuple[str, ...] = (
     objective = _objective(subtable(data, "objective", fail), fail)
     sampler = _sampler(subtable(data, "sampler", fail), fail)
     pruner = _pruner(subtable(data, "pruner", fail), objective, fail)
-    run = RunOptions(**checked(subtable(data, "run", fail), _RUN, "run", fail))
+    run_values = checked(subtable(data, "run", fail), _RUN, "run", fail)
+    if "timeout" in run_values:
+        run_values["timeout"] = float(run_values["timeout"])
+    run = RunOptions(**run_values)
     slurm = slurm_options(data["slurm"], fail) if "slurm" in data else None
     study = Study(name, path, experiment, description, preset, tuple(base.items()), space,
                   objective, sampler, pruner, run, slurm, overrides)

@@ -1,0 +1,126 @@
+"""The process one trial runs in: `python -m aegis.study.trial_worker TRIAL_DIR/job.json`.
+
+The runner asked Optuna for the trial and wrote its configs (one per objective seed) into
+job.json; this process trains them one after the other with `run_job` and reports only through
+its events file: each seed's metrics (prefixed `seed<k>/` when there are several), its data and
+artifacts, and every evaluation's CRR at the trial's step (`report` events, which the runner
+hands to `trial.report`). Its result.json holds each seed's final metrics, from which the runner
+computes the objective. It never opens the Optuna storage or the MLflow store, and imports
+neither optuna nor mlflow.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import sys
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+from aegis.jobs.worker import (limit_threads, lock_job_dir, redirect_output, run_as_main,
+                               start_worker_process, write_result)
+from aegis.logs import log_to_stderr
+
+
+@dataclass(frozen=True)
+class TrialSpec:
+    """What the runner tells a trial's worker (its job.json)."""
+
+    key: str
+    """`<study>-trial<number>`: the Slurm job's name, and what test faults match (`-s<seed>` added)."""
+    configs: list[dict[str, Any]]
+    """One trainer config per objective seed, in order."""
+    token: str
+    """The attempt's MLflow run id; copied into result.json."""
+    crr_key: str = ""
+    """The evaluation metric to report for pruning ('' : no reports, a multi-objective study)."""
+    fr_key: str = ""
+    """The metric every seed's job must end with (the objective's FR)."""
+    attempt: int = 1
+    threads: int = 1
+    device: str = "auto"
+
+    def write(self, path: Path) -> None:
+        from aegis.atomic import atomic_write
+
+        atomic_write(path, lambda tmp: tmp.write_text(json.dumps(asdict(self), indent=2)))
+
+    @classmethod
+    def read(cls, path: Path) -> TrialSpec:
+        return cls(**json.loads(Path(path).read_text()))
+
+
+def run_trial(spec_path: Path, started: float | None = None) -> dict[str, Any]:
+    """Train the trial's seeds and write its result.json; returns the result."""
+    started = time.perf_counter() if started is None else started
+    spec_path = Path(spec_path)
+    trial_dir = spec_path.parent
+    spec = TrialSpec.read(spec_path)
+    lock = lock_job_dir(trial_dir)
+    limit_threads(spec.threads)
+    from aegis.config import config_from_dict
+    from aegis.jobs.events import EventWriter
+    from aegis.jobs.faults import fault_hooks
+    from aegis.run import run_job
+    from aegis.study.objective import ReportHook, SeedTracker
+
+    configs = [config_from_dict(c) for c in spec.configs]
+    several = len(configs) > 1
+    seeds = []
+    with EventWriter(trial_dir / "events.jsonl") as events:
+        for index, cfg in enumerate(configs):
+            seed_dir = trial_dir / f"seed-{cfg.seed}"
+            tracker = SeedTracker(events, f"seed{cfg.seed}/" if several else "",
+                                  f"seed-{cfg.seed}" if several else None)
+            hooks = [ReportHook(events, spec.crr_key, index * cfg.steps)] if spec.crr_key else []
+            hooks += fault_hooks(f"{spec.key}-s{cfg.seed}", seed_dir)
+            job = run_job(cfg, seed_dir, tracker=tracker, hooks=hooks, device=spec.device,
+                          progress=False, resume=False)
+            if spec.fr_key and spec.fr_key not in job.metrics:
+                raise RuntimeError(f"the job reported no {spec.fr_key} (is its budget among "
+                                   f"the eval_budgets?)")
+            seeds.append({"seed": cfg.seed, "metrics": job.metrics, "steps": job.steps})
+    result = {"token": spec.token, "key": spec.key, "attempt": spec.attempt, "seeds": seeds,
+              "worker_seconds": time.perf_counter() - started}
+    write_result(trial_dir / "result.json", result)
+    lock.close()
+    return result
+
+
+def run_redirected(spec_path: str) -> dict[str, Any]:
+    """Entry point for submitit (Slurm): output goes to the trial's job.log."""
+    started = time.perf_counter()
+    redirect_output(Path(spec_path).parent / "job.log")
+    log_to_stderr()
+    _announce(Path(spec_path), "(submitit)")
+    return run_trial(Path(spec_path), started)
+
+
+def _announce(spec_path: Path, where: str = "") -> None:
+    from aegis.jobs.events import announce
+
+    spec = TrialSpec.read(spec_path)
+    announce(spec_path.parent / "events.jsonl")
+    print(f"aegis trial worker pid {os.getpid()}{' ' + where if where else ''}: {spec.key}, "
+          f"attempt {spec.attempt}, run {spec.token}, threads {spec.threads or 'default'}",
+          flush=True)
+
+
+def main(argv: list[str] | None = None) -> int:
+    started = time.perf_counter()
+    argv = sys.argv[1:] if argv is None else argv
+    if len(argv) != 1:
+        print("usage: python -m aegis.study.trial_worker TRIAL_DIR/job.json", file=sys.stderr)
+        return 2
+    start_worker_process()
+    log_to_stderr()
+    _announce(Path(argv[0]))
+    result = run_trial(Path(argv[0]), started)
+    print(f"aegis trial worker: done in {result['worker_seconds']:.1f} s", flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    run_as_main(main)
