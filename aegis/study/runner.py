@@ -25,7 +25,6 @@ import time
 import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
 
 from aegis.errors import ConfigError
 from aegis.jobs.backend import Backend
@@ -33,9 +32,9 @@ from aegis.jobs.display import SweepDisplay
 from aegis.jobs.guards import exclusive_dir
 from aegis.jobs.liveness import Owner, ProcessIdentity, owner_state
 from aegis.jobs.scheduler import Scheduler, SchedulerOptions, check_limits, exit_code
-from aegis.study.objective import RUN_ATTR, RUNNER_ATTR, STATE_TAG, STUDY_TAG, WORKER_ATTR
+from aegis.study.objective import RUN_ATTR, RUNNER_ATTR, STUDY_TAG, WORKER_ATTR
 from aegis.study.studyfile import Study
-from aegis.study.trials import StudyTrials, TrialPlace
+from aegis.study.trials import StudyTrials, TrialPlace, end_orphaned_run
 from aegis.tracking import names as N
 from aegis.tracking import runs as R
 from aegis.tracking.tracker import with_lock_retries
@@ -179,18 +178,6 @@ def fail_stale_trials(optuna_study, client, journal: bool, me: ProcessIdentity |
     return failed
 
 
-def end_orphaned_run(client, run_id: str, state: str, status: str, why: str) -> None:
-    """End a trial's run whose runner is gone (stale and heartbeat-stale trials)."""
-    try:
-        run = client.get_run(run_id)
-    except Exception:
-        return
-    if run.info.status != R.RUNNING:
-        return
-    R.set_tags(client, run_id, {STATE_TAG: state})
-    R.end_run(client, run_id, status, error=why)
-
-
 def fail_trial(optuna_study, trial, why: str) -> None:
     """FAIL another process's RUNNING trial, with the reason as its user attribute aegis_error.
     Optuna has no public call to annotate a trial one does not hold, hence the storage; the state
@@ -298,26 +285,6 @@ def counts(study) -> tuple[int, int, int]:
     states = [t.state for t in study.get_trials(deepcopy=False)]
     done = sum(s in (TrialState.COMPLETE, TrialState.PRUNED) for s in states)
     return done, states.count(TrialState.RUNNING), states.count(TrialState.FAIL)
-
-
-def describe_trial(trial) -> str:
-    values = ""
-    if trial.state.name == "PRUNED" and trial.intermediate_values:
-        step = max(trial.intermediate_values)
-        values = f"  at step {step} (CRR {trial.intermediate_values[step]:.3f})"
-    elif trial.values is not None:
-        fr, crr = trial.user_attrs.get("fr"), trial.user_attrs.get("crr")
-        values = f"  FR {fr:.3f}  CRR {crr:.3f}" if fr is not None and crr is not None else \
-            f"  values {trial.values}"
-    feasible = ""
-    if trial.constraints:
-        feasible = "  feasible" if all(v <= 0 for v in trial.constraints.values()) else "  infeasible"
-    params = ", ".join(f"{k}={_short(v)}" for k, v in trial.params.items())
-    return f"trial {trial.number:<3} {trial.state.name:<8}{values}{feasible}  {params}"
-
-
-def _short(value: Any) -> str:
-    return f"{value:.4g}" if isinstance(value, float) else str(value)
 
 
 def _parent_summary(client, parent_id: str, optuna_study, study: Study) -> None:

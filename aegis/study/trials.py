@@ -248,8 +248,6 @@ class StudyTrials:
     def _tell(self, held: HeldTrial, values=None, state: str | None = None) -> None:
         from optuna.trial import TrialState
 
-        from aegis.study.runner import describe_trial
-
         self.held.pop(held.number, None)
         if state is None:
             self.optuna_study.tell(held.trial, values)
@@ -294,8 +292,6 @@ class StudyTrials:
         RetryAsNewAttempt), and what Optuna cannot do: end each one's MLflow run FAILED."""
         import optuna
 
-        from aegis.study.runner import end_orphaned_run
-
         callback = self.storage.get_heartbeat_stale_trial_callback()  # open_storage's: it records them
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", optuna.exceptions.ExperimentalWarning)
@@ -306,3 +302,35 @@ class StudyTrials:
                 end_orphaned_run(self.client, attrs[RUN_ATTR], "FAIL", R.FAILED, HEARTBEAT_STALE)
             self.failed += 1
             self.display.message(f"trial {number}: FAIL ({HEARTBEAT_STALE})")
+
+
+def end_orphaned_run(client, run_id: str, state: str, status: str, why: str) -> None:
+    """End a trial's run whose runner is gone (stale and heartbeat-stale trials)."""
+    try:
+        run = client.get_run(run_id)
+    except Exception:
+        return
+    if run.info.status != R.RUNNING:
+        return
+    R.set_tags(client, run_id, {STATE_TAG: state})
+    R.end_run(client, run_id, status, error=why)
+
+
+def describe_trial(trial) -> str:
+    values = ""
+    if trial.state.name == "PRUNED" and trial.intermediate_values:
+        step = max(trial.intermediate_values)
+        values = f"  at step {step} (CRR {trial.intermediate_values[step]:.3f})"
+    elif trial.values is not None:
+        fr, crr = trial.user_attrs.get("fr"), trial.user_attrs.get("crr")
+        values = f"  FR {fr:.3f}  CRR {crr:.3f}" if fr is not None and crr is not None else \
+            f"  values {trial.values}"
+    feasible = ""
+    if trial.constraints:
+        feasible = "  feasible" if all(v <= 0 for v in trial.constraints.values()) else "  infeasible"
+    params = ", ".join(f"{k}={_short(v)}" for k, v in trial.params.items())
+    return f"trial {trial.number:<3} {trial.state.name:<8}{values}{feasible}  {params}"
+
+
+def _short(value: Any) -> str:
+    return f"{value:.4g}" if isinstance(value, float) else str(value)
