@@ -191,21 +191,30 @@ def run_sweep(sweep: Sweep, opts: LaunchOptions, backend: Backend | None = None,
             report.parent_run_id = R.create_sweep_run(
                 client, experiment_id, sweep.name, str(sweep.path),
                 {**tags, **R.command_tags(opts.command, sweep.overrides)})
-            report.signal = _launch(todo, sweep, opts, backend, client, experiment_id,
-                                    report.parent_run_id, out, tags, outcomes,
+            place = _Place(out, experiment_id, report.parent_run_id, tags)
+            report.signal = _launch(todo, sweep, opts, backend, client, place, outcomes,
                                     SweepDisplay(sweep.name, len(todo), live, console))
         report.outcomes = [outcomes[j.key] for j in jobs]
         report.seconds = time.monotonic() - started
         return report
 
 
+@dataclass(frozen=True)
+class _Place:
+    """Where one launch's attempts go."""
+
+    out: Path
+    experiment_id: str
+    parent_run_id: str
+    tags: dict[str, str]
+    """The launcher's identity, on every run it makes (reap_stale_runs reads it)."""
+
+
 def _launch(todo: Sequence[Job], sweep: Sweep, opts: LaunchOptions, backend: Backend, client,
-            experiment_id: str, parent_id: str, out: Path, tags: dict[str, str],
-            outcomes: dict[str, JobOutcome], display: SweepDisplay) -> int | None:
+            place: _Place, outcomes: dict[str, JobOutcome], display: SweepDisplay) -> int | None:
     """Run `todo` on the scheduler, recording each job's outcome; ends the parent run. Returns
     the signal that stopped it, if one did."""
-    jobs = _SweepJobs(todo, sweep, opts, client, experiment_id, parent_id, out, tags, outcomes,
-                      display)
+    jobs = _SweepJobs(todo, sweep, opts, client, place, outcomes, display)
     scheduler = Scheduler(backend, jobs, SchedulerOptions(
         opts.workers, opts.retries, opts.timeout, opts.poll_seconds, parent="the launcher"))
     ok = False
@@ -222,7 +231,7 @@ def _launch(todo: Sequence[Job], sweep: Sweep, opts: LaunchOptions, backend: Bac
                   else R.FINISHED)
         with contextlib.suppress(*(() if ok else (Exception,))):
             jobs.parent_summary()
-            R.end_run(client, parent_id, status)
+            R.end_run(client, place.parent_run_id, status)
     return scheduler.signal
 
 
@@ -260,11 +269,9 @@ class _SweepJobs:
     worker's events, each ending an outcome (state lives here, for one launch)."""
 
     def __init__(self, todo: Sequence[Job], sweep: Sweep, opts: LaunchOptions, client,
-                 experiment_id: str, parent_id: str, out: Path, tags: dict[str, str],
-                 outcomes: dict[str, JobOutcome], display: SweepDisplay):
+                 place: _Place, outcomes: dict[str, JobOutcome], display: SweepDisplay):
         self.pending = collections.deque(todo)
-        self.sweep, self.opts, self.client, self.out = sweep, opts, client, out
-        self.experiment_id, self.parent_id, self.tags = experiment_id, parent_id, tags
+        self.sweep, self.opts, self.client, self.place = sweep, opts, client, place
         self.outcomes, self.display = outcomes, display
         self.runs: dict[str, RunRelay] = {}
         """Attempt token (its run id) -> the relay into its run."""
@@ -280,11 +287,12 @@ class _SweepJobs:
         from aegis.tracking.relay import RunRelay
         from aegis.tracking.tracker import MlflowTracker
 
-        job_dir = job_dir_of(self.out, job)
+        place = self.place
+        job_dir = job_dir_of(place.out, job)
         job_dir.mkdir(parents=True, exist_ok=True)
-        run_id = R.create_job_run(self.client, self.experiment_id, self.parent_id, self.sweep.name,
-                                  job.key, job.config, short_name(job.config.task), attempt,
-                                  self.tags)
+        run_id = R.create_job_run(self.client, place.experiment_id, place.parent_run_id,
+                                  self.sweep.name, job.key, job.config,
+                                  short_name(job.config.task), attempt, place.tags)
         tracker = MlflowTracker(self.client, run_id)
         tracker.log_params(job.config.to_dict())
         self.runs[run_id] = RunRelay(tracker)
@@ -346,7 +354,7 @@ class _SweepJobs:
         from aegis.tracking.tracker import MlflowTracker
 
         counts = collections.Counter(o.outcome for o in self.outcomes.values())
-        with MlflowTracker(self.client, self.parent_id) as t:
+        with MlflowTracker(self.client, self.place.parent_run_id) as t:
             t.log_metrics({f"jobs/{k.value.lower()}": float(counts.get(k, 0)) for k in
                            (Outcome.FINISHED, Outcome.FAILED, Outcome.KILLED)}
                           | {"jobs/failed_attempts": float(self.failed_attempts)}, 0)

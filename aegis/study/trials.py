@@ -103,10 +103,10 @@ class StudyTrials:
 
     def next_work(self) -> HeldTrial | None:
         while self.failed_in_a_row < MAX_CONSECUTIVE_FAILURES:
-            if self.heartbeat:
-                self._fail_heartbeat_stale()
             if self.done + len(self.held) >= self.place.trials:
                 return None
+            if self.heartbeat:  # before asking: Optuna queues a stale trial's retry, ask takes it
+                self._fail_heartbeat_stale()
             with warnings.catch_warnings():
                 # Optuna says heartbeats go with study.optimize; the runner beats them itself
                 warnings.filterwarnings("ignore", "Heartbeat of storage")
