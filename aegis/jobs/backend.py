@@ -1,8 +1,9 @@
-"""Where jobs run: the one seam between the launcher and processes, clusters and so on.
+"""Where jobs run: the one seam between a parent and processes, clusters and so on.
 
-A backend starts a job's worker (`aegis.launch.worker`, or a study's) for a `WorkItem` and reports on it. It
-knows nothing of MLflow: the launcher owns the runs, the backend only the processes. Failures come
-back as values (a `Failure` with the error text and the log's path), never as exceptions.
+A backend starts a job's worker (the work item's module: `aegis.launch.worker` for a sweep job,
+`aegis.study.trial_worker` for a trial) and reports on it. It knows nothing of MLflow: the parent
+owns the runs, the backend only the processes. Failures come back as values (a `Failure` with the
+error text and the log's path), never as exceptions.
 """
 
 from __future__ import annotations

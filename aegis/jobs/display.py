@@ -1,5 +1,5 @@
-"""What a sweep shows while it runs: a rich progress line (done, running, failed, ETA) on a
-terminal, and one plain line per finished or failed job everywhere."""
+"""What a sweep or a study shows while it runs: a rich progress line (done, running, failed,
+ETA) on a terminal, and one plain line per finished or failed job everywhere."""
 
 from __future__ import annotations
 
@@ -33,7 +33,7 @@ def format_duration(seconds: float | None) -> str:
     return f"{h}:{m:02d}:{s:02d}" if h else f"{m}:{s:02d}"
 
 
-class SweepDisplay:
+class ProgressDisplay:
     def __init__(self, name: str, total: int, live: bool | None = None,
                  console: Console | None = None):
         self.console = console or Console(stderr=True)
@@ -47,7 +47,7 @@ class SweepDisplay:
                 TimeElapsedColumn(), console=self.console)
             self._task = self._progress.add_task(name, total=total, running=0, failed=0, eta="?")
 
-    def __enter__(self) -> SweepDisplay:
+    def __enter__(self) -> ProgressDisplay:
         if self._progress is not None:
             self._progress.start()
         return self

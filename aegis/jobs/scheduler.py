@@ -5,8 +5,9 @@ The driver says what to run and hears what became of it; it owns everything the 
 not (MLflow runs, Optuna trials, the display):
 
     next_work() -> work | None       new work to start now; None: nothing (more) for now
-    prepare(work, attempt) -> WorkItem   set up attempt number `attempt` (its job.json); may raise,
-                                     which stops the loop (a store that fails is not the job's fault)
+    prepare(work, attempt) -> WorkItem   set up attempt number `attempt` (its job.json); may
+                                     raise, which stops the loop (a failing store is not the
+                                     job's fault)
     on_start(attempt)                the attempt was submitted; `attempt.detail` holds the
                                      backend's first facts (a local process's pid)
     on_event(attempt, event) -> str | None
@@ -174,13 +175,15 @@ class Scheduler:
             attempt.running_since = now
         if not status.state.done:
             timeout = self.options.timeout
-            if timeout and attempt.running_since is not None and now - attempt.running_since > timeout:
+            since = attempt.running_since
+            if timeout and since is not None and now - since > timeout:
                 self._cancel(attempt, Ending.FAILED, f"timed out after {timeout:g} s")
             return
         if status.state is JobState.SUCCEEDED:
             self._finish(attempt, Ending.SUCCEEDED, result=status.result)
         elif status.state is JobState.FAILED:
-            self._finish(attempt, Ending.FAILED, status.failure.error if status.failure else "failed")
+            error = status.failure.error if status.failure else "failed"
+            self._finish(attempt, Ending.FAILED, error)
         else:  # cancelled, though not by us
             self._finish(attempt, Ending.STOPPED, "cancelled")
 

@@ -1,8 +1,8 @@
 """The Slurm backend: each job one submitit job, with a sweep or study file's [slurm] options.
 
-The job function is the work item's `run_redirected` (its worker module's), so a Slurm job writes the same job.log,
-events file and result.json as a local one (the job directories must be on a file system the
-nodes share). submitit's own files go to `folder`.
+The job function is the work item's `run_redirected` (its worker module's), so a Slurm job
+writes the same job.log, events file and result.json as a local one (the job directories must
+be on a file system the nodes share). submitit's own files go to `folder`.
 
 What a real cluster adds (issue 13, measured on a one-node Slurm 22.05 with accounting):
 - submitit learns a job's state from `sacct`, one call for all jobs, at intervals that grow to

@@ -29,7 +29,7 @@ from typing import TYPE_CHECKING, Any
 
 from aegis.errors import ConfigError
 from aegis.jobs.backend import Backend, WorkItem
-from aegis.jobs.display import SweepDisplay, eta_seconds
+from aegis.jobs.display import ProgressDisplay, eta_seconds
 from aegis.jobs.guards import exclusive_dir
 from aegis.jobs.liveness import Owner, ProcessIdentity, owner_state
 from aegis.jobs.logtail import failure_note
@@ -193,7 +193,7 @@ def run_sweep(sweep: Sweep, opts: LaunchOptions, backend: Backend | None = None,
                 {**tags, **R.command_tags(opts.command, sweep.overrides)})
             place = _Place(out, experiment_id, report.parent_run_id, tags)
             report.signal = _launch(todo, sweep, opts, backend, client, place, outcomes,
-                                    SweepDisplay(sweep.name, len(todo), live, console))
+                                    ProgressDisplay(sweep.name, len(todo), live, console))
         report.outcomes = [outcomes[j.key] for j in jobs]
         report.seconds = time.monotonic() - started
         return report
@@ -211,7 +211,7 @@ class _Place:
 
 
 def _launch(todo: Sequence[Job], sweep: Sweep, opts: LaunchOptions, backend: Backend, client,
-            place: _Place, outcomes: dict[str, JobOutcome], display: SweepDisplay) -> int | None:
+            place: _Place, outcomes: dict[str, JobOutcome], display: ProgressDisplay) -> int | None:
     """Run `todo` on the scheduler, recording each job's outcome; ends the parent run. Returns
     the signal that stopped it, if one did."""
     jobs = _SweepJobs(todo, sweep, opts, client, place, outcomes, display)
@@ -258,8 +258,8 @@ def reap_stale_runs(client, experiment_id: str, sweep: str, me: ProcessIdentity)
                               f"host (run {run.info.run_id}); wait for it or stop it first")
         if state is Owner.ELSEWHERE:
             continue
-        R.end_run(client, run.info.run_id, R.KILLED,
-                  error=f"launcher pid {owner.pid} on {owner.host} ended without finishing this run")
+        why = f"launcher pid {owner.pid} on {owner.host} ended without finishing this run"
+        R.end_run(client, run.info.run_id, R.KILLED, error=why)
         reaped.append(run.info.run_id)
     return reaped
 
@@ -269,7 +269,7 @@ class _SweepJobs:
     worker's events, each ending an outcome (state lives here, for one launch)."""
 
     def __init__(self, todo: Sequence[Job], sweep: Sweep, opts: LaunchOptions, client,
-                 place: _Place, outcomes: dict[str, JobOutcome], display: SweepDisplay):
+                 place: _Place, outcomes: dict[str, JobOutcome], display: ProgressDisplay):
         self.pending = collections.deque(todo)
         self.sweep, self.opts, self.client, self.place = sweep, opts, client, place
         self.outcomes, self.display = outcomes, display

@@ -28,7 +28,7 @@ from pathlib import Path
 
 from aegis.errors import ConfigError
 from aegis.jobs.backend import Backend
-from aegis.jobs.display import SweepDisplay
+from aegis.jobs.display import ProgressDisplay
 from aegis.jobs.guards import exclusive_dir
 from aegis.jobs.liveness import Owner, ProcessIdentity, owner_state
 from aegis.jobs.scheduler import Scheduler, SchedulerOptions, check_limits, exit_code
@@ -254,7 +254,7 @@ def run_study(study: Study, opts: StudyOptions, backend: Backend | None = None,
             backend = LocalBackend()
         place = TrialPlace(out, experiment_id, parent_id, label, opts.trials, opts.workers,
                            opts.threads, opts.device)
-        display = SweepDisplay(study.name, opts.trials, live, console)
+        display = ProgressDisplay(study.name, opts.trials, live, console)
         trials = StudyTrials(study, place, optuna_study, storage, client, display)
         scheduler = Scheduler(backend, trials, SchedulerOptions(
             opts.workers, opts.retries, opts.timeout, opts.poll_seconds, parent="the runner"))

@@ -22,7 +22,7 @@ from pathlib import Path
 from typing import Any
 
 from aegis.jobs.backend import WorkItem
-from aegis.jobs.display import SweepDisplay, eta_seconds
+from aegis.jobs.display import ProgressDisplay, eta_seconds
 from aegis.jobs.liveness import ProcessIdentity
 from aegis.jobs.scheduler import Attempt, End, Ending
 from aegis.study.objective import (CRR_DEFINED_TAG, KIND_TRIAL, RUN_ATTR, RUNNER_ATTR, STATE_TAG,
@@ -79,7 +79,7 @@ class TrialPlace:
 
 class StudyTrials:
     def __init__(self, study: Study, place: TrialPlace, optuna_study, storage, client,
-                 display: SweepDisplay):
+                 display: ProgressDisplay):
         from optuna.trial import TrialState
 
         from aegis.study.storage import has_heartbeat
