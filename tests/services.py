@@ -3,10 +3,14 @@
 
 - AEGIS_TEST_POSTGRES: a postgresql:// URL of a server on which the test may create databases;
 - AEGIS_TEST_MLFLOW: the http:// URL of an MLflow tracking server (PostgreSQL behind it);
-- AEGIS_TEST_SLURM: "1" where a Slurm cluster with accounting answers (SLURM_CONF set).
+- AEGIS_TEST_SLURM: "1" where a Slurm cluster with accounting answers (SLURM_CONF set);
+- AEGIS_TEST_DOCKER: the tag of an image built from the repository's Dockerfile, on the daemon
+  DOCKER_HOST names (`infra/ci/docker.sh env`).
 
 Without one, its tests skip with the reason; with AEGIS_REQUIRE_SERVICES=1 (`.ci/run` sets it)
-they fail instead, so CI cannot pass with a service missing.
+they fail instead, so CI cannot pass with a service missing. The image is the exception: `.ci/run`
+builds it after the suite, so that the suite's time stays its own, and runs its tests then, with
+AEGIS_TEST_DOCKER set; in the suite itself they skip.
 """
 
 from __future__ import annotations
@@ -19,7 +23,10 @@ SERVICES = {
     "postgres": ("AEGIS_TEST_POSTGRES", "no PostgreSQL server (infra/ci/services.sh start)"),
     "mlflow": ("AEGIS_TEST_MLFLOW", "no MLflow tracking server (infra/ci/services.sh start)"),
     "slurm": ("AEGIS_TEST_SLURM", "no Slurm cluster with accounting (infra/ci/services.sh start)"),
+    "docker": ("AEGIS_TEST_DOCKER", "no aegis image (infra/ci/docker.sh ci, then its env)"),
 }
+# Built by .ci/run after the suite, which then runs these tests itself: never required in the suite.
+AFTER_THE_SUITE = {"docker"}
 
 
 def required() -> bool:
@@ -32,6 +39,6 @@ def service(name: str) -> str:
     value = os.environ.get(variable, "")
     if value:
         return value
-    if required():
+    if required() and name not in AFTER_THE_SUITE:
         pytest.fail(f"{reason}: {variable} is unset and AEGIS_REQUIRE_SERVICES is on")
     pytest.skip(reason)

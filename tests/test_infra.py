@@ -1,13 +1,21 @@
-"""infra/: the compose stack and the Dockerfiles, checked for structure (no container engine here:
-none of this is built or started by the tests)."""
+"""infra/: the compose stack and the Dockerfiles, checked for structure; and the image that
+`infra/ci/docker.sh` builds from the root Dockerfile, run where one was built (AEGIS_TEST_DOCKER;
+`.ci/run` builds it after the suite and runs that test then)."""
 
 from __future__ import annotations
 
+import argparse
+import os
 import re
+import shutil
+import subprocess
+import sys
 import tomllib
 from pathlib import Path
 
 import yaml
+
+from services import service
 
 ROOT = Path(__file__).resolve().parents[1]
 INFRA = ROOT / "infra"
@@ -69,7 +77,7 @@ def test_the_images_compose_builds_exist_and_install_what_the_commands_run():
             dockerfile = INFRA / service["build"]["context"] / service["build"]["dockerfile"]
             assert dockerfile.is_file(), (name, dockerfile)
     services = (INFRA / "services.Dockerfile").read_text()
-    assert services.startswith("#") and "FROM python:3.11-slim" in services
+    assert services.startswith("#") and _base(services) == "python:3.11-slim"
     # psycopg 3: SQLAlchemy 2.1's driver for the postgresql:// URLs of the commands above
     for package in ("mlflow==", "optuna==", "optuna-dashboard==", "psycopg[binary]", "psycopg2-binary"):
         assert package in services
@@ -78,16 +86,60 @@ def test_the_images_compose_builds_exist_and_install_what_the_commands_run():
 def test_root_dockerfile_is_cpu_torch_then_the_project_with_postgres():
     text = (ROOT / "Dockerfile").read_text()
     lines = [ln.strip() for ln in text.splitlines() if ln.strip() and not ln.startswith("#")]
-    assert lines[0] == "FROM python:3.11-slim"
+    assert _base(text) == "python:3.11-slim"
     torch = next(i for i, ln in enumerate(lines) if "torch==" in ln)
     project = next(i for i, ln in enumerate(lines) if '".[postgres]"' in ln)
     assert torch < project  # CPU torch first, so nothing resolves a CUDA build
-    assert "torch==2.13.0 --index-url https://download.pytorch.org/whl/cpu" in lines[torch]
+    # the +cpu label: no index, CUDA's or PyPI's, can hand it another build
+    assert "torch==2.13.0+cpu --index-url https://download.pytorch.org/whl/cpu" in lines[torch]
     assert 'ENTRYPOINT ["aegis"]' in lines
     assert any("apt-get install" in ln and "g++" in ln for ln in lines)  # torch.compile's CPU kernels
     extras = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]["optional-dependencies"]
     # postgresql:// is psycopg 3 under SQLAlchemy 2.1, postgresql+psycopg2:// is psycopg2
     assert {d.split(">")[0] for d in extras["postgres"]} == {"psycopg[binary]", "psycopg2-binary"}
+
+
+def _base(dockerfile: str) -> str:
+    """The image a Dockerfile builds FROM: its BASE argument's default."""
+    lines = [ln.strip() for ln in dockerfile.splitlines() if ln.strip() and not ln.startswith("#")]
+    assert lines[:2] == [lines[0], "FROM ${BASE}"] and lines[0].startswith("ARG BASE="), lines[:2]
+    return lines[0].removeprefix("ARG BASE=")
+
+
+def test_ci_builds_both_dockerfiles_through_arguments_they_declare():
+    script = (INFRA / "ci" / "docker.sh").read_text()
+    given = set(re.findall(r'--build-arg "?(\w+)=', script))
+    assert given == {"BASE", "PIP_NO_INDEX", "PIP_FIND_LINKS"}
+    for dockerfile in (ROOT / "Dockerfile", INFRA / "services.Dockerfile"):
+        declared = set(re.findall(r"^ARG (\w+)", dockerfile.read_text(), re.M))
+        assert given <= declared, dockerfile  # an undeclared --build-arg is silently unused
+        # a venv: the CI base's python3 is Debian's, which refuses pip installs outside one
+        assert "python3 -m venv /opt/venv" in dockerfile.read_text()
+    assert "TORCH=torch==2.13.0+cpu" in script
+    ci = (ROOT / ".ci" / "run").read_text()
+    before, after = ci.split("infra/ci/docker.sh ci\n")
+    assert "make test" in before  # the suite's time stays its own
+    assert "-k built_image" in after  # the image's test runs once there is an image
+
+
+def test_the_built_image_runs_aegis_help_with_every_subcommand():
+    image = service("docker")
+    from aegis.cli import build_parser
+
+    docker = shutil.which("docker")
+    assert docker, "AEGIS_TEST_DOCKER is set but there is no docker client"
+    env = {**os.environ, "COLUMNS": "80"}
+    out = subprocess.run([docker, "run", "--rm", "--network", "none", "-e", "COLUMNS=80", image,
+                          "--help"], capture_output=True, text=True, timeout=120, env=env)
+    assert out.returncode == 0, out.stderr
+    (sub,) = [a for a in build_parser()._actions if isinstance(a, argparse._SubParsersAction)]
+    commands = sub.choices  # this checkout's commands
+    listed = re.findall(r"^    (\w+) ", out.stdout, re.M)
+    assert listed == list(commands)
+    # the same help the checkout prints: the image holds this code, not an older build
+    local = subprocess.run([sys.executable, "-m", "aegis", "--help"], capture_output=True, text=True,
+                           env=env, cwd=ROOT, timeout=120)
+    assert out.stdout == local.stdout
 
 
 def test_slurm_example_sweep_has_the_documented_slurm_table():

@@ -24,3 +24,10 @@ def test_absent_service_fails_when_required(monkeypatch):
     monkeypatch.setenv("AEGIS_REQUIRE_SERVICES", "1")
     with pytest.raises(pytest.fail.Exception, match="AEGIS_TEST_SLURM is unset"):
         services.service("slurm")
+
+
+def test_the_image_built_after_the_suite_skips_in_it_even_when_services_are_required(monkeypatch):
+    monkeypatch.delenv("AEGIS_TEST_DOCKER", raising=False)
+    monkeypatch.setenv("AEGIS_REQUIRE_SERVICES", "1")
+    with pytest.raises(pytest.skip.Exception, match="no aegis image"):
+        services.service("docker")
