@@ -6,10 +6,11 @@
 #   infra/ci/docker.sh install   # docker.io and debootstrap (root)
 #   infra/ci/docker.sh start     # dockerd
 #   infra/ci/docker.sh base      # aegis-base:<suite> from debootstrap (skipped if present)
-#   infra/ci/docker.sh build     # aegis:ci from ../../Dockerfile, aegis-services:ci from services.Dockerfile
-#   infra/ci/docker.sh smoke     # in aegis:ci: `aegis --help`, the smoke sweep (no network);
-#                                # in aegis-services:ci: mlflow server's /health, optuna-dashboard
-#   infra/ci/docker.sh ci        # all of the above in order, each step's wall time and the load
+#   infra/ci/docker.sh build     # aegis:ci from ../../Dockerfile
+#   infra/ci/docker.sh smoke     # in aegis:ci: `aegis --help`, the smoke sweep (no network)
+#   infra/ci/docker.sh ci        # start, base, build, smoke, each step's wall time and the load
+#   infra/ci/docker.sh services  # aegis-services:ci from services.Dockerfile, then compose's mlflow
+#                                # command with its healthcheck, and optuna-dashboard, in it
 #   infra/ci/docker.sh stop      # dockerd (and its containerd), by PID
 #   infra/ci/docker.sh env       # DOCKER_HOST and AEGIS_TEST_DOCKER for tests/test_infra.py
 # Images persist in the data root: AEGIS_DOCKER_ROOT (default $AEGIS_SERVICES_DIR/docker/root)
@@ -33,7 +34,7 @@ BASE_PACKAGES=python3,python3-venv,python3-dev,g++,ca-certificates
 VENV_PIP=$ROOT/.venv/bin/pip
 TORCH=torch==2.13.0+cpu
 SERVICES_PINS=(mlflow==3.18.0 optuna==5.1.0 optuna-dashboard==0.21.0)
-SMOKE_LIMIT=600   # seconds for the smoke sweep in the container (2 alphas x 2 seeds + the dataset)
+SMOKE_LIMIT=600   # seconds for the smoke sweep in the container (2 alphas x 2 seeds)
 export DOCKER_HOST=unix://$SOCK
 
 # Debian's client, not whatever else is on PATH (its API matches the daemon's)
@@ -105,24 +106,24 @@ build_with_wheels() {
   log "$tag: $(dk image inspect -f '{{.Size}}' "$tag" | numfmt --to=iec)"
 }
 
-build_images() {
-  has_image "$BASE_IMAGE" || { log "no $BASE_IMAGE: infra/ci/docker.sh base"; exit 1; }
-  fill_wheels
-  build_with_wheels "$IMAGE" "$ROOT/Dockerfile" "$ROOT"
-  build_with_wheels "$SERVICES_IMAGE" "$ROOT/infra/services.Dockerfile" "$ROOT/infra"
-}
+need_base() { has_image "$BASE_IMAGE" || { log "no $BASE_IMAGE: infra/ci/docker.sh base"; exit 1; }; }
 
 smoke_aegis() {
   local out=$DIR/smoke rc=0
   has_image "$IMAGE" || { log "no $IMAGE: infra/ci/docker.sh build"; exit 1; }
   dk run --rm --network none "$IMAGE" --help >"$DIR/help.txt"
-  for command in train eval data sweep table report curves ui study; do
+  for command in train eval data oracle sweep study table curves report ui; do
     grep -qw "$command" "$DIR/help.txt" || { log "aegis --help in $IMAGE lacks '$command'"; exit 1; }
   done
   log "aegis --help in $IMAGE: exit 0, every subcommand listed"
-  # The user's path: the built-in dataset is made on first use inside the container, the store is
-  # ./mlflow.db, nothing reaches a network.
-  rm -rf "$out"; mkdir -p "$out"
+  # The sweep's data: a small file rolled out by the package's behavior policies inside the image
+  # (so their weights were installed), as {Task}.hdf5, which the lookup takes before building the
+  # full built-in dataset (that took ~250 s on loaded cores). The store is ./mlflow.db; no network.
+  rm -rf "$out"; mkdir -p "$out/data"
+  dk run --rm -i --network none -v "$out:/work/out" --entrypoint python "$IMAGE" - \
+    <"$(dirname "$0")/smoke_data.py" >"$out/data.log" 2>&1 \
+    || { log "making the smoke data in $IMAGE failed:"; tail -n 20 "$out/data.log" >&2; exit 1; }
+  log "smoke data in $IMAGE: $(tail -n 1 "$out/data.log")"
   timeout "$SMOKE_LIMIT" /usr/bin/docker run --rm --network none \
     -v "$ROOT/sweeps:/work/sweeps:ro" -v "$out:/work/out" -w /work/out \
     -e AEGIS_DATA_DIR=/work/out/data "$IMAGE" \
@@ -175,24 +176,30 @@ case ${1:-} in
   install) apt_install docker.io debootstrap ;;
   start) start_dockerd ;;
   base) start_dockerd; make_base ;;
-  build) start_dockerd; build_images ;;
-  smoke) start_dockerd; smoke_aegis; smoke_services ;;
+  build) start_dockerd; need_base; fill_wheels; build_with_wheels "$IMAGE" "$ROOT/Dockerfile" "$ROOT" ;;
+  smoke) start_dockerd; smoke_aegis ;;
   ci)
     t0=$(date +%s)
     timed "dockerd start" start_dockerd
     timed "base image ($BASE_IMAGE)" make_base
     timed "wheelhouse" fill_wheels
     timed "build $IMAGE" build_with_wheels "$IMAGE" "$ROOT/Dockerfile" "$ROOT"
-    timed "build $SERVICES_IMAGE" build_with_wheels "$SERVICES_IMAGE" "$ROOT/infra/services.Dockerfile" "$ROOT/infra"
     timed "aegis --help and the smoke sweep in $IMAGE" smoke_aegis
-    timed "mlflow server and optuna-dashboard in $SERVICES_IMAGE" smoke_services
     log "docker step: $(($(date +%s) - t0)) s in all" ;;
+  services)
+    # not in ci: its build costs minutes more (it shares no layer with aegis:ci)
+    start_dockerd; need_base; fill_wheels
+    timed "build $SERVICES_IMAGE" build_with_wheels "$SERVICES_IMAGE" "$ROOT/infra/services.Dockerfile" "$ROOT/infra"
+    timed "mlflow server and optuna-dashboard in $SERVICES_IMAGE" smoke_services ;;
   stop)
     stop_pidfile "$PIDFILE"
+    # dockerd leaves its default network namespace bind-mounted under the exec root
+    awk -v d="$DIR/" 'index($2, d) == 1 {print $2}' /proc/mounts | sort -r \
+      | while read -r m; do umount "$m" || log "could not unmount $m"; done
     if [[ -S $SOCK ]] && up; then log "dockerd still answers on $SOCK"; exit 1; fi
     log "dockerd stopped" ;;
   env)
     echo "export DOCKER_HOST=unix://$SOCK"
     echo "export AEGIS_TEST_DOCKER=$IMAGE" ;;
-  *) echo "usage: $0 install|start|base|build|smoke|ci|stop|env" >&2; exit 2 ;;
+  *) echo "usage: $0 install|start|base|build|smoke|ci|services|stop|env" >&2; exit 2 ;;
 esac
