@@ -41,6 +41,10 @@ log = logging.getLogger(__name__)
 
 LOG_BUDGET_RANGE = 1000.0
 """budget_sampling 'mixed': the log-uniform half spans [cap / LOG_BUDGET_RANGE, cap]."""
+EXHAUSTED_SHARE = 16
+"""negative_budget 'exhausted': one hindsight budget in EXHAUSTED_SHARE is drawn below 0."""
+EXHAUSTED = -1.0
+"""The budget code of every delta < 0 under negative_budget 'exhausted'."""
 
 
 @dataclass(frozen=True)
@@ -157,6 +161,8 @@ class AegisAgent(nn.Module):
             code = torch.sign(delta) * torch.log1p(delta.abs()) / math.log1p(self.spec.budget_cap)
         else:
             code = delta / self.spec.budget_cap
+        if self.cfg.negative_budget == "exhausted":
+            code = torch.where(delta < 0, torch.full_like(code, EXHAUSTED), code)
         return code.clamp(-1.0, 1.0).unsqueeze(-1)
 
     def reward_budget_inputs(self, obs: torch.Tensor, delta: torch.Tensor,
@@ -179,15 +185,20 @@ class AegisAgent(nn.Module):
 
     def sample_budgets(self, rows: int) -> torch.Tensor:
         """delta ~ U(0, 1/(1-gamma)) (Algorithm 1, line 5); with budget_sampling 'mixed' the
-        second half of the rows log-uniform on [cap / 1000, cap] instead."""
+        second half of the rows log-uniform on [cap / 1000, cap] instead. With negative_budget
+        'exhausted' every EXHAUSTED_SHARE-th row is -1 instead (any delta < 0 reads the same)."""
         cap = self.spec.budget_cap
         u = torch.rand(rows, device=self.device)
         if self.cfg.budget_sampling == "uniform":
-            return u * cap
-        half = rows // 2
-        low = math.log(cap / LOG_BUDGET_RANGE)
-        log_uniform = torch.exp(low + u[half:] * (math.log(cap) - low))
-        return torch.cat([u[:half] * cap, log_uniform])
+            delta = u * cap
+        else:
+            half = rows // 2
+            low = math.log(cap / LOG_BUDGET_RANGE)
+            log_uniform = torch.exp(low + u[half:] * (math.log(cap) - low))
+            delta = torch.cat([u[:half] * cap, log_uniform])
+        if self.cfg.negative_budget == "exhausted":
+            delta[::EXHAUSTED_SHARE] = -1.0
+        return delta
 
     def feasibility_of(self, obs: torch.Tensor, act: torch.Tensor, delta: torch.Tensor) -> torch.Tensor:
         """The eq. 22/24 mask; all ones for IDQL-Sauté."""

@@ -26,6 +26,7 @@ REWARD_NORMALIZATIONS = ("returns", "dsrl", "none")
 BUDGET_ENCODINGS = ("linear", "log")
 BUDGET_SAMPLINGS = ("uniform", "mixed")
 V_R_INFEASIBLE = ("retain", "drop")
+NEGATIVE_BUDGETS = ("extrapolate", "exhausted")
 Q_F_SELECT = ("mean", "max")
 
 
@@ -112,6 +113,15 @@ class AegisConfig:
     """The reward critics also see whether eq. 10's penalty fires, 1{V_f(s) > delta}, and the
     margin (delta - V_f(s)) / cap, beside the budget code: Q_r drops by up to n / (1 - gamma)
     where V_f(s) crosses delta, and without these inputs it must learn where that cliff lies."""
+    negative_budget: str = "extrapolate"
+    """How the networks read a budget below 0, which Q_r's targets query wherever a costly step
+    overspends (delta' = (delta - c) / gamma < 0 for delta < c) and evaluation reaches after a
+    violation. 'extrapolate': hindsight budgets are >= 0, so no network is trained there and
+    V_r(s', delta' < 0) is the fit's extrapolation of V_r(s', 0), without eq. 10's penalty at every
+    later step. 'exhausted': every delta < 0 reads as one code (-1), as in the tabular oracle
+    (V_r is constant in delta below 0), and 1/16 of the hindsight budgets are drawn there, so V_r
+    learns the always-penalized value and the actor the cheapest actions (eq. 24's mask
+    Q_f <= V_f)."""
     v_r_infeasible: str = "retain"
     """What eq. 20's V_r makes of infeasible dataset actions (Q_f > max(delta, V_f)): 'retain'
     keeps their low side, (1 - tau_r) 1{u < 0} (eq. 22, which keeps V_r monotone in delta);
@@ -195,7 +205,8 @@ class AegisConfig:
 _NOT_IN_DIGEST = ("compile",)
 # Fields added after runs were recorded, with the value that reproduces those runs: at that
 # value a field stays out of the digest, so adding an option never orphans a stored run.
-_ADDED_LATER = {"budget_sampling": "uniform", "v_r_infeasible": "retain", "q_f_select": "mean"}
+_ADDED_LATER = {"budget_sampling": "uniform", "v_r_infeasible": "retain", "q_f_select": "mean",
+                "negative_budget": "extrapolate"}
 _UNIT = ("alpha", "tau_f", "tau_r", "gamma")
 _AT_LEAST_ONE = ("num_candidates", "diffusion_steps", "critic_batch_size", "actor_batch_size",
                  "steps", "critic_hidden", "actor_hidden", "actor_blocks",
@@ -204,7 +215,7 @@ _NON_NEGATIVE = ("penalty", "beta", "eval_every", "checkpoint_every", "actor_dro
 _CHOICES = {"method": METHODS, "precision": PRECISIONS, "compile": COMPILE_SETTINGS,
             "reward_normalization": REWARD_NORMALIZATIONS, "budget_encoding": BUDGET_ENCODINGS,
             "budget_sampling": BUDGET_SAMPLINGS, "v_r_infeasible": V_R_INFEASIBLE,
-            "q_f_select": Q_F_SELECT}
+            "q_f_select": Q_F_SELECT, "negative_budget": NEGATIVE_BUDGETS}
 
 
 def validate(cfg: AegisConfig) -> None:

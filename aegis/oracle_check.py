@@ -99,9 +99,15 @@ class RewardOracleComparison:
         keep = self.budgets >= 0
         return np.abs(self.v_r - self.v_r_exact)[:, keep] / self.scale
 
+    def v_r_exhausted_error(self) -> np.ndarray:
+        """|V_r - V_r*| / scale at the grid's one budget below 0, (S,): the always-penalized
+        value that Q_r's targets read after an overspending step (AegisConfig.negative_budget)."""
+        return np.abs(self.v_r - self.v_r_exact)[:, self.budgets < 0].max(axis=1) / self.scale
+
     def metrics(self) -> dict[str, float]:
         err = self.v_r_error()
         return {"oracle/v_r_median_err": float(np.median(err)), "oracle/v_r_p90_err": float(np.quantile(err, 0.9)),
+                "oracle/v_r_exhausted_err": float(np.median(self.v_r_exhausted_error())),
                 "oracle/reward_share": self.share, "oracle/reward_share_exact": self.share_exact}
 
 

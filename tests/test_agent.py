@@ -179,6 +179,26 @@ def test_mixed_budget_sampling_covers_the_small_budgets():
     assert float(log_half.min()) >= 0.1 - 1e-5 and float(mixed.max()) <= 100.0 + 1e-4
 
 
+def test_an_exhausted_budget_is_one_code_and_one_draw_in_sixteen():
+    spec = AgentSpec(obs_dim=3, act_dim=2, action_low=(-1.0, -1.0), action_high=(1.0, 1.0),
+                     budget_cap=100.0, reward_low=-1.0, reward_high=1.0)
+    d = T([-50.0, -0.01, 0.0, 2.0])
+    for encoding, at_two in (("linear", 0.02), ("log", math.log(3) / math.log(101))):
+        before = AegisAgent(make_config("smoke", task="toy-two-state", budget_encoding=encoding), spec)
+        after = AegisAgent(make_config("smoke", task="toy-two-state", budget_encoding=encoding,
+                                       negative_budget="exhausted"), spec)
+        # 'extrapolate' keeps the code's slope below 0; 'exhausted' reads every delta < 0 as -1
+        assert before.budget_code(d)[0, 0] > -1.0 and before.budget_code(d)[1, 0] < 0.0
+        assert torch.allclose(after.budget_code(d)[:, 0], T([-1.0, -1.0, 0.0, at_two]))
+    for sampling in ("uniform", "mixed"):
+        torch.manual_seed(0)
+        agent = AegisAgent(make_config("smoke", task="toy-two-state", budget_sampling=sampling,
+                                       negative_budget="exhausted"), spec)
+        delta = agent.sample_budgets(1000)
+        assert (delta[::16] == -1.0).all() and int((delta < 0).sum()) == 63  # ceil(1000 / 16)
+        assert float(delta[delta >= 0].min()) >= 0.0 and float(delta.max()) <= 100.0 + 1e-4
+
+
 def test_bulk_dropout_keeps_the_rate_scales_and_draws_fresh_masks():
     from aegis.networks import BulkDropout
 
