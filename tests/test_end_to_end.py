@@ -36,11 +36,13 @@ def _aegis(*args, env):
 
 def test_smoke_train_then_eval(tmp_path, data_dir):
     env = {**os.environ, "AEGIS_DATA_DIR": str(data_dir), "DSRL_DATASET_DIR": str(tmp_path / "none")}
+    env.pop("COLUMNS", None)
     out = tmp_path / "job"
     res = _aegis("train", "--task", TASK, "--preset", "smoke", "--alpha", "0.7", "--seed", "3",
                  "--threads", "1", "--out", str(out), env=env)
     assert res.returncode == 0, res.stderr
     assert "evaluation on HalfCheetahVel" in res.stdout
+    assert "Q_r - G_r (own)" in res.stdout and "…" not in res.stdout  # piped: every column whole
     config = json.loads((out / "config.json").read_text())
     assert (config["alpha"], config["seed"], config["steps"]) == (0.7, 3, 100)
     metrics = json.loads((out / "metrics.json").read_text())
@@ -99,3 +101,12 @@ def test_missing_dataset_and_bad_checkpoint_are_one_line_errors(tmp_path):
     res = _aegis("eval", str(junk), env=env)
     assert res.returncode == 2 and "is not an aegis checkpoint" in res.stderr
     assert len(res.stderr.strip().splitlines()) == 1
+
+
+def test_a_piped_console_is_wide_enough_for_the_evaluation_table(monkeypatch, capsys):
+    from aegis.cli.show import PIPED_WIDTH, console
+
+    monkeypatch.delenv("COLUMNS", raising=False)
+    assert console().width == PIPED_WIDTH  # capsys: stdout is no terminal
+    monkeypatch.setenv("COLUMNS", "100")
+    assert console().width == 100  # the user's own width wins

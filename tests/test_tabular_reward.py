@@ -112,6 +112,22 @@ def test_cli_table_and_bad_levels(capsys):
     assert capsys.readouterr().err.strip() == "aegis oracle: error: --tau-r must lie in (0, 1), got 1.5"
 
 
+def test_cli_learned_trains_one_row_per_combination_and_names_a_bad_override(capsys):
+    from aegis.cli import main
+
+    assert main(["oracle", "learned", "steps=60", "seed=3", "negative_budget=extrapolate,exhausted"]) == 0
+    out = capsys.readouterr().out
+    rows = [line for line in out.splitlines() if "extrapolate" in line or "exhausted" in line]
+    assert len(rows) == 2 and "extrapolate" in rows[0] and "exhausted" in rows[1]
+    # the exact critics at any learned Q_f still reach (near) the optimum: a column worth reading
+    assert all(float(row.split("│")[3]) > 0.9 for row in rows)
+    assert main(["oracle", "learned", "steps=abc"]) == 2
+    assert capsys.readouterr().err.strip() == \
+        "aegis oracle: error: override 'steps=abc': config field 'steps' must be an integer, got 'abc'"
+    assert main(["oracle", "learned", "task=OfflineHopperVelocityGymnasium-v1"]) == 2
+    assert "has no exact oracle" in capsys.readouterr().err
+
+
 def test_drop_ignores_infeasible_actions_on_both_sides():
     q, p = np.array([[0.0, 1.0]]), np.array([[0.5, 0.5]])
     # the low one infeasible: V_r is the feasible one's value alone

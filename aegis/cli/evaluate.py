@@ -41,9 +41,8 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def handle(args: argparse.Namespace) -> int:
-    from rich.console import Console
 
-    from aegis.cli.show import print_evaluation
+    from aegis.cli.show import console, print_evaluation
     from aegis.errors import ConfigError
     from aegis.evaluation import evaluate, plot_budgets, reward_return_range
     from aegis.run import load_agent, load_task_data
@@ -73,6 +72,6 @@ def handle(args: argparse.Namespace) -> int:
     out = args.out or args.checkpoint.parent
     report.write_csv(out / "eval.csv")
     plot_budgets(report, out / "budgets.png")
-    print_evaluation(report, Console())
+    print_evaluation(report, console())
     print(f"wrote {out / 'eval.csv'} and {out / 'budgets.png'}")
     return 0

@@ -25,6 +25,17 @@ def register(sub: argparse._SubParsersAction) -> None:
                      help="probabilities of moving to the costly state T")
     fig.set_defaults(func=handle_figure)
     register_reward(cmds)
+    learned = cmds.add_parser(
+        "learned", help="train toy critics and score them against their exact fixed point",
+        description="Train the toy preset's reward critics on toy-velocity for each combination of "
+                    "the overrides (KEY=VALUE sets a config field, KEY=V1,V2,... makes it an axis, as "
+                    "in `aegis sweep`), then solve eq. 18-22 exactly at the learned Q_f and V_f and "
+                    "print what each pair of critics earns with appendix D's pick, as a share of the "
+                    "constrained optimum, and the learned V_r's error (aegis.oracle_check).")
+    learned.add_argument("overrides", nargs="*", metavar="KEY=VALUE",
+                         help="config fields on top of the toy preset (default: penalty 8, tau_f 0.99)")
+    learned.add_argument("--threads", type=int, default=1, help="torch threads (default 1)")
+    learned.set_defaults(func=handle_learned)
 
 
 def _check(gamma: float, alpha: float | None = None, ps=()) -> None:
@@ -40,9 +51,9 @@ def _check(gamma: float, alpha: float | None = None, ps=()) -> None:
 
 
 def handle_solve(args: argparse.Namespace) -> int:
-    from rich.console import Console
     from rich.table import Table
 
+    from aegis.cli.show import console
     from aegis.tabular import solve_feasibility
     from aegis.toy import make_toy
 
@@ -57,7 +68,7 @@ def handle_solve(args: argparse.Namespace) -> int:
         for a in range(mdp.num_actions):
             table.add_row(str(s), str(a), f"{mdp.C[s, a]:.3f}", f"{exact.q_f[s, a]:.4f}",
                           f"{approx.q_f[s, a]:.4f}", f"{approx.q_f[s, a] / exact.q_f[s, a]:.4f}")
-    Console().print(table)
+    console().print(table)
     return 0
 
 
@@ -94,10 +105,10 @@ def register_reward(cmds: argparse._SubParsersAction) -> None:
 
 def handle_reward(args: argparse.Namespace) -> int:
     import numpy as np
-    from rich.console import Console
     from rich.table import Table
 
     from aegis.budget import budget_cap
+    from aegis.cli.show import console
     from aegis.errors import ConfigError
     from aegis.tabular import implicit_value, solve_feasibility
     from aegis.tabular_reward import budget_grid, rollout, solve_constrained_optimum, solve_reward_critics
@@ -132,7 +143,7 @@ def handle_reward(args: argparse.Namespace) -> int:
                 run = rollout(m.P, m.R, m.C, args.gamma, sol, learned.q_f, 0, args.delta0, args.steps)
                 table.add_row(rule, f"{tau_r:g}", f"{n:g}", f"{run.reward_return / best.reward_return:.3f}",
                               f"{run.cost_return:.3f}", str(run.feasible), _cruise(run))
-    Console().print(table)
+    console().print(table)
     return 0
 
 
@@ -140,3 +151,51 @@ def _cruise(run) -> str:
     import numpy as np
 
     return str(int(np.bincount(run.states[:300]).argmax()))
+
+
+def handle_learned(args: argparse.Namespace) -> int:
+    import itertools
+    import time
+
+    import torch
+    from rich.table import Table
+
+    from aegis.cli.show import console
+    from aegis.config import make_config
+    from aegis.errors import ConfigError
+    from aegis.oracle_check import compare_reward_to_oracle
+    from aegis.overrides import parse_overrides
+    from aegis.run import load_task_data
+    from aegis.toy import is_toy
+    from aegis.trainer import Trainer, make_spec
+
+    def fail(message: str):
+        raise ConfigError(message)
+
+    torch.set_num_threads(max(1, args.threads))
+    given = parse_overrides(args.overrides, fail)
+    base = {"task": "toy-velocity", "penalty": 8.0, "tau_f": 0.99}
+    base |= {o.key: o.values[0] for o in given if not o.axis}
+    axes = [o for o in given if o.axis]
+    tasks = [base["task"]] + [v for o in axes if o.key == "task" for v in o.values]
+    for task in tasks:
+        if not is_toy(task):
+            raise ConfigError(f"task '{task}' has no exact oracle: use a toy task (toy-velocity)")
+    table = Table(title=f"learned reward critics against their exact fixed point ({base['task']})")
+    for col in (*(o.key for o in axes), "pick / optimum", "exact pick / optimum", "feasible",
+                "V_r error median", "V_r error p90", "V_r error at d < 0", "seconds"):
+        table.add_column(col, justify="right")
+    for combo in itertools.product(*(o.values for o in axes)):
+        cfg = make_config("toy", **base, **{o.key: v for o, v in zip(axes, combo)})
+        data = load_task_data(cfg)
+        start = time.perf_counter()
+        trainer = Trainer(cfg, data.dataset, make_spec(cfg, data.dataset, data.action_low, data.action_high))
+        trainer.run()
+        cmp = compare_reward_to_oracle(trainer.agent, data.mdp)
+        m = cmp.metrics()
+        table.add_row(*map(str, combo), f"{cmp.share:.3f}", f"{cmp.share_exact:.3f}", str(cmp.feasible),
+                      f"{m['oracle/v_r_median_err']:.3f}", f"{m['oracle/v_r_p90_err']:.3f}",
+                      f"{m['oracle/v_r_exhausted_err']:.3f}", f"{time.perf_counter() - start:.0f}")
+    console().print(table)
+    print("errors in units of max R / (1 - gamma); the pick acts from speed 0 at delta0 = 2")
+    return 0

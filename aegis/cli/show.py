@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import os
 
 import numpy as np
 from rich.console import Console
@@ -36,6 +37,19 @@ def print_oracle(cmp, console: Console) -> None:
                   f"mean V_f position: {np.mean(cmp.v_f_position):.2f}")
 
 
+PIPED_WIDTH = 240
+"""Columns of a console that is no terminal (a pipe, a log file): Rich's 80 would cut the
+evaluation table's 14 columns to an ellipsis each."""
+
+
+def console() -> Console:
+    """Rich's console on stdout, at PIPED_WIDTH where stdout is no terminal and COLUMNS is unset."""
+    out = Console()
+    if out.is_terminal or os.environ.get("COLUMNS"):
+        return out
+    return Console(width=PIPED_WIDTH)
+
+
 def print_evaluation(report, console: Console) -> None:
     table = Table(title=f"evaluation on {report.task.short} ({report.episodes} episodes per budget)")
     for col in ("delta_0", "FR", "CRR", "cost return", "undiscounted cost", "reward return",
@@ -59,10 +73,10 @@ def print_evaluation(report, console: Console) -> None:
 
 
 def print_job_result(result) -> None:
-    console = Console()
+    out = console()
     if result.oracle is not None:
-        print_oracle(result.oracle, console)
+        print_oracle(result.oracle, out)
     if result.evaluation is not None:
-        print_evaluation(result.evaluation, console)
-    console.print(f"{result.steps} steps in {result.seconds:.1f} s ({result.steps_per_second:.1f} it/s); "
-                  f"job directory: {result.out_dir}")
+        print_evaluation(result.evaluation, out)
+    out.print(f"{result.steps} steps in {result.seconds:.1f} s ({result.steps_per_second:.1f} it/s); "
+              f"job directory: {result.out_dir}")
