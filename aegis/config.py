@@ -148,11 +148,11 @@ class AegisConfig:
     precision: str = "auto"
     """'fp32', 'bf16' (autocast for the noise model's matmuls and the mask's critic forwards), or
     'auto': bf16 where the device runs it natively (AMX or AVX512-BF16, CUDA), else fp32
-    (`aegis.hardware`; on an AVX2-only CPU bf16 is emulated and ~50 times slower). The run logs
+    (`aegis.learner.hardware`; on an AVX2-only CPU bf16 is emulated and ~50 times slower). The run logs
     what it took as `train/bf16`."""
     compile: str = "auto"
     """torch.compile the training step: 'on', 'off', or 'auto' (on when compiling is under 2%
-    of the run's expected time, see `aegis.compilation`). How the step runs, not what it
+    of the run's expected time, see `aegis.learner.compilation`). How the step runs, not what it
     computes, so it is left out of the config's digest: a run may resume compiled or not."""
 
     # ---- evaluation and logging -------------------------------------------------------------

@@ -24,13 +24,13 @@ import numpy as np
 import torch
 
 from aegis.atomic import atomic_write
-from aegis.checkpoint import load_checkpoint
+from aegis.learner.checkpoint import load_checkpoint
 from aegis.config import AegisConfig, config_from_dict
 from aegis.data.dataset import OfflineDataset
 from aegis.errors import ConfigError, DataError
-from aegis.hooks import Hook, NullTracker, PeriodicHook, Tracker, TrackingHook
-from aegis.toy import FiniteMDP, is_toy, make_toy, sample_dataset
-from aegis.trainer import Trainer, make_spec
+from aegis.learner.hooks import Hook, NullTracker, PeriodicHook, Tracker, TrackingHook
+from aegis.oracle.toy import FiniteMDP, is_toy, make_toy, sample_dataset
+from aegis.learner.trainer import Trainer, make_spec
 
 TOY_TRANSITIONS = 50_000
 
@@ -83,7 +83,7 @@ def dataset_input(cfg: AegisConfig, data: TaskData) -> dict[str, object]:
         recipe = {"task": cfg.task, "transitions": TOY_TRANSITIONS, "seed": cfg.seed}
         digest = hashlib.sha256(json.dumps(recipe, sort_keys=True).encode()).hexdigest()
         return {"name": f"{cfg.task}-sampled", "digest": digest[:DIGEST_CHARS],
-                "source_type": "code", "source": "aegis.toy.sample_dataset", "summary": recipe}
+                "source_type": "code", "source": "aegis.oracle.toy.sample_dataset", "summary": recipe}
     from aegis.data.dsrl import read_card
 
     path = Path(data.source)
@@ -130,7 +130,7 @@ class _Evaluation:
 
     def __call__(self, trainer: Trainer) -> dict[str, float]:
         if self.data.mdp is not None:
-            from aegis.oracle_check import compare_to_oracle
+            from aegis.oracle.check import compare_to_oracle
 
             self.report = compare_to_oracle(trainer.agent, self.data.mdp)
             return self.report.metrics()
@@ -208,7 +208,7 @@ def shorter_run(out: Path, cfg: AegisConfig) -> Path | None:
     """The checkpoint, among `out`'s sibling directories, of the same config with fewer steps
     that trained furthest (a sweep keeps each config of a job in its own directory), so that
     a run with more steps trains on from it instead of from scratch; None if there is none."""
-    from aegis.trainer import continues
+    from aegis.learner.trainer import continues
 
     best, best_step = None, -1
     for sibling in sorted(out.parent.glob("*/config.json")):
@@ -244,7 +244,7 @@ def _write_artifacts(out: Path, report, tracker: Tracker) -> None:
 
 def load_agent(checkpoint: str | Path, device: str = "auto"):
     """The config and trained agent in a checkpoint, ready to `act`."""
-    from aegis.agent import AegisAgent, AgentSpec
+    from aegis.learner.agent import AegisAgent, AgentSpec
 
     state = load_checkpoint(checkpoint, resolve_device(device))
     cfg = config_from_dict(state["config"])

@@ -1,7 +1,7 @@
 """How many of the actor's weight decisions flip if its critic forwards ran in bf16.
 
 On real batches: a trained checkpoint, its own dataset, actor-batch rows with hindsight budgets
-delta ~ U(0, cap) as training draws them (`aegis.precision_check.denoising_weight_flips`).
+delta ~ U(0, cap) as training draws them (`aegis.learner.precision_check.denoising_weight_flips`).
 Also the time of those forwards in fp32 and bf16 (median of the batches), with the load average.
 
     python benchmarks/critic_precision.py CKPT [CKPT ...] [--batches 20] [--rows 2048] [--threads 1]
@@ -19,8 +19,8 @@ import torch
 from aegis.data.dsrl import read_dsrl
 from aegis.data.lookup import resolve_dataset
 from aegis.envs.tasks import get_task
-from aegis.precision_check import denoising_weight_flips
-from aegis.replay import TransitionTensors
+from aegis.learner.precision_check import denoising_weight_flips
+from aegis.learner.replay import TransitionTensors
 from aegis.run import load_agent
 
 

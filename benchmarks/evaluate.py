@@ -22,7 +22,7 @@ import numpy as np
 import torch
 from torch.utils.flop_counter import FlopCounterMode
 
-from aegis.agent import AegisAgent, AgentSpec
+from aegis.learner.agent import AegisAgent, AgentSpec
 from aegis.config import make_config
 from aegis.envs.tasks import get_task, make_env
 from aegis.evaluation import evaluate

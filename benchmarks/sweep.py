@@ -56,8 +56,8 @@ def sweep_file(directory: Path, steps: int, jobs: int) -> Path:
 
 
 def launch(path: Path, directory: Path, workers: int, threads: int) -> dict:
-    from aegis.launch.launcher import LaunchOptions, Outcome, run_sweep
-    from aegis.launch.sweepfile import load_sweep
+    from aegis.sweep.launcher import LaunchOptions, Outcome, run_sweep
+    from aegis.sweep.sweepfile import load_sweep
     from aegis.tracking.store import open_store
 
     uri = f"sqlite:///{directory / 'mlflow.db'}"
@@ -110,7 +110,7 @@ def tracker_cost(directory: Path, steps: int, repeats: int) -> dict[str, list[fl
 
     torch.set_num_threads(1)
     from aegis.config import make_config
-    from aegis.hooks import NullTracker
+    from aegis.learner.hooks import NullTracker
     from aegis.jobs.events import EventWriter
     from aegis.run import run_job
     from aegis.tracking.store import ensure_experiment, open_store

@@ -27,7 +27,7 @@ from torch.utils.flop_counter import FlopCounterMode
 
 from aegis.config import make_config
 from aegis.data.dataset import OfflineDataset
-from aegis.trainer import Trainer, make_spec
+from aegis.learner.trainer import Trainer, make_spec
 
 OBS, ACT, N = 17, 6, 20_000
 PATHS = {"fp32 eager": ("fp32", False), "bf16 eager": ("bf16", False),

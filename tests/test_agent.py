@@ -6,11 +6,11 @@ import math
 import pytest
 import torch
 
-from aegis.agent import AegisAgent, AgentSpec
+from aegis.learner.agent import AegisAgent, AgentSpec
 from aegis.config import make_config
-from aegis.diffusion import ddpm_sample, noise_actions, vp_beta_schedule
-from aegis.networks import NoiseModel
-from aegis.selection import select_feasible_highest_reward, select_highest_reward, selection_details
+from aegis.learner.diffusion import ddpm_sample, noise_actions, vp_beta_schedule
+from aegis.learner.networks import NoiseModel
+from aegis.learner.selection import select_feasible_highest_reward, select_highest_reward, selection_details
 
 T = torch.tensor
 
@@ -112,7 +112,7 @@ def test_budget_code_is_clipped():
 
 
 def test_bf16_mish_matches_torch_mish_and_its_gradient():
-    from aegis.networks import mish
+    from aegis.learner.networks import mish
 
     x = torch.linspace(-30, 30, 2001)
     xb = x.to(torch.bfloat16).requires_grad_(True)
@@ -145,7 +145,7 @@ def test_budget_margin_inputs_name_the_penalty_and_the_margin():
 
 
 def test_critic_layer_norm_normalizes_each_members_hidden_features():
-    from aegis.networks import EnsembleMLP
+    from aegis.learner.networks import EnsembleMLP
 
     mlp = EnsembleMLP(2, 3, 8, 3, layer_norm=True)
     with torch.no_grad():
@@ -180,7 +180,7 @@ def test_mixed_budget_sampling_covers_the_small_budgets():
 
 
 def test_bulk_dropout_keeps_the_rate_scales_and_draws_fresh_masks():
-    from aegis.networks import BulkDropout
+    from aegis.learner.networks import BulkDropout
 
     drop = BulkDropout(0.1)
     assert drop.p == pytest.approx(6554 / 65536)  # the rate applied, within 2^-17 of 0.1
@@ -202,7 +202,7 @@ def test_every_tensor_the_learner_makes_is_on_the_agent_device(method):
     """The CUDA path without a GPU: with torch's default device set to 'meta', any tensor made
     without `device=` lands on meta and the first op that meets the agent's CPU tensors fails,
     as a CPU tensor would on CUDA."""
-    from aegis.agent import Batch
+    from aegis.learner.agent import Batch
 
     cfg = make_config("smoke", task="OfflineHalfCheetahVelocityGymnasium-v1", precision="bf16",
                       method=method, budget_margin=True, budget_sampling="mixed", budget_encoding="log")

@@ -229,7 +229,7 @@ def test_a_slurm_job_without_a_result_file_waits_for_it_without_blocking(tmp_pat
 
 
 def test_backend_slurm_without_a_slurm_table_takes_one_node_defaults(tmp_path, monkeypatch):
-    import aegis.launch.launcher as launcher
+    import aegis.sweep.launcher as launcher
     import aegis.jobs.slurm as slurm
     from aegis.cli import main
     from aegis.jobs.slurm import SlurmOptions

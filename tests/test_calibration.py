@@ -9,7 +9,7 @@ import pytest
 from aegis.data.dataset import OfflineDataset
 from aegis.evaluation.calibration import (budget_path, calibrate, calibration_episodes,
                                           discounted_to_go, stays_feasible, steps_after)
-from aegis.tabular import solve_feasibility, two_state_mdp
+from aegis.oracle.tabular import solve_feasibility, two_state_mdp
 
 
 def episodes(costs, rewards=None, ends=None, terminal_last=False, obs=None):

@@ -6,10 +6,10 @@ import warnings
 import pytest
 import torch
 
-from aegis.compilation import AUTO_SHARE, COMPILE_SECONDS, FallbackCompiled, should_compile
+from aegis.learner.compilation import AUTO_SHARE, COMPILE_SECONDS, FallbackCompiled, should_compile
 from aegis.config import make_config
 from aegis.data.dataset import OfflineDataset
-from aegis.trainer import Trainer, make_spec
+from aegis.learner.trainer import Trainer, make_spec
 from conftest import synthetic_arrays
 
 
@@ -137,7 +137,7 @@ def test_bf16_mask_flips_are_logged_and_do_not_touch_the_training_draws():
 def test_the_flip_figures_on_hand_made_paths():
     from types import SimpleNamespace
 
-    from aegis.precision_check import denoising_weight_flips
+    from aegis.learner.precision_check import denoising_weight_flips
 
     t = torch.tensor
     exact = (t([True, True, False, False]), t([1.0, -1.0, 2.0, -2.0]), t([1.0, 1.0, 2.0, 0.0]))
@@ -160,7 +160,7 @@ def test_the_flip_figures_on_hand_made_paths():
 
 
 def test_auto_compiles_a_run_whose_expected_time_repays_it(monkeypatch):
-    import aegis.compilation as compilation
+    import aegis.learner.compilation as compilation
 
     # a compile "costing" a microsecond is under 2% of any run: auto must turn it on after
     # its probe steps; an identity compiler keeps the test fast

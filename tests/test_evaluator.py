@@ -11,7 +11,7 @@ import pytest
 import torch
 from conftest import ScriptedEnv, synthetic_arrays
 
-from aegis.budget import budget_cap, budget_transition, steps_to_cap
+from aegis.learner.budget import budget_cap, budget_transition, steps_to_cap
 from aegis.data.dataset import OfflineDataset
 from aegis.envs.tasks import TaskSpec
 from aegis.errors import ConfigError
@@ -261,7 +261,7 @@ class ScriptedDecider:
         self.t = 0
 
     def decide(self, observations, budgets):
-        from aegis.agent import Decision
+        from aegis.learner.agent import Decision
 
         n = len(observations)
         decision = Decision(actions=np.zeros((n, 1)), fallback=budgets < 1.9,

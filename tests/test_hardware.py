@@ -4,9 +4,9 @@ from __future__ import annotations
 
 import torch
 
-from aegis.agent import AegisAgent, AgentSpec
+from aegis.learner.agent import AegisAgent, AgentSpec
 from aegis.config import make_config
-from aegis.hardware import cpu_flags, native_bf16, resolve_precision
+from aegis.learner.hardware import cpu_flags, native_bf16, resolve_precision
 
 CPU = torch.device("cpu")
 AMX = frozenset({"avx2", "avx512f", "amx_tile", "amx_bf16"})

@@ -20,10 +20,10 @@ import pytest
 from aegis.config import make_config
 from aegis.errors import ConfigError
 from aegis.jobs.backend import JobState, WorkItem
-from aegis.launch.launcher import LaunchOptions, Outcome, run_sweep
+from aegis.sweep.launcher import LaunchOptions, Outcome, run_sweep
 from aegis.jobs.local import LocalBackend
 from aegis.jobs.slurm import SlurmOptions
-from aegis.launch.sweepfile import load_sweep
+from aegis.sweep.sweepfile import load_sweep
 from aegis.tracking import runs as R
 from sweep_helpers import (CHEETAH, _store_template, alive, cheetah_dataset,  # noqa: F401
                            mlflow_uri, toy_sweep)
@@ -353,7 +353,7 @@ def test_missing_dataset_is_one_error_before_any_job_starts(mlflow_uri, tmp_path
 
 
 def test_editing_the_base_config_gives_the_job_a_new_directory(tmp_path):
-    from aegis.launch.launcher import job_dir_of
+    from aegis.sweep.launcher import job_dir_of
 
     first = load_sweep(toy_sweep(tmp_path, "edit", steps=30)).jobs[0]
     second = load_sweep(toy_sweep(tmp_path, "edit", steps=40)).jobs[0]
@@ -507,7 +507,7 @@ def test_slurm_backend_runs_a_sweep_through_submitits_local_executor(mlflow_uri,
 
 def test_slurm_failures_come_back_as_values(tmp_path, monkeypatch):
     from aegis.jobs.slurm import SlurmBackend
-    from aegis.launch.worker import JobSpec
+    from aegis.sweep.worker import JobSpec
 
     job_dir = tmp_path / "job"
     job_dir.mkdir()
@@ -527,7 +527,7 @@ def test_slurm_failures_come_back_as_values(tmp_path, monkeypatch):
 def test_a_second_worker_in_the_same_job_directory_fails_at_once(tmp_path):
     import fcntl
 
-    from aegis.launch.worker import JobSpec, run_spec
+    from aegis.sweep.worker import JobSpec, run_spec
 
     job_dir = tmp_path / "job"
     job_dir.mkdir()

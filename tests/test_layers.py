@@ -1,4 +1,4 @@
-"""The layers import only downward: cli -> sweep (aegis.launch) / study -> jobs / tracking ->
+"""The layers import only downward: cli -> sweep (aegis.sweep) / study -> jobs / tracking ->
 run -> learner. Read from the source (every import, at any depth in a module), so a lazy import
 inside a function counts too."""
 
@@ -34,24 +34,24 @@ def offending(package: str, forbidden: tuple[str, ...]) -> list[str]:
 
 def test_no_module_of_the_study_package_imports_the_sweep_package():
     assert imports_of("study")  # the package is there to check
-    assert offending("study", ("aegis.launch", "aegis.sweep")) == []
-    assert offending("launch", ("aegis.study",)) == []  # nor the other way round
+    assert offending("study", ("aegis.sweep", "aegis.sweep")) == []
+    assert offending("sweep", ("aegis.study",)) == []  # nor the other way round
 
 
 @pytest.mark.parametrize("package", ["jobs"])
 def test_the_job_layer_imports_no_application_and_no_store(package):
-    assert offending(package, ("aegis.launch", "aegis.sweep", "aegis.study", "aegis.cli",
+    assert offending(package, ("aegis.sweep", "aegis.sweep", "aegis.study", "aegis.cli",
                                "aegis.tracking", "mlflow", "optuna")) == []
 
 
 def test_tracking_knows_no_application():
-    assert offending("tracking", ("aegis.launch", "aegis.sweep", "aegis.study", "aegis.cli",
+    assert offending("tracking", ("aegis.sweep", "aegis.sweep", "aegis.study", "aegis.cli",
                                   "optuna")) == []
 
 
 def test_the_worker_modules_import_neither_store():
-    worker_side = ("launch/worker.py", "study/trial_worker.py", "study/objective.py")
-    for package in ("launch", "study"):
+    worker_side = ("sweep/worker.py", "study/trial_worker.py", "study/objective.py")
+    for package in ("sweep", "study"):
         for module, names in imports_of(package).items():
             if module.removeprefix("aegis/") in worker_side:
                 assert not {n for n in names if n.split(".")[0] in ("mlflow", "optuna")}, module

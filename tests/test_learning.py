@@ -7,9 +7,9 @@ import numpy as np
 import pytest
 
 from aegis.config import make_config
-from aegis.oracle_check import compare_to_oracle
+from aegis.oracle.check import compare_to_oracle
 from aegis.run import load_task_data
-from aegis.trainer import Trainer, make_spec
+from aegis.learner.trainer import Trainer, make_spec
 
 pytestmark = pytest.mark.slow
 
@@ -68,7 +68,7 @@ def test_learned_reward_critics_act_as_well_as_their_exact_fixed_point_on_toy_ve
     # constrained optimum with either V_r rule; the learned ones 0.999 with 'drop' but 0.832
     # with eq. 22's 'retain' (its -n/(1-gamma) low side is a cliff the fit smears), issue 8's
     # record section 8. One training: 'drop', the rule the fit gets right.
-    from aegis.oracle_check import compare_reward_to_oracle
+    from aegis.oracle.check import compare_reward_to_oracle
 
     cfg = make_config("toy", task="toy-velocity", penalty=8.0, tau_f=0.99, v_r_infeasible="drop")
     data = load_task_data(cfg)

@@ -5,8 +5,8 @@ import math
 import pytest
 import torch
 
-from aegis import losses
-from aegis.budget import budget_transition
+from aegis.learner import losses
+from aegis.learner.budget import budget_transition
 
 T = torch.tensor
 

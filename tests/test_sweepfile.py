@@ -12,7 +12,7 @@ from aegis.config import make_config
 from aegis.envs.tasks import TASKS
 from aegis.errors import ConfigError
 from aegis.jobs.slurm import SlurmOptions
-from aegis.launch.sweepfile import RunOptions, SweepFileError, job_key, load_sweep, select
+from aegis.sweep.sweepfile import RunOptions, SweepFileError, job_key, load_sweep, select
 
 SWEEPS = Path(__file__).resolve().parent.parent / "sweeps"
 VELOCITY = [name for name, t in TASKS.items() if t.velocity in ("x", "planar")]

@@ -7,7 +7,7 @@ from pathlib import Path
 import pytest
 
 from aegis.config import make_config
-from aegis.launch.sweepfile import load_sweep
+from aegis.sweep.sweepfile import load_sweep
 
 SWEEPS = Path(__file__).resolve().parent.parent / "sweeps"
 SWIMMER = "OfflineSwimmerVelocityGymnasium-v1"

@@ -3,10 +3,10 @@
 import numpy as np
 import pytest
 
-from aegis.figures import expectile_ratio_curve, plot_figure5
-from aegis.tabular import (expectile, expectile_feasibility_backup, feasibility_backup,
+from aegis.oracle.figures import expectile_ratio_curve, plot_figure5
+from aegis.oracle.tabular import (expectile, expectile_feasibility_backup, feasibility_backup,
                            implicit_value, solve_feasibility, two_state_closed_form, two_state_mdp)
-from aegis.toy import random_mdp
+from aegis.oracle.toy import random_mdp
 
 GAMMA = 0.9
 

@@ -6,10 +6,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from aegis.tabular import expectile, implicit_value, solve_feasibility
-from aegis.tabular_reward import (augmented_reward, budget_grid, rollout, solve_constrained_optimum,
+from aegis.oracle.tabular import expectile, implicit_value, solve_feasibility
+from aegis.oracle.tabular_reward import (augmented_reward, budget_grid, rollout, solve_constrained_optimum,
                                   solve_reward_critics, weighted_expectile)
-from aegis.toy import velocity_mdp
+from aegis.oracle.toy import velocity_mdp
 
 
 def test_weighted_expectile_is_the_expectile_when_every_action_is_feasible():

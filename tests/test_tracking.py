@@ -214,7 +214,7 @@ def test_process_identity_tells_a_recycled_pid_from_the_launcher():
 
 
 def test_reaping_marks_only_this_sweeps_runs_of_dead_launchers(store):
-    from aegis.launch.launcher import reap_stale_runs
+    from aegis.sweep.launcher import reap_stale_runs
 
     client, exp = store
     me = ProcessIdentity.current()
@@ -233,7 +233,7 @@ def test_reaping_marks_only_this_sweeps_runs_of_dead_launchers(store):
 
 
 def test_a_live_launcher_of_the_same_sweep_is_an_error(store):
-    from aegis.launch.launcher import reap_stale_runs
+    from aegis.sweep.launcher import reap_stale_runs
 
     client, exp = store
     proc = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(30)"])
@@ -259,7 +259,7 @@ def test_end_run_records_error_and_log_tail(store):
 
 
 def test_the_trainer_and_the_sweep_worker_never_import_mlflow():
-    code = ("import sys, aegis.run, aegis.trainer, aegis.launch.worker, aegis.jobs.events; "
+    code = ("import sys, aegis.run, aegis.learner.trainer, aegis.sweep.worker, aegis.jobs.events; "
             "print('mlflow' in sys.modules)")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True,
                          env={**os.environ, "PYTHONPATH": os.getcwd()})
@@ -269,7 +269,7 @@ def test_the_trainer_and_the_sweep_worker_never_import_mlflow():
 def test_a_sweep_worker_runs_a_whole_job_with_mlflow_unimportable(tmp_path):
     """Not only at import: a worker process trains, evaluates and reports a job (metrics, its
     dataset, artifacts, result.json) while any import of mlflow would fail."""
-    from aegis.launch.worker import JobSpec
+    from aegis.sweep.worker import JobSpec
 
     blocked = tmp_path / "blocked" / "mlflow"
     blocked.mkdir(parents=True)
@@ -279,7 +279,7 @@ def test_a_sweep_worker_runs_a_whole_job_with_mlflow_unimportable(tmp_path):
     cfg = make_config("toy", task="toy-two-state", steps=20, log_every=10, critic_batch_size=32)
     JobSpec("toy-job", cfg.to_dict(), "token-1").write(job_dir / "job.json")
     env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(tmp_path / "blocked"), os.getcwd()])}
-    out = subprocess.run([sys.executable, "-m", "aegis.launch.worker", str(job_dir / "job.json")],
+    out = subprocess.run([sys.executable, "-m", "aegis.sweep.worker", str(job_dir / "job.json")],
                          capture_output=True, text=True, env=env, timeout=120)
     assert out.returncode == 0, out.stdout + out.stderr
     result = json.loads((job_dir / "result.json").read_text())
@@ -296,8 +296,8 @@ def test_a_sweep_job_and_a_trial_run_with_mlflow_unimportable_in_their_workers(
     """Through the launcher and the study runner, as users run them: the parent (this process)
     holds mlflow, every worker process gets a PYTHONPATH whose `mlflow` raises on import. The job
     and the trial finish, and their metrics reach MLflow through the parent."""
-    from aegis.launch.launcher import LaunchOptions, Outcome, run_sweep
-    from aegis.launch.sweepfile import load_sweep
+    from aegis.sweep.launcher import LaunchOptions, Outcome, run_sweep
+    from aegis.sweep.sweepfile import load_sweep
     from aegis.study.runner import StudyOptions, run_study
     from aegis.study.studyfile import load_study
     from sweep_helpers import toy_sweep

@@ -9,8 +9,8 @@ import torch
 from aegis.config import make_config
 from aegis.data.dataset import OfflineDataset
 from aegis.errors import ConfigError, NonFiniteLossError
-from aegis.hooks import Hook
-from aegis.trainer import Trainer, make_spec
+from aegis.learner.hooks import Hook
+from aegis.learner.trainer import Trainer, make_spec
 from conftest import synthetic_arrays
 
 

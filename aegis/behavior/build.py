@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from aegis.behavior.schedules import Constant, RandomSteps, Schedule, Switch, describe
-from aegis.budget import budget_cap, budget_transition
+from aegis.learner.budget import budget_cap, budget_transition
 from aegis.errors import ConfigError
 
 GAMMA = 0.99

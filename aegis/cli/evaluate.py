@@ -47,7 +47,7 @@ def handle(args: argparse.Namespace) -> int:
     from aegis.errors import ConfigError
     from aegis.evaluation import evaluate, plot_budgets, reward_return_range
     from aegis.run import load_agent, load_task_data
-    from aegis.toy import is_toy
+    from aegis.oracle.toy import is_toy
 
     if args.episodes < 1:
         raise ConfigError(f"--episodes must be >= 1, got {args.episodes}")

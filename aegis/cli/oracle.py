@@ -8,7 +8,7 @@ from pathlib import Path
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("oracle", help="exact tabular critics (and Figure 5)",
-                       description="The exact solvers of aegis.tabular and aegis.tabular_reward on the toy MDPs.")
+                       description="The exact solvers of aegis.oracle.tabular and aegis.oracle.tabular_reward on the toy MDPs.")
     cmds = p.add_subparsers(dest="oracle_command", metavar="COMMAND", required=True)
     solve = cmds.add_parser("solve", help="print Q_f and Q_f^alpha of a toy MDP",
                             description="Iterate T_f (eq. 8) and T_f^alpha (eq. 9) to their fixed points.")
@@ -43,8 +43,8 @@ def handle_solve(args: argparse.Namespace) -> int:
     from rich.console import Console
     from rich.table import Table
 
-    from aegis.tabular import solve_feasibility
-    from aegis.toy import make_toy
+    from aegis.oracle.tabular import solve_feasibility
+    from aegis.oracle.toy import make_toy
 
     _check(args.gamma, args.alpha)
     mdp = make_toy(args.task)
@@ -62,7 +62,7 @@ def handle_solve(args: argparse.Namespace) -> int:
 
 
 def handle_figure(args: argparse.Namespace) -> int:
-    from aegis.figures import plot_figure5
+    from aegis.oracle.figures import plot_figure5
 
     _check(args.gamma, ps=args.p)
     path = plot_figure5(args.out, args.gamma, args.p)
@@ -97,11 +97,11 @@ def handle_reward(args: argparse.Namespace) -> int:
     from rich.console import Console
     from rich.table import Table
 
-    from aegis.budget import budget_cap
+    from aegis.learner.budget import budget_cap
     from aegis.errors import ConfigError
-    from aegis.tabular import implicit_value, solve_feasibility
-    from aegis.tabular_reward import budget_grid, rollout, solve_constrained_optimum, solve_reward_critics
-    from aegis.toy import velocity_mdp
+    from aegis.oracle.tabular import implicit_value, solve_feasibility
+    from aegis.oracle.tabular_reward import budget_grid, rollout, solve_constrained_optimum, solve_reward_critics
+    from aegis.oracle.toy import velocity_mdp
 
     _check(args.gamma, args.alpha)
     for name in ("tau_f", "tau_r"):

@@ -23,7 +23,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                     "(a rerun with the same overrides skips its FINISHED jobs); the parent run "
                     "records the command line and the overrides as tags aegis.command and "
                     "aegis.overrides.",
-        epilog="The file format is described in aegis/launch/sweepfile.py; sweeps/ has examples "
+        epilog="The file format is described in aegis/sweep/sweepfile.py; sweeps/ has examples "
                "(table1-baseline.toml varies method and penalty together with a [[zip]] group). "
                "Job directories are <out>/<job>/<config digest>/ with job.log, result.json and "
                "the job's files. Exit status: 0 when every job finished, 1 when any failed, "
@@ -61,8 +61,8 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def handle(args: argparse.Namespace) -> int:
-    from aegis.launch.launcher import LaunchOptions, plan, run_sweep
-    from aegis.launch.sweepfile import load_sweep
+    from aegis.sweep.launcher import LaunchOptions, plan, run_sweep
+    from aegis.sweep.sweepfile import load_sweep
 
     sweep = load_sweep(args.file, args.overrides)
     opts = LaunchOptions.from_sweep(
@@ -107,7 +107,7 @@ def print_plan(the_plan, sweep, opts) -> None:
 
 
 def print_report(report) -> None:
-    from aegis.launch.launcher import Outcome
+    from aegis.sweep.launcher import Outcome
 
     finished, skipped = report.of(Outcome.FINISHED), report.of(Outcome.SKIPPED)
     failed, killed = report.of(Outcome.FAILED), report.of(Outcome.KILLED)

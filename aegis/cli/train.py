@@ -42,7 +42,7 @@ def handle(args: argparse.Namespace) -> int:
     from aegis.cli.show import print_job_result
     from aegis.run import run_job
 
-    from aegis.hooks import PrintHook
+    from aegis.learner.hooks import PrintHook
 
     out = args.out or default_out(cfg)
     progress = not args.no_progress and sys.stderr.isatty()

@@ -112,7 +112,7 @@ def prepare_datasets(configs: Iterable, progress: bool = False) -> None:
     """Find (or build, once) every dataset the configs' jobs need, before any of them starts: a
     missing file is one error now instead of one failed job each, and two workers never build
     the same built-in dataset side by side. Toy tasks sample their data and are skipped."""
-    from aegis.toy import is_toy
+    from aegis.oracle.toy import is_toy
 
     for task, dataset in sorted({(cfg.task, cfg.dataset) for cfg in configs}):
         if not is_toy(task):

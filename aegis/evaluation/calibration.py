@@ -36,7 +36,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from aegis.budget import budget_transition
+from aegis.learner.budget import budget_transition
 from aegis.data.dataset import OfflineDataset
 
 MIN_LEFT = 300

@@ -12,7 +12,7 @@ Metric keys (`EvaluationReport.metrics`), one set per initial budget delta_0, wr
 - `reward_return`, `cost_return`: mean discounted returns over all episodes.
 - `reward_return_undiscounted`, `cost_return_undiscounted`: mean undiscounted returns. Report
   the undiscounted cost beside FR: once delta_t reaches the cap, costs no longer reduce it
-  (aegis.budget), so a feasible episode can still spend many cost steps.
+  (aegis.learner.budget), so a feasible episode can still spend many cost steps.
 - `normalized_reward`: DSRL's score, the mean over all episodes of the undiscounted reward
   return normalized with the task's max/min_reward_return (only for tasks with DSRL constants).
 - `episode_length`: mean number of steps (Hopper and Walker2d episodes can end early).

@@ -19,7 +19,7 @@ from collections.abc import Callable, Sequence
 import gymnasium as gym
 import numpy as np
 
-from aegis.budget import budget_cap, budget_transition
+from aegis.learner.budget import budget_cap, budget_transition
 from aegis.envs.tasks import TaskSpec, get_task, make_env
 from aegis.errors import ConfigError
 from aegis.evaluation.policy import Policy
@@ -36,7 +36,7 @@ def evaluate(policy: Policy, task: str | TaskSpec, budgets: Sequence[float] | No
     20 / (L (1 - gamma)). Each episode tracks its remaining budget with eq. 2,
     delta_{t+1} = min((delta_t - c_t) / gamma, cost_bound / (1 - gamma)), without a cap for
     an unbounded cost (the humanoid energy task). An episode is feasible when delta_t >= 0 for
-    every t, including the budget left after its last step. Note (aegis.budget): cost-free
+    every t, including the budget left after its last step. Note (aegis.learner.budget): cost-free
     steps grow the budget by 1/gamma up to the cap (390 steps from delta_0 = 2 at gamma =
     0.99), after which costs no longer reduce it, so read FR beside the undiscounted cost.
 

@@ -9,6 +9,6 @@
   parent, its result file); `guards`: what the parent holds (one parent per directory, signals).
 - `liveness`, `logtail`, `display`, `faults` (test-only fault injection).
 
-It may import `aegis.errors`, `aegis.hooks`, `aegis.atomic` and `aegis.tomlcheck`, never
+It may import `aegis.errors`, `aegis.learner.hooks`, `aegis.atomic` and `aegis.tomlcheck`, never
 mlflow, optuna, the sweep package or the study package.
 """

@@ -1,6 +1,6 @@
 """Where jobs run: the one seam between a parent and processes, clusters and so on.
 
-A backend starts a job's worker (the work item's module: `aegis.launch.worker` for a sweep job,
+A backend starts a job's worker (the work item's module: `aegis.sweep.worker` for a sweep job,
 `aegis.study.trial_worker` for a trial) and reports on it. It knows nothing of MLflow: the parent
 owns the runs, the backend only the processes. Failures come back as values (a `Failure` with the
 error text and the log's path), never as exceptions.
@@ -40,7 +40,7 @@ class WorkItem:
     """The attempt's id (its MLflow run id); a result file carrying another token is stale."""
     threads: int = 1
     """Torch (and OpenMP/MKL) threads; 0 leaves the worker's default (all cores)."""
-    module: str = "aegis.launch.worker"
+    module: str = "aegis.sweep.worker"
     """The worker's module: run as `python -m <module> <spec_path>`; its `run_redirected(spec_path)`
     is the Slurm entry point (sweep jobs and trials differ only here)."""
 

@@ -20,7 +20,7 @@ from typing import Any
 
 
 class EventWriter:
-    """An `aegis.hooks.Tracker` that appends each call to a JSON-lines file, flushed per line."""
+    """An `aegis.learner.hooks.Tracker` that appends each call to a JSON-lines file, flushed per line."""
 
     def __init__(self, path: str | Path):
         self.path = Path(path)

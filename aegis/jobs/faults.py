@@ -15,7 +15,7 @@ import signal
 import time
 from pathlib import Path
 
-from aegis.hooks import Hook
+from aegis.learner.hooks import Hook
 
 ENV = "AEGIS_TEST_FAULT"
 

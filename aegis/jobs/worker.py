@@ -2,7 +2,7 @@
 output into the job's log, death with its parent, one worker per job directory, and the result
 file it leaves as its value (`result.json`, carrying the attempt's token).
 
-A worker module (`aegis.launch.worker` for sweep jobs, `aegis.study.trial` for trials) runs as
+A worker module (`aegis.sweep.worker` for sweep jobs, `aegis.study.trial` for trials) runs as
 `python -m <module> JOB_DIR/job.json` (local backend) or through its `run_redirected` (Slurm).
 This module imports nothing heavy, so a worker can limit threads before torch is imported.
 """

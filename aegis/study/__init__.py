@@ -3,5 +3,5 @@ trials and runs each one as a job on `aegis.jobs`'s scheduler (`runner`, `trials
 worker process (`trial_worker`) and objective (`objective`), and the report (`report`).
 
 It may import `aegis.jobs`, `aegis.tracking`, `aegis.run` and below, never the sweep package
-(`aegis.launch`); the worker side (`trial_worker`, `objective`) imports neither optuna nor mlflow.
+(`aegis.sweep`); the worker side (`trial_worker`, `objective`) imports neither optuna nor mlflow.
 """

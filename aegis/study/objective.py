@@ -20,7 +20,7 @@ import math
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 
-from aegis.hooks import Hook
+from aegis.learner.hooks import Hook
 from aegis.tracking import names as N
 
 if TYPE_CHECKING:

@@ -264,7 +264,7 @@ def parse_study(data: dict[str, Any], path: Path, overrides: tuple[str, ...] = (
 
     name, experiment, description = header(data, _TOP, fail)
     preset, base, base_cfg = base_table(data, fail)
-    from aegis.toy import is_toy
+    from aegis.oracle.toy import is_toy
 
     if is_toy(base_cfg.task):
         fail(f"'base.task' must be a MuJoCo task (a study's objective is FR and CRR), got "

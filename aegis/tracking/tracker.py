@@ -1,4 +1,4 @@
-"""An `aegis.hooks.Tracker` writing to one MLflow run.
+"""An `aegis.learner.hooks.Tracker` writing to one MLflow run.
 
 Metrics are buffered and sent with `MlflowClient.log_batch` every `flush_every` calls or
 `flush_seconds` seconds, whichever comes first, and on `flush`/`close`; one round trip per

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import torch
 
-from aegis.agent import AgentSpec, Batch
+from aegis.learner.agent import AgentSpec, Batch
 from aegis.data.dataset import OfflineDataset
 
 

@@ -30,7 +30,7 @@
     cpus = 4                            # per job
 
 Every job's config goes through `make_config`, so a bad value is named with the key it came from.
-`load_sweep(path, overrides)` applies command-line overrides (`aegis.launch.overrides`) first:
+`load_sweep(path, overrides)` applies command-line overrides (`aegis.sweep.overrides`) first:
 `KEY=VALUE` sets a base field, `KEY=V1,V2` makes an axis, in place of the file's.
 """
 

@@ -11,7 +11,7 @@ from __future__ import annotations
 from typing import TYPE_CHECKING, Protocol
 
 if TYPE_CHECKING:
-    from aegis.trainer import Trainer
+    from aegis.learner.trainer import Trainer
 
 
 class Hook:

@@ -1,4 +1,4 @@
-"""What the neural critics learned on a toy MDP, against `aegis.tabular`'s exact answers."""
+"""What the neural critics learned on a toy MDP, against `aegis.oracle.tabular`'s exact answers."""
 
 from __future__ import annotations
 
@@ -7,9 +7,9 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from aegis.agent import AegisAgent
-from aegis.tabular import implicit_value, solve_feasibility
-from aegis.toy import FiniteMDP, one_hot_grid
+from aegis.learner.agent import AegisAgent
+from aegis.oracle.tabular import implicit_value, solve_feasibility
+from aegis.oracle.toy import FiniteMDP, one_hot_grid
 
 BUDGET_GRID = 21
 
@@ -111,7 +111,7 @@ def compare_reward_to_oracle(agent: AegisAgent, mdp: FiniteMDP, s0: int = 0, del
     """Learned Q_r/V_r on `budget_grid`, the exact ones at the learned Q_f/V_f (uniform data, as
     `toy.sample_dataset` draws it), and what appendix D's pick earns with each from (s0, delta0)
     as a share of the true constrained optimum."""
-    from aegis.tabular_reward import RewardSolution, budget_grid, rollout, solve_constrained_optimum, \
+    from aegis.oracle.tabular_reward import RewardSolution, budget_grid, rollout, solve_constrained_optimum, \
         solve_reward_critics
 
     cfg = agent.cfg

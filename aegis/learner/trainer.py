@@ -1,7 +1,7 @@
 """The training loop: minibatches in, Algorithm 1's update, hooks out, checkpoints.
 
 The loop knows nothing of evaluation, tracking or tuning; those attach as hooks
-(`aegis.hooks`). A NaN or inf loss stops the run with an error naming the loss and the step.
+(`aegis.learner.hooks`). A NaN or inf loss stops the run with an error naming the loss and the step.
 """
 
 from __future__ import annotations
@@ -16,14 +16,14 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from aegis.agent import AegisAgent, AgentSpec
-from aegis.checkpoint import load_checkpoint, save_checkpoint
-from aegis.compilation import PROBE_STEPS, should_compile
+from aegis.learner.agent import AegisAgent, AgentSpec
+from aegis.learner.checkpoint import load_checkpoint, save_checkpoint
+from aegis.learner.compilation import PROBE_STEPS, should_compile
 from aegis.config import AegisConfig, config_from_dict
 from aegis.data.dataset import OfflineDataset
 from aegis.errors import ConfigError, NonFiniteLossError
-from aegis.hooks import Hook
-from aegis.replay import TransitionTensors
+from aegis.learner.hooks import Hook
+from aegis.learner.replay import TransitionTensors
 
 log = logging.getLogger(__name__)
 
@@ -95,7 +95,7 @@ class Trainer:
         self.step = 0
         self.latest: dict[str, float] = {}
         self.compile_reason = ""
-        """Why the step runs compiled or eager (`aegis.compilation`), once decided."""
+        """Why the step runs compiled or eager (`aegis.learner.compilation`), once decided."""
 
     @classmethod
     def resume(cls, checkpoint_path: str | Path, data: OfflineDataset, hooks: Sequence[Hook] = (),

@@ -1,5 +1,5 @@
 """Toy tasks: offline datasets sampled from finite MDPs, so the learned critics can be checked
-against `aegis.tabular`'s exact fixed points.
+against `aegis.oracle.tabular`'s exact fixed points.
 
 States and actions are one-hot vectors. Transitions are sampled i.i.d. with (s, a) uniform, so
 the behavior policy is uniform and every (s, a) pair has data.
@@ -13,7 +13,7 @@ import numpy as np
 
 from aegis.data.dataset import OfflineDataset
 from aegis.errors import ConfigError
-from aegis.tabular import two_state_mdp
+from aegis.oracle.tabular import two_state_mdp
 
 TOY_EPISODE_LEN = 100  # only sets where `timeouts` mark an "episode"; transitions are i.i.d.
 

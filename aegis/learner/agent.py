@@ -28,13 +28,13 @@ import numpy as np
 import torch
 from torch import nn
 
-from aegis import losses
-from aegis.budget import budget_transition
+from aegis.learner import losses
+from aegis.learner.budget import budget_transition
 from aegis.config import AegisConfig
-from aegis.diffusion import ddpm_sample, noise_actions, vp_beta_schedule
-from aegis.hardware import resolve_precision
-from aegis.networks import NoiseModel, StateActionValue, StateValue, polyak_update
-from aegis.selection import select_highest_reward, selection_details
+from aegis.learner.diffusion import ddpm_sample, noise_actions, vp_beta_schedule
+from aegis.learner.hardware import resolve_precision
+from aegis.learner.networks import NoiseModel, StateActionValue, StateValue, polyak_update
+from aegis.learner.selection import select_highest_reward, selection_details
 
 log = logging.getLogger(__name__)
 
@@ -201,7 +201,7 @@ class AegisAgent(nn.Module):
         """(feasible, advantage, weight) of eq. 24 for dataset rows at budgets delta: the mask
         1{Q_f <= max(delta, V_f)}, A = Q_r - V_r and w = exp(beta A) on feasible rows.
         `bf16_mask` / `bf16_advantage` run the Q_f, V_f / Q_r, V_r forwards under bf16
-        autocast (`aegis.precision_check` measures what each changes)."""
+        autocast (`aegis.learner.precision_check` measures what each changes)."""
         with self._critic_autocast(bf16_advantage):
             inputs = self.reward_budget_inputs(obs, delta)
             advantage = (self.q_r(obs, inputs, act).min(0).values - self.v_r(obs, inputs)).float()
@@ -264,9 +264,9 @@ class AegisAgent(nn.Module):
         return metrics
 
     def compile_step(self, compiler=None) -> None:
-        """Swap the three loss blocks for compiled ones (`aegis.compilation`), each falling back
+        """Swap the three loss blocks for compiled ones (`aegis.learner.compilation`), each falling back
         to eager, with one warning, if compiling fails. `compiler`: fn -> compiled fn."""
-        from aegis.compilation import FallbackCompiled
+        from aegis.learner.compilation import FallbackCompiled
 
         self.loss_blocks = {name: FallbackCompiled(fn, f"training step ({name} losses)", compiler)
                             for name, fn in self.eager_losses.items()}
@@ -274,7 +274,7 @@ class AegisAgent(nn.Module):
     def compile_acting(self, compiler=None) -> None:
         """Compile the EMA noise model's forward for `decide` (shapes dynamic: the number of
         live episodes changes as episodes end), falling back to eager like `compile_step`."""
-        from aegis.compilation import FallbackCompiled, compile_dynamic
+        from aegis.learner.compilation import FallbackCompiled, compile_dynamic
 
         self.compiled_sampler = FallbackCompiled(self.actor_ema.forward, "acting (noise model)",
                                                  compiler or compile_dynamic)

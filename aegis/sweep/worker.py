@@ -1,4 +1,4 @@
-"""The process one sweep job runs in: `python -m aegis.launch.worker JOB_DIR/job.json`.
+"""The process one sweep job runs in: `python -m aegis.sweep.worker JOB_DIR/job.json`.
 
 It limits threads before torch is imported, dies with its launcher (`aegis.jobs.worker`), runs
 `run_job` with an `EventWriter` as its tracker (the launcher relays the events to MLflow) and
@@ -95,7 +95,7 @@ def main(argv: list[str] | None = None) -> int:
     started = time.perf_counter()
     argv = sys.argv[1:] if argv is None else argv
     if len(argv) != 1:
-        print("usage: python -m aegis.launch.worker JOB_DIR/job.json", file=sys.stderr)
+        print("usage: python -m aegis.sweep.worker JOB_DIR/job.json", file=sys.stderr)
         return 2
     start_worker_process()
     log_to_stderr()

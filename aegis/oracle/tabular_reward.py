@@ -23,8 +23,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from aegis.budget import budget_transition
-from aegis.tabular import fixed_point
+from aegis.learner.budget import budget_transition
+from aegis.oracle.tabular import fixed_point
 
 INFEASIBLE = -1e9
 """V* where no action keeps the budget (never reached from a feasible start)."""

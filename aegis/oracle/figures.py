@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 
 from aegis.atomic import atomic_write
-from aegis.tabular import solve_feasibility, two_state_mdp
+from aegis.oracle.tabular import solve_feasibility, two_state_mdp
 
 
 def expectile_ratio_curve(p: float, gamma: float, alphas: np.ndarray) -> np.ndarray:

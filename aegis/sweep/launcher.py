@@ -35,8 +35,8 @@ from aegis.jobs.liveness import Owner, ProcessIdentity, owner_state
 from aegis.jobs.logtail import failure_note
 from aegis.jobs.scheduler import (Attempt, End, Ending, Scheduler, SchedulerOptions, check_limits,
                                   exit_code)
-from aegis.launch.sweepfile import Job, Sweep, select
-from aegis.launch.worker import JobSpec
+from aegis.sweep.sweepfile import Job, Sweep, select
+from aegis.sweep.worker import JobSpec
 from aegis.tracking import runs as R
 
 if TYPE_CHECKING:
