@@ -27,9 +27,12 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from aegis.errors import ConfigError, DataError
-from aegis.tables import (GAP, JobRun, _num, _number_or_text, _quote, canonical_number,
-                          find_experiment, job_run, markdown_table, metric_key, open_client,
-                          search_all_runs, search_job_runs)
+from aegis.tables.build import GAP, JobRun, canonical_number, number_or_text
+from aegis.tables.read import job_run, quoted, search_job_runs
+from aegis.tables.render import markdown_table, number_text
+from aegis.tracking.names import metric_key
+from aegis.tracking.runs import search as search_all_runs
+from aegis.tracking.store import read_store, require_experiment
 from aegis.tracking.runs import FINISHED, KIND, PARENT, RUNNING, SWEEP
 
 EVAL_METRICS = ("eval/fr", "eval/crr", "eval/cost_return_undiscounted", "eval/fallback_rate",
@@ -135,11 +138,11 @@ def group_runs(runs: Iterable[CurveRun]) -> tuple[list[Group], list[str]]:
                                 + ", ".join(r.run_id for r in done)
                                 + f"; counted once (latest, {pick.run_id})")
             chosen.append(pick)
-        grouped[config] = sorted(chosen, key=lambda r: _number_or_text(r.seed))
+        grouped[config] = sorted(chosen, key=lambda r: number_or_text(r.seed))
     varying = _varying(list(grouped))
     groups = [Group(_label(rs[0].task, dict(config), varying), rs[0].task, config, tuple(rs))
               for config, rs in grouped.items()]
-    groups.sort(key=lambda g: (g.task, [_number_or_text(dict(g.params).get(k, ""))
+    groups.sort(key=lambda g: (g.task, [number_or_text(dict(g.params).get(k, ""))
                                         for k in varying]))
     return groups, warnings
 
@@ -221,7 +224,7 @@ def _budgets_logged(runs: Sequence[CurveRun], absent: Sequence[str]) -> str:
     another budget, since a wrong --budget is the likely cause."""
     prefixes = tuple({a.rsplit("/", 1)[0] + "/" for a in absent if a.startswith("eval/")})
     budgets = sorted({k.rsplit("/", 1)[1] for r in runs for k in r.metrics
-                      if prefixes and k.startswith(prefixes)}, key=_number_or_text)
+                      if prefixes and k.startswith(prefixes)}, key=number_or_text)
     return f"; budgets logged: {', '.join(budgets)} (pick one with --budget)" if budgets else ""
 
 
@@ -233,7 +236,7 @@ def render_csv(curves: Curves) -> str:
     w = csv.writer(buf, lineterminator="\n")
     w.writerow(["group", "metric", "step", "mean", "low", "high", "n"])
     for p in curves.points:
-        w.writerow([p.group, p.metric, p.step, _num(p.mean), _num(p.low), _num(p.high), p.n])
+        w.writerow([p.group, p.metric, p.step, number_text(p.mean), number_text(p.low), number_text(p.high), p.n])
     return buf.getvalue()
 
 
@@ -333,7 +336,7 @@ def read_curve_runs(experiment: str, keys: Iterable[str], sweep: str = "",
                     finished_only: bool = False, uri: str | None = None) -> list[CurveRun]:
     """The FINISHED (and, unless `finished_only`, RUNNING) job runs of an experiment, with the
     history of each of `keys` they logged."""
-    client, uri = open_client(uri)
+    client, uri = read_store(uri)
     runs = search_job_runs(client, uri, experiment, sweep)
     statuses = (FINISHED,) if finished_only else (FINISHED, RUNNING)
     kept = [r for r in runs if r.info.status in statuses]
@@ -372,9 +375,9 @@ def log_on_parent(experiment: str, runs: Sequence[JobRun], paths: Sequence[Path]
     """Log `paths` under curves/ on the sweep's parent run; its id, or None if there is none."""
     from aegis.tracking.tracker import with_lock_retries
 
-    client, uri = open_client(uri)
-    exp = find_experiment(client, experiment, uri)
-    filt = f"tags.`{KIND}` = 'sweep'" + (f" and tags.`{SWEEP}` = {_quote(sweep, '--sweep')}"
+    client, uri = read_store(uri)
+    exp = require_experiment(client, experiment, uri)
+    filt = f"tags.`{KIND}` = 'sweep'" + (f" and tags.`{SWEEP}` = {quoted(sweep, '--sweep')}"
                                          if sweep else "")
     parent = pick_parent(runs, search_all_runs(client, [exp.experiment_id], filt))
     if parent is None:

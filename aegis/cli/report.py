@@ -88,7 +88,7 @@ def _from_store(args: argparse.Namespace):
     from aegis.reference import read_csv
     from aegis.report.sources import build_sources
     from aegis.report.store import read_runs
-    from aegis.tables import select_runs
+    from aegis.tables.build import select_runs
 
     if not (math.isfinite(args.budget) and args.budget > 0):
         raise ConfigError(f"--budget must be a positive number, got {args.budget}")

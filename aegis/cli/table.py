@@ -9,7 +9,7 @@ import sys
 
 def register(subparsers: argparse._SubParsersAction) -> None:
     from aegis.intervals import DEFAULT_CONFIDENCE, DEFAULT_RESAMPLES
-    from aegis.tables import BY_CHOICES
+    from aegis.tables.build import BY_CHOICES
 
     parser = subparsers.add_parser(
         "table", help="FR/CRR table of a sweep's runs, by alpha, penalty, method or uniform_weights",
@@ -65,7 +65,9 @@ def bootstrap_of(resamples: int, confidence: float):
 def _table(args: argparse.Namespace) -> int:
     from aegis.errors import ConfigError, DataError
     from aegis.reference import read_csv
-    from aegis.tables import RENDERERS, build_table, notes_text, read_job_runs, select_runs
+    from aegis.tables.build import build_table, select_runs
+    from aegis.tables.read import read_job_runs
+    from aegis.tables.render import RENDERERS, notes_text
 
     if not (math.isfinite(args.budget) and args.budget > 0):
         raise ConfigError(f"--budget must be a positive number, got {args.budget}")

@@ -70,7 +70,7 @@ def kind_filter(kind: str, sweep: str = "") -> str:
 
 def collect_links(client, base: str) -> list[tuple[str, str]]:
     """(label, url) for each experiment's aegis job/trial runs and for each sweep in it."""
-    from aegis.tables import search_all_runs
+    from aegis.tracking.runs import search as search_all_runs
 
     links = []
     for exp in client.search_experiments():
@@ -98,7 +98,7 @@ def server_command(backend_uri: str, host: str, port: int) -> list[str]:
 
 def _ui(args: argparse.Namespace) -> int:
     from aegis.errors import ConfigError
-    from aegis.tables import check_store, open_client
+    from aegis.tracking.store import check_store, read_store as open_client
     from aegis.tracking.store import tracking_uri
 
     if not 0 < args.port < 65536:
@@ -161,7 +161,7 @@ def _ui(args: argparse.Namespace) -> int:
 
 
 def _links_only(uri: str) -> int:
-    from aegis.tables import open_client
+    from aegis.tracking.store import read_store as open_client
 
     client, uri = open_client(uri)
     _print_links(uri, collect_links(client, uri))

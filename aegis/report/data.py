@@ -11,7 +11,7 @@ from dataclasses import dataclass
 
 from aegis.errors import DataError
 from aegis.report.sources import EPISODES, FIGURE1, JOBS, META, NOTES, TABLES, Sources
-from aegis.tables import AVERAGE
+from aegis.tables.build import AVERAGE
 
 
 @dataclass(frozen=True)

@@ -10,7 +10,8 @@ from aegis.report import claims as C
 from aegis.report.data import CellRow, ReportData
 from aegis.report.figures import Figure
 from aegis.report.sources import TABLES
-from aegis.tables import GAP, NO_FEASIBLE, markdown_table
+from aegis.tables.build import GAP, NO_FEASIBLE
+from aegis.tables.render import markdown_table
 
 LEVEL_HEADER = {"alpha": "α", "penalty": "n", "method": "method"}
 PAPER_NAME = {"table4": "Table 4", "table5": "Table 5", "table1": "Table 1"}

@@ -16,8 +16,9 @@ from pathlib import Path
 
 from aegis.errors import DataError
 from aegis.intervals import Bootstrap, Sample, interval, seed_mean
-from aegis.tables import (FINISHED, JobRun, _num, _number_or_text, _varying_params, build_table,
-                          canonical_number, render_csv)
+from aegis.tables.build import (FINISHED, JobRun, build_table, canonical_number, number_or_text,
+                                varying_params)
+from aegis.tables.render import number_text, render_csv
 
 META, NOTES, JOBS, EPISODES, FIGURE1 = ("meta.csv", "notes.csv", "jobs.csv", "episodes.csv",
                                         "figure1.csv")
@@ -143,8 +144,8 @@ def _figure1(runs: Sequence[JobRun], bootstrap: Bootstrap):
     episode_rows, summary = [], []
     for task in sorted({r.task for r in with_episodes}):
         task_runs = sorted((r for r in with_episodes if r.task == task),
-                           key=lambda r: _number_or_text(r.seed))
-        pooled = _varying_params(task_runs, exclude=("seed",))
+                           key=lambda r: number_or_text(r.seed))
+        pooled = varying_params(task_runs, exclude=("seed",))
         if pooled:
             notes.append(("warning", f"{task} pools runs whose params differ: {pooled}"))
         normalized = all(not math.isnan(v) for r in task_runs for v in r.episodes.reward_normalized)
@@ -152,8 +153,8 @@ def _figure1(runs: Sequence[JobRun], bootstrap: Bootstrap):
             ep = r.episodes
             reward = ep.reward_normalized if normalized else ep.reward_return
             for i in range(len(ep)):
-                episode_rows.append((task, r.name, r.seed, _num(ep.budget[i]),
-                                     _num(ep.cost_return[i]), _num(reward[i]), normalized))
+                episode_rows.append((task, r.name, r.seed, number_text(ep.budget[i]),
+                                     number_text(ep.cost_return[i]), number_text(reward[i]), normalized))
         budgets = sorted({b for r in task_runs for b in r.episodes.budgets})
         for b in budgets:
             at = [r.episodes.at(b) for r in task_runs if b in r.episodes.budgets]
@@ -162,8 +163,8 @@ def _figure1(runs: Sequence[JobRun], bootstrap: Bootstrap):
                                      (e.reward_normalized if normalized else e.reward_return))
                            for e in at]
                 ci = interval(samples, bootstrap)
-                summary.append((task, _num(b), metric, _num(seed_mean(samples)),
-                                _num(ci and ci.low), _num(ci and ci.high), len(at),
+                summary.append((task, number_text(b), metric, number_text(seed_mean(samples)),
+                                number_text(ci and ci.low), number_text(ci and ci.high), len(at),
                                 sum(len(e) for e in at), normalized))
     return episode_rows, summary, notes
 

@@ -7,7 +7,9 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from aegis.report.sources import JobTime
-from aegis.tables import FINISHED, JobRun, job_run, read_episodes, read_store, search_job_runs
+from aegis.tables.build import FINISHED, JobRun
+from aegis.tables.read import job_run, read_episodes, search_job_runs
+from aegis.tracking.store import read_store
 from aegis.tracking import names as N
 
 ARTIFACT_DIR = "report"
@@ -16,7 +18,7 @@ ARTIFACT_DIR = "report"
 def read_runs(experiments: Sequence[str], uri: str | None = None,
               ) -> tuple[list[JobRun], dict[str, JobTime], str]:
     """(job runs with episodes, run id -> its times, the store's uri). A missing store, an
-    unknown experiment or one without job runs is a one-line DataError (aegis.tables)."""
+    unknown experiment or one without job runs is a one-line DataError (aegis.tables.read)."""
     client, uri = read_store(uri)
     runs, times = [], {}
     for name in dict.fromkeys(experiments):
@@ -35,11 +37,12 @@ def log_on_parents(runs: Sequence[JobRun], experiments: Sequence[str], markdown:
     """Log the markdown and `assets` (under report/<assets folder>/) on the latest parent run of
     every sweep the runs come from; the parents' ids (none when the runs have no parent)."""
     from aegis.curves import pick_parent
-    from aegis.tables import find_experiment, search_all_runs
+    from aegis.tracking.runs import search as search_all_runs
+    from aegis.tracking.store import require_experiment
     from aegis.tracking.tracker import with_lock_retries
 
     client, uri = read_store(uri)
-    ids = [e.experiment_id for e in (find_experiment(client, n, uri) for n in experiments)]
+    ids = [e.experiment_id for e in (require_experiment(client, n, uri) for n in experiments)]
     parents = search_all_runs(client, ids, N.tag_is(N.KIND, N.Kind.SWEEP))
     chosen = []
     for sweep in sorted({r.tags.get(N.SWEEP, "") for r in runs}):

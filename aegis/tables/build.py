@@ -1,37 +1,25 @@
-"""The paper's Tables 4 and 5 (and Table 1's AEGIS/IDQL-Sauté rows) from a sweep's MLflow runs,
-and the same layout by `uniform_weights` for the uniform-weight control (no paper counterpart).
-
-Three pure steps, testable without MLflow:
-    runs (JobRun) --build_table--> ResultTable (cells) --render_md / render_latex / render_csv--> text
-and one reader, `read_job_runs`, the only part that talks to MLflow.
+"""Runs to cells: `build_table` makes a ResultTable of JobRuns (pure, no MLflow, no text).
 
 A cell is FR and CRR at the initial budget delta_0 (paper §5.1), as mean ± sample std over seeds
 with the seed count and, when asked (`bootstrap`), a percentile-bootstrap interval of the mean that
 resamples seeds and, where every counted run's eval.csv is at hand, each seed's evaluation
 episodes too (`aegis.intervals`); otherwise it resamples the seeds' values only, and the cell says
-which. The average row has no interval. Only FINISHED runs count. Anything that is not a number
-is a named gap: `—` (no FINISHED run, listed in the notes with what there is instead) or `n/f`
-(CRR when no evaluation episode was feasible, as the paper leaves its cell empty).
+which. The average row has no interval. Only FINISHED runs count.
 """
 
 from __future__ import annotations
 
-import csv
-import io
 import math
 import statistics
 from collections import defaultdict
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
-from pathlib import Path
 
 from aegis.episodes import Episodes
 from aegis.errors import ConfigError, DataError
 from aegis.intervals import Bootstrap, Interval, Sample, interval
 from aegis.tracking import names as N
-from aegis.tracking import runs as R
-from aegis.tracking.names import RunStatus, metric_key  # noqa: F401  (metric_key: for curves)
-from aegis.tracking.store import check_store, read_store, require_experiment  # noqa: F401
+from aegis.tracking.names import RunStatus, metric_key
 
 BY_CHOICES = ("alpha", "penalty", "method", "uniform_weights")
 DEFAULT_BUDGET = 2.0
@@ -137,7 +125,6 @@ class ResultTable:
     title: str = ""
 
 
-# ---- runs -> cells ------------------------------------------------------------------------------
 
 def canonical_number(text: str) -> str:
     """'0.90' and '0.9' are one column, '8.0' and '8' too (shortest round-trip form)."""
@@ -190,7 +177,7 @@ def build_table(runs: Iterable[JobRun], by: str, budget: float = DEFAULT_BUDGET,
     finished = [r for r in runs if r.status == FINISHED]
     if finished and not any(fr_key in r.metrics for r in finished):
         logged = sorted({k.rsplit("/", 1)[1] for r in finished for k in r.metrics
-                         if k.startswith(f"{N.EVAL_PREFIX}fr/")}, key=_number_or_text)
+                         if k.startswith(f"{N.EVAL_PREFIX}fr/")}, key=number_or_text)
         raise DataError(f"no FINISHED job run logged {fr_key}; budgets logged: "
                         f"{', '.join(logged) or 'none'} (pick one with --budget)")
 
@@ -198,7 +185,7 @@ def build_table(runs: Iterable[JobRun], by: str, budget: float = DEFAULT_BUDGET,
     paper = _paper_values(paper_rows or (), paper_table, by)
     tasks = tuple(sorted({r.task for r in runs}, key=_task_order(paper_rows or ())))
     levels = tuple(sorted({r.level(by) for r in runs}, key=_level_order(by)))
-    seeds = sorted({r.seed for r in runs}, key=_number_or_text)
+    seeds = sorted({r.seed for r in runs}, key=number_or_text)
 
     by_job: dict[tuple[str, str, str], list[JobRun]] = defaultdict(list)
     for r in runs:
@@ -231,7 +218,7 @@ def build_table(runs: Iterable[JobRun], by: str, budget: float = DEFAULT_BUDGET,
                             + ", ".join(infeasible))
             if gaps:
                 notes.append(f"{where}: " + "; ".join(gaps))
-            pooled = _varying_params(counted, exclude=("seed", by))
+            pooled = varying_params(counted, exclude=("seed", by))
             if pooled:
                 warnings.append(f"{where} pools runs whose params differ: {pooled} "
                                 "(narrow with --where KEY=VALUE)")
@@ -328,7 +315,7 @@ def _average(tasks, level, cells, with_paper: bool) -> AverageCell:
                        tuple(t for t, _ in fr), tuple(t for t, _ in crr), paper_fr, paper_crr)
 
 
-def _varying_params(runs: Sequence[JobRun], exclude: Sequence[str]) -> str:
+def varying_params(runs: Sequence[JobRun], exclude: Sequence[str]) -> str:
     keys = sorted({k for r in runs for k in r.params} - set(exclude))
     varying = []
     for k in keys:
@@ -363,274 +350,11 @@ def _level_order(by: str):
     if by == "method":
         known = list(PAPER_METHOD)[::-1]  # the paper's column order: IDQL-Saute, AEGIS
         return lambda m: (known.index(m) if m in known else len(known), m)
-    return _number_or_text
+    return number_or_text
 
 
-def _number_or_text(text: str):
+def number_or_text(text: str):
     try:
         return (0, float(text), "")
     except ValueError:
         return (1, 0.0, text)
-
-
-# ---- cells -> text ------------------------------------------------------------------------------
-
-def format_stat(stat: Stat | None, gap: str = GAP, ci: Interval | None = None) -> str:
-    """`0.97 ± 0.02 (3)`; a single seed has no std: `0.97 (1)`; an interval joins the seed
-    count: `0.97 ± 0.02 (3; 0.93–1.00)`."""
-    if stat is None:
-        return gap
-    count = f"{stat.n}" if ci is None else f"{stat.n}; {format_interval(ci)}"
-    if stat.std is None:
-        return f"{stat.mean:.2f} ({count})"
-    return f"{stat.mean:.2f} ± {stat.std:.2f} ({count})"
-
-
-def format_interval(ci: Interval) -> str:
-    return f"{ci.low:.2f}–{ci.high:.2f}"
-
-
-def cell_texts(table: ResultTable, task: str, level: str) -> tuple[str, str]:
-    """The FR and CRR text of one cell, with the paper's value in brackets when asked."""
-    cell = table.cells[(task, level)]
-    fr = format_stat(cell.fr, ci=cell.fr_interval)
-    crr = format_stat(cell.crr, _crr_gap(cell), cell.crr_interval)
-    if table.paper:
-        fr += f" [{_paper_text(cell.paper_fr, cell.paper_has_row, 'fr')}]"
-        crr += f" [{_paper_text(cell.paper_crr, cell.paper_has_row, 'crr')}]"
-    return fr, crr
-
-
-def _crr_gap(cell: Cell) -> str:
-    """n/f when every counted seed had no feasible episode, else — (no FINISHED run)."""
-    return NO_FEASIBLE if cell.crr is None and cell.crr_infeasible else GAP
-
-
-def average_texts(table: ResultTable, level: str) -> tuple[str, str]:
-    avg = table.average[level]
-    out = []
-    for value, tasks, paper in ((avg.fr, avg.fr_tasks, avg.paper_fr),
-                                (avg.crr, avg.crr_tasks, avg.paper_crr)):
-        text = GAP if value is None else f"{value:.2f} ({len(tasks)} task{'s' * (len(tasks) != 1)})"
-        if table.paper:
-            text += f" [{GAP if paper is None else f'{paper:.2f}'}]"
-        out.append(text)
-    return out[0], out[1]
-
-
-def _paper_text(value: float | None, has_row: bool, kind: str) -> str:
-    if value is not None:
-        return f"{value:.2f}"
-    return NO_FEASIBLE if has_row and kind == "crr" else GAP
-
-
-def legend(table: ResultTable) -> list[str]:
-    lines = [f"FR and CRR at delta_0 = {table.budget!r}: mean ± sample std over seeds "
-             f"(seed count); only FINISHED runs count. {GAP} = no FINISHED run, "
-             f"{NO_FEASIBLE} = no feasible evaluation episode."]
-    over = sorted({c.interval_over for c in table.cells.values() if c.interval_over})
-    if over:
-        lines.append("lo–hi after the seed count: a percentile-bootstrap interval of the mean, "
-                     + _interval_note(table, over) + " (aegis.intervals).")
-    if table.paper:
-        lines.append(f"[x] = the paper's value ({PAPER_TABLE_NAME[table.paper]}; its average row is "
-                     "the paper's values averaged over the same tasks as ours).")
-    lines.append(_average_note(table))
-    return lines
-
-
-def _interval_note(table: ResultTable, over: Sequence[str]) -> str:
-    if len(over) == 1:
-        return f"resampling {over[0]}"
-    seeds_only = [f"{t} {level_label(table.by, lv)}" for (t, lv), c in table.cells.items()
-                  if c.interval_over == OVER_SEEDS]
-    return (f"resampling {OVER_EPISODES}, except {', '.join(seeds_only)} ({OVER_SEEDS} only: "
-            "a run there lacks its eval.csv or disagrees with it)")
-
-
-def _average_note(table: ResultTable) -> str:
-    """Which tasks entered the average row: all of them, except where a column says otherwise."""
-    sets = {(level, kind): tasks for level, avg in table.average.items()
-            for kind, tasks in (("FR", avg.fr_tasks), ("CRR", avg.crr_tasks))}
-    text = f"{AVERAGE}: mean over tasks of the per-task means, over {', '.join(table.tasks)}"
-    exceptions = [f"{level_label(table.by, level)} {kind}: {', '.join(tasks) or 'no task'}"
-                  for (level, kind), tasks in sets.items() if tasks != table.tasks]
-    if exceptions:
-        text += " (except " + "; ".join(exceptions) + " only)"
-    return text + "."
-
-
-def render_md(table: ResultTable) -> str:
-    header = ["Task"] + [f"{level_label(table.by, lv)} {m}" for lv in table.levels
-                         for m in ("FR", "CRR")]
-    rows = [[t] + [x for lv in table.levels for x in cell_texts(table, t, lv)] for t in table.tasks]
-    rows.append([AVERAGE] + [x for lv in table.levels for x in average_texts(table, lv)])
-    out = []
-    if table.title:
-        out += [table.title, ""]
-    out += markdown_table(header, rows)
-    out += [""] + legend(table)
-    out += _notes_block(table, prefix="- ")
-    return "\n".join(out) + "\n"
-
-
-def markdown_table(header: Sequence[str], rows: Sequence[Sequence[str]]) -> list[str]:
-    """A markdown table's lines, each column padded to its widest cell."""
-    widths = [max(len(r[i]) for r in [header, *rows]) for i in range(len(header))]
-
-    def line(cells):
-        return "| " + " | ".join(c.ljust(w) for c, w in zip(cells, widths)) + " |"
-
-    return [line(header), "|" + "|".join("-" * (w + 2) for w in widths) + "|", *map(line, rows)]
-
-
-def render_latex(table: ResultTable) -> str:
-    n = len(table.levels)
-    out = [r"\begin{tabular}{l" + " cc" * n + "}", r"\toprule"]
-    out.append("Task & " + " & ".join(
-        rf"\multicolumn{{2}}{{c}}{{{level_label(table.by, lv, latex=True)}}}"
-        for lv in table.levels) + r" \\")
-    out.append(" ".join(rf"\cmidrule(lr){{{2 + 2 * i}-{3 + 2 * i}}}" for i in range(n)))
-    out.append(" & " + " & ".join(["FR", "CRR"] * n) + r" \\")
-    out.append(r"\midrule")
-    for t in table.tasks:
-        cells = [x for lv in table.levels for x in cell_texts(table, t, lv)]
-        out.append(" & ".join([_tex(t)] + [_tex(c) for c in cells]) + r" \\")
-    out.append(r"\midrule")
-    cells = [x for lv in table.levels for x in average_texts(table, lv)]
-    out.append(" & ".join([AVERAGE] + [_tex(c) for c in cells]) + r" \\")
-    out += [r"\bottomrule", r"\end{tabular}"]
-    # The gaps are named in comments so the source that goes into a paper keeps them.
-    comments = ([table.title] if table.title else []) + legend(table) + _notes_block(table, "")
-    out += ["% " + c for c in comments if c]
-    return "\n".join(out) + "\n"
-
-
-def render_csv(table: ResultTable) -> str:
-    """Long format, one row per (task, level, metric): task, <by>, metric, mean, std, n, low, high,
-    interval, gap[, paper]. `low` and `high` bound the interval ('' without one) and `interval`
-    says what it resampled; `gap` is '' for a number, 'missing' for no FINISHED run, 'n/f' for no
-    feasible episode; the average rows have task 'Average' and n = the number of tasks."""
-    buf = io.StringIO()
-    w = csv.writer(buf, lineterminator="\n")
-    w.writerow(["task", table.by, "metric", "mean", "std", "n", "low", "high", "interval", "gap"]
-               + (["paper"] if table.paper else []))
-    for t in table.tasks:
-        for lv in table.levels:
-            cell = table.cells[(t, lv)]
-            for metric, stat, ci, paper in (("FR", cell.fr, cell.fr_interval, cell.paper_fr),
-                                            ("CRR", cell.crr, cell.crr_interval, cell.paper_crr)):
-                gap = "" if stat is not None else (
-                    NO_FEASIBLE if metric == "CRR" and _crr_gap(cell) == NO_FEASIBLE else "missing")
-                ci = ci if stat is not None else None
-                row = [t, lv, metric, _num(stat and stat.mean), _num(stat and stat.std),
-                       stat.n if stat else 0, _num(ci and ci.low), _num(ci and ci.high),
-                       cell.interval_over if ci else "", gap]
-                if table.paper:
-                    row.append(_paper_text(paper, cell.paper_has_row, metric.lower())
-                               if paper is None else _num(paper))
-                w.writerow(row)
-    for lv in table.levels:
-        avg = table.average[lv]
-        for metric, value, tasks, paper in (("FR", avg.fr, avg.fr_tasks, avg.paper_fr),
-                                            ("CRR", avg.crr, avg.crr_tasks, avg.paper_crr)):
-            row = [AVERAGE, lv, metric, _num(value), "", len(tasks), "", "", "",
-                   "" if value is not None else "missing"]
-            if table.paper:
-                row.append(_num(paper) if paper is not None else GAP)
-            w.writerow(row)
-    return buf.getvalue()
-
-
-def notes_text(table: ResultTable) -> str:
-    """The legend, gaps and warnings, for stderr when stdout carries CSV."""
-    return "\n".join(legend(table) + _notes_block(table, "- ")) + "\n"
-
-
-def _notes_block(table: ResultTable, prefix: str) -> list[str]:
-    out = []
-    if table.notes:
-        out += ["", "Gaps (the jobs expected are every task x level x seed seen in the runs):"]
-        out += [prefix + n for n in table.notes]
-    if table.warnings:
-        out += ["", "Warnings:"] + [prefix + w for w in table.warnings]
-    return out
-
-
-def _num(x: float | None) -> str:
-    return "" if x is None else repr(float(x))
-
-
-_TEX = {"±": r"$\pm$", "—": "--", "–": "--", "&": r"\&", "%": r"\%", "_": r"\_", "#": r"\#"}
-
-
-def _tex(text: str) -> str:
-    return "".join(_TEX.get(ch, ch) for ch in text)
-
-
-RENDERERS = {"md": render_md, "latex": render_latex, "csv": render_csv}
-
-
-# ---- MLflow ------------------------------------------------------------------------------------
-# Runs are read through aegis.tracking (its store, its names). `curves` and the UI import
-# open_client, check_store, find_experiment and search_all_runs from here.
-
-open_client = read_store
-find_experiment = require_experiment
-search_all_runs = R.search
-
-
-def _quote(value: str, what: str) -> str:
-    if "'" in value:
-        raise ConfigError(f"{what} must not contain a quote, got {value!r}")
-    return f"'{value}'"
-
-
-def search_job_runs(client, uri: str, experiment: str, sweep: str = "") -> list:
-    """The MLflow runs tagged aegis.kind=job of an experiment, optionally of one sweep; none is a
-    DataError naming the experiment (and the sweeps there)."""
-    exp = require_experiment(client, experiment, uri)
-    if sweep:
-        _quote(sweep, "--sweep")
-    runs = R.job_runs(client, exp.experiment_id, sweep)
-    if not runs:
-        if sweep:
-            raise DataError(f"experiment '{experiment}' has no job runs of sweep '{sweep}'; "
-                            f"sweeps there: {', '.join(R.sweep_names(client, exp.experiment_id)) or 'none'}")
-        raise DataError(f"experiment '{experiment}' has no job runs (runs tagged {N.KIND}={N.Kind.JOB})")
-    return runs
-
-
-def job_run(run, episodes: Episodes | None = None) -> JobRun:
-    """A JobRun of an MLflow run, with each metric's latest value."""
-    return JobRun(run.info.run_id, run.info.run_name or run.info.run_id, run.info.status,
-                  run.info.start_time or 0, dict(run.data.params), dict(run.data.tags),
-                  dict(run.data.metrics), episodes)
-
-
-def read_episodes(client, run) -> Episodes | None:
-    """The run's eval.csv artifact, or None where it has none (a toy task, a run that ended
-    before its artifacts, an artifact store out of reach)."""
-    import tempfile
-
-    from mlflow.exceptions import MlflowException
-
-    from aegis.episodes import EVAL_CSV, parse_eval_csv
-
-    with tempfile.TemporaryDirectory() as tmp:
-        try:
-            path = client.download_artifacts(run.info.run_id, EVAL_CSV, tmp)
-        except (MlflowException, OSError):
-            return None
-        text = Path(path).read_text()
-    return parse_eval_csv(text, f"{EVAL_CSV} of run {run.info.run_name or run.info.run_id}")
-
-
-def read_job_runs(experiment: str, sweep: str = "", uri: str | None = None,
-                  episodes: bool = False) -> list[JobRun]:
-    """The job runs (tag aegis.kind=job) of an experiment, optionally of one sweep; with
-    `episodes`, each FINISHED run's final evaluation episodes too (for the intervals)."""
-    client, uri = read_store(uri)
-    runs = search_job_runs(client, uri, experiment, sweep)
-    return [job_run(r, read_episodes(client, r) if episodes and r.info.status == FINISHED else None)
-            for r in runs]
