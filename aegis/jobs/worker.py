@@ -2,9 +2,10 @@
 output into the job's log, death with its parent, one worker per job directory, and the result
 file it leaves as its value (`result.json`, carrying the attempt's token).
 
-A worker module (`aegis.sweep.worker` for sweep jobs, `aegis.study.trial` for trials) runs as
-`python -m <module> JOB_DIR/job.json` (local backend) or through its `run_redirected` (Slurm).
-This module imports nothing heavy, so a worker can limit threads before torch is imported.
+A worker module (`aegis.sweep.worker` for sweep jobs, `aegis.study.trial_worker` for trials)
+runs as `python -m <module> JOB_DIR/job.json` (local backend) or through its `run_redirected`
+(Slurm); both entry points are a `WorkerEntry`'s. This module imports nothing heavy, so a worker
+can limit threads before torch is imported.
 """
 
 from __future__ import annotations
@@ -13,7 +14,8 @@ import json
 import os
 import sys
 from pathlib import Path
-from typing import Any
+from dataclasses import dataclass
+from typing import Any, Callable
 
 THREAD_VARS = ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS")
 PARENT_ENV = "AEGIS_PARENT_PID"
@@ -114,3 +116,54 @@ def run_as_main(main) -> None:
         traceback.print_exc()
         status = 1
     exit_now(status)
+
+
+@dataclass(frozen=True)
+class WorkerEntry:
+    """A worker module's two entry points around `run(spec_path, started) -> result`: `main`
+    (`python -m <module> JOB_DIR/job.json`) and `run_redirected` (submitit). `read(spec_path)`
+    gives the spec (its key, attempt, token and threads go into the log's first line)."""
+
+    name: str
+    """'aegis worker', 'aegis trial worker': how the log's lines begin."""
+    module: str
+    read: Callable[[Path], Any]
+    run: Callable[[Path, float], dict[str, Any]]
+
+    def announce(self, spec_path: Path, where: str = "") -> None:
+        from aegis.jobs.events import announce
+
+        spec = self.read(spec_path)
+        announce(spec_path.parent / "events.jsonl")
+        print(f"{self.name} pid {os.getpid()}{' ' + where if where else ''}: job {spec.key}, "
+              f"attempt {spec.attempt}, run {spec.token}, threads {spec.threads or 'default'}",
+              flush=True)
+
+    def run_redirected(self, spec_path: str) -> dict[str, Any]:
+        """Entry point for submitit (Slurm): output goes to the job's job.log like a local worker's."""
+        import time
+
+        from aegis.logs import log_to_stderr
+
+        started = time.perf_counter()
+        redirect_output(Path(spec_path).parent / "job.log")
+        log_to_stderr()
+        self.announce(Path(spec_path), "(submitit)")
+        return self.run(Path(spec_path), started)
+
+    def main(self, argv: list[str] | None = None) -> int:
+        import time
+
+        from aegis.logs import log_to_stderr
+
+        started = time.perf_counter()
+        argv = sys.argv[1:] if argv is None else argv
+        if len(argv) != 1:
+            print(f"usage: python -m {self.module} JOB_DIR/job.json", file=sys.stderr)
+            return 2
+        start_worker_process()
+        log_to_stderr()
+        self.announce(Path(argv[0]))
+        result = self.run(Path(argv[0]), started)
+        print(f"{self.name}: done in {result['worker_seconds']:.1f} s", flush=True)
+        return 0

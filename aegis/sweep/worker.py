@@ -9,16 +9,12 @@ a log. This module imports nothing heavy at import time, so a Slurm worker can s
 from __future__ import annotations
 
 import json
-import os
-import sys
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
-from aegis.jobs.worker import (limit_threads, lock_job_dir, redirect_output, run_as_main,
-                               start_worker_process, write_result)
-from aegis.logs import log_to_stderr
+from aegis.jobs.worker import WorkerEntry, limit_threads, lock_job_dir, run_as_main, write_result
 
 
 @dataclass(frozen=True)
@@ -72,37 +68,9 @@ def run_spec(spec_path: Path, started: float | None = None) -> dict[str, Any]:
     return result
 
 
-def run_redirected(spec_path: str) -> dict[str, Any]:
-    """Entry point for submitit (Slurm): output goes to the job's job.log like a local worker's."""
-    started = time.perf_counter()
-    redirect_output(Path(spec_path).parent / "job.log")
-    log_to_stderr()
-    _announce(Path(spec_path), "(submitit)")
-    return run_spec(Path(spec_path), started)
-
-
-def _announce(spec_path: Path, where: str = "") -> None:
-    from aegis.jobs.events import announce
-
-    spec = JobSpec.read(spec_path)
-    announce(spec_path.parent / "events.jsonl")
-    print(f"aegis worker pid {os.getpid()}{' ' + where if where else ''}: job {spec.key}, "
-          f"attempt {spec.attempt}, run {spec.token}, threads {spec.threads or 'default'}",
-          flush=True)
-
-
-def main(argv: list[str] | None = None) -> int:
-    started = time.perf_counter()
-    argv = sys.argv[1:] if argv is None else argv
-    if len(argv) != 1:
-        print("usage: python -m aegis.sweep.worker JOB_DIR/job.json", file=sys.stderr)
-        return 2
-    start_worker_process()
-    log_to_stderr()
-    _announce(Path(argv[0]))
-    result = run_spec(Path(argv[0]), started)
-    print(f"aegis worker: done in {result['worker_seconds']:.1f} s", flush=True)
-    return 0
+ENTRY = WorkerEntry("aegis worker", "aegis.sweep.worker", JobSpec.read, run_spec)
+run_redirected = ENTRY.run_redirected
+main = ENTRY.main
 
 
 if __name__ == "__main__":
