@@ -28,7 +28,7 @@ import enum
 import signal
 import time
 from dataclasses import dataclass, field
-from typing import Any, Protocol
+from typing import Any, Callable, Protocol
 
 from aegis.errors import ConfigError
 from aegis.jobs.backend import Backend, JobState, WorkItem
@@ -222,6 +222,28 @@ class Scheduler:
         for attempt in list(self.active):
             with contextlib.suppress(*(() if ok else (Exception,))):
                 self._finish(attempt, Ending.STOPPED, why)
+
+
+def quiet_unless(ok: bool):
+    """Where the loop failed, errors while closing up are swallowed: the loop's own propagates."""
+    return contextlib.suppress(*(() if ok else (Exception,)))
+
+
+def drive(backend: Backend, driver: Driver, options: SchedulerOptions, display,
+          finish: Callable[[bool, int | None], None]) -> int | None:
+    """Run `driver`'s work on a Scheduler under `display` (a context manager), then always
+    `finish(ok, signal)` (ok: the loop ended without raising). Returns the signal that stopped
+    it, if one did."""
+    scheduler = Scheduler(backend, driver, options)
+    ok = False
+    try:
+        with display:
+            scheduler.run()
+        ok = True
+    finally:
+        with quiet_unless(ok):
+            finish(ok, scheduler.signal)
+    return scheduler.signal
 
 
 def check_limits(**given: float | None) -> None:

@@ -18,7 +18,6 @@ One start:
 
 from __future__ import annotations
 
-import contextlib
 import signal
 import sys
 import time
@@ -31,7 +30,7 @@ from aegis.jobs.backend import Backend
 from aegis.jobs.display import ProgressDisplay
 from aegis.jobs.guards import exclusive_dir
 from aegis.jobs.liveness import Owner, ProcessIdentity, owner_state
-from aegis.jobs.scheduler import Scheduler, SchedulerOptions, check_limits, exit_code
+from aegis.jobs.scheduler import SchedulerOptions, check_limits, drive, exit_code, quiet_unless
 from aegis.study.objective import RUN_ATTR, RUNNER_ATTR, STUDY_TAG, WORKER_ATTR
 from aegis.study.studyfile import Study
 from aegis.study.trials import StudyTrials, TrialPlace, end_orphaned_run
@@ -256,24 +255,21 @@ def run_study(study: Study, opts: StudyOptions, backend: Backend | None = None,
                            opts.threads, opts.device)
         display = ProgressDisplay(study.name, opts.trials, live, console)
         trials = StudyTrials(study, place, optuna_study, storage, client, display)
-        scheduler = Scheduler(backend, trials, SchedulerOptions(
-            opts.workers, opts.retries, opts.timeout, opts.poll_seconds, parent="the runner"))
-        ok = False
-        try:
-            with display:
-                scheduler.run()
-            ok = True
-        finally:
-            report.signal, report.worker_errors = scheduler.signal, trials.errors
-            with contextlib.suppress(*(() if ok else (Exception,))):
-                trials.close("interrupted by signal " + signal.Signals(scheduler.signal).name
-                             if scheduler.signal else "the runner failed")
+
+        def finish(ok: bool, sig: int | None) -> None:
+            report.signal, report.worker_errors = sig, trials.errors
+            with quiet_unless(ok):
+                trials.close("interrupted by signal " + signal.Signals(sig).name
+                             if sig else "the runner failed")
             report.done, _, report.failed = counts(optuna_study)
             status = (R.FINISHED if report.done >= opts.trials else
-                      R.KILLED if report.signal is not None or not ok else R.FAILED)
-            with contextlib.suppress(*(() if ok else (Exception,))):
-                _parent_summary(client, parent_id, optuna_study, study)
-                R.end_run(client, parent_id, status)
+                      R.KILLED if sig is not None or not ok else R.FAILED)
+            _parent_summary(client, parent_id, optuna_study, study)
+            R.end_run(client, parent_id, status)
+
+        drive(backend, trials, SchedulerOptions(opts.workers, opts.retries, opts.timeout,
+                                                opts.poll_seconds, parent="the runner"),
+              display, finish)
         report.seconds = time.monotonic() - started
         return report
 

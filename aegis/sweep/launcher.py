@@ -18,7 +18,6 @@ job's attempts are in MLflow.
 from __future__ import annotations
 
 import collections
-import contextlib
 import enum
 import sys
 import time
@@ -33,7 +32,7 @@ from aegis.jobs.display import ProgressDisplay, eta_seconds
 from aegis.jobs.guards import exclusive_dir
 from aegis.jobs.liveness import Owner, ProcessIdentity, owner_state
 from aegis.jobs.logtail import failure_note
-from aegis.jobs.scheduler import (Attempt, End, Ending, Scheduler, SchedulerOptions, check_limits,
+from aegis.jobs.scheduler import (Attempt, End, Ending, SchedulerOptions, check_limits, drive,
                                   exit_code)
 from aegis.sweep.sweepfile import Job, Sweep, select
 from aegis.sweep.worker import JobSpec
@@ -215,24 +214,19 @@ def _launch(todo: Sequence[Job], sweep: Sweep, opts: LaunchOptions, backend: Bac
     """Run `todo` on the scheduler, recording each job's outcome; ends the parent run. Returns
     the signal that stopped it, if one did."""
     jobs = _SweepJobs(todo, sweep, opts, client, place, outcomes, display)
-    scheduler = Scheduler(backend, jobs, SchedulerOptions(
-        opts.workers, opts.retries, opts.timeout, opts.poll_seconds, parent="the launcher"))
-    ok = False
-    try:
-        with display:
-            scheduler.run()
-        ok = True
-    finally:
+
+    def finish(ok: bool, signal: int | None) -> None:
         for job in todo:
             outcomes.setdefault(job.key, JobOutcome(job, Outcome.KILLED, error="not started"))
-        ran = {job.key for job in todo}
-        status = (R.KILLED if scheduler.signal is not None or not ok else
-                  R.FAILED if any(outcomes[k].outcome != Outcome.FINISHED for k in ran)
+        status = (R.KILLED if signal is not None or not ok else
+                  R.FAILED if any(outcomes[j.key].outcome != Outcome.FINISHED for j in todo)
                   else R.FINISHED)
-        with contextlib.suppress(*(() if ok else (Exception,))):
-            jobs.parent_summary()
-            R.end_run(client, place.parent_run_id, status)
-    return scheduler.signal
+        jobs.parent_summary()
+        R.end_run(client, place.parent_run_id, status)
+
+    return drive(backend, jobs, SchedulerOptions(opts.workers, opts.retries, opts.timeout,
+                                                 opts.poll_seconds, parent="the launcher"),
+                 display, finish)
 
 
 def job_dir_of(out: Path, job: Job) -> Path:
