@@ -1,7 +1,7 @@
 """`aegis report`: the reproduction report (tables beside the paper's, figures, a verdict per
 claim, the compute used) from an MLflow store, or again from the CSVs it wrote.
 
-    store --store.read_runs--> JobRun, JobTime --sources.build_sources--> Sources (CSV texts)
+    store --store.read_runs--> JobRun, JobRow --sources.build_sources--> Sources (CSV texts)
     Sources --data.parse--> ReportData --claims.judge / render.render_md / figures.draw--> md, PNG
 
 The markdown and figures are made from the parsed CSVs on both paths, so `--from-csv` rebuilds

@@ -10,7 +10,8 @@ from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 
 from aegis.errors import DataError
-from aegis.report.sources import EPISODES, FIGURE1, JOBS, META, NOTES, TABLES, Sources
+from aegis.report.sources import (EPISODES, FIGURE1, JOBS, META, NOTES, TABLES, JobRow, Sources,
+                                  threads_of)
 from aegis.tables.build import AVERAGE
 
 
@@ -81,25 +82,6 @@ class EpisodeRow:
 
 
 @dataclass(frozen=True)
-class JobRow:
-    run: str
-    experiment: str
-    sweep: str
-    task: str
-    status: str
-    start_ms: int
-    end_ms: int | None
-    host: str
-    threads: int | None
-    """None where not recorded; 0 is torch's default (all cores)."""
-
-    @property
-    def cores(self) -> int:
-        """Cores its hours count for: its thread count, else one."""
-        return self.threads if self.threads else 1
-
-
-@dataclass(frozen=True)
 class Note:
     section: str
     """table4, table5, table1 or figure1."""
@@ -157,7 +139,7 @@ def parse(sources: Sources) -> ReportData:
     jobs = tuple(_parsed(JOBS, lambda r=r: JobRow(
         r["run"], r["experiment"], r["sweep"], r["task"], r["status"], int(r["start_ms"]),
         int(r["end_ms"]) if r["end_ms"] else None, r["host"],
-        int(r["threads"]) if r["threads"] else None))
+        threads_of(r["threads"])))
         for r in _rows(sources, JOBS, ("run", "experiment", "sweep", "task", "status",
                                         "start_ms", "end_ms", "host", "threads")))
     notes = tuple(Note(r["section"], r["kind"], r["text"])

@@ -64,8 +64,9 @@ TABLES = (
 
 
 @dataclass(frozen=True)
-class JobTime:
-    """When and where one job run ran (MLflow's run times, ms since the epoch)."""
+class JobRow:
+    """When and where one job run ran (MLflow's run times, ms since the epoch): read from the
+    store (`store.read_runs`), written to jobs.csv, and parsed back from it (`data.parse`)."""
 
     run: str
     experiment: str
@@ -76,8 +77,18 @@ class JobTime:
     end_ms: int | None
     """None while RUNNING."""
     host: str
-    threads: str = ""
-    """The tag aegis.threads ('' where the launcher did not record it)."""
+    threads: int | None = None
+    """The tag aegis.threads; None where not recorded; 0 is torch's default (all cores)."""
+
+    @property
+    def cores(self) -> int:
+        """Cores its hours count for: its thread count, else one."""
+        return self.threads if self.threads else 1
+
+
+def threads_of(text: str) -> int | None:
+    """The aegis.threads tag (or jobs.csv cell) as a count; None where it holds none."""
+    return int(text) if text.strip().isdigit() else None
 
 
 @dataclass(frozen=True)
@@ -90,7 +101,7 @@ class Sources:
         return self.files.get(name)
 
 
-def build_sources(runs: Sequence[JobRun], jobs: Sequence[JobTime], meta: Mapping[str, str],
+def build_sources(runs: Sequence[JobRun], jobs: Sequence[JobRow], meta: Mapping[str, str],
                   budget: float, bootstrap: Bootstrap,
                   paper_rows: Sequence[Mapping[str, str]]) -> Sources:
     """The report's CSVs from job runs (with their episodes where read) and their times."""
@@ -120,7 +131,8 @@ def build_sources(runs: Sequence[JobRun], jobs: Sequence[JobTime], meta: Mapping
     files[JOBS] = _rows_csv(["run", "experiment", "sweep", "task", "status", "start_ms",
                              "end_ms", "host", "threads"],
                             [(j.run, j.experiment, j.sweep, j.task, j.status, j.start_ms,
-                              "" if j.end_ms is None else j.end_ms, j.host, j.threads)
+                              "" if j.end_ms is None else j.end_ms, j.host,
+                              "" if j.threads is None else j.threads)
                              for j in jobs])
     return Sources(files)
 

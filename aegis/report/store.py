@@ -6,7 +6,7 @@ from __future__ import annotations
 from collections.abc import Sequence
 from pathlib import Path
 
-from aegis.report.sources import JobTime
+from aegis.report.sources import JobRow, threads_of
 from aegis.tables.build import FINISHED, JobRun
 from aegis.tables.read import job_run, read_episodes, search_job_runs
 from aegis.tracking.store import read_store
@@ -16,7 +16,7 @@ ARTIFACT_DIR = "report"
 
 
 def read_runs(experiments: Sequence[str], uri: str | None = None,
-              ) -> tuple[list[JobRun], dict[str, JobTime], str]:
+              ) -> tuple[list[JobRun], dict[str, JobRow], str]:
     """(job runs with episodes, run id -> its times, the store's uri). A missing store, an
     unknown experiment or one without job runs is a one-line DataError (aegis.tables.read)."""
     client, uri = read_store(uri)
@@ -26,9 +26,10 @@ def read_runs(experiments: Sequence[str], uri: str | None = None,
             episodes = read_episodes(client, r) if r.info.status == FINISHED else None
             job = job_run(r, episodes)
             runs.append(job)
-            times[job.run_id] = JobTime(job.name, name, job.tags.get(N.SWEEP, ""), job.task,
-                                        job.status, r.info.start_time or 0, r.info.end_time,
-                                        job.tags.get(N.HOST, ""), job.tags.get(N.THREADS, ""))
+            times[job.run_id] = JobRow(job.name, name, job.tags.get(N.SWEEP, ""), job.task,
+                                       job.status, r.info.start_time or 0, r.info.end_time,
+                                       job.tags.get(N.HOST, ""),
+                                       threads_of(job.tags.get(N.THREADS, "")))
     return runs, times, uri
 
 
