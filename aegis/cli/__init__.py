@@ -1,7 +1,7 @@
 """The single `aegis` command. Each subcommand lives in its own module with a `register`.
 
 Heavy libraries (torch, mlflow, optuna) are imported inside the handlers, so `aegis --help`
-answers at once.
+answers at once. The top layer: it may import every package; none imports it.
 """
 
 from __future__ import annotations

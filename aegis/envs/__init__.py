@@ -1,4 +1,7 @@
-"""Evaluation environments: Gymnasium MuJoCo v5 tasks with Safety-Gymnasium's velocity costs."""
+"""Evaluation environments: Gymnasium MuJoCo v5 tasks with Safety-Gymnasium's velocity costs.
+
+A bottom-layer package: it imports only the helpers (`aegis.errors`).
+"""
 
 from aegis.envs.tasks import TASKS, TaskSpec, get_task, make_env
 

@@ -1,4 +1,8 @@
-"""Evaluation on the tasks' environments: FR, CRR and returns per initial budget (paper §5.1)."""
+"""Evaluation on the tasks' environments: FR, CRR and returns per initial budget (paper §5.1).
+
+A bottom-layer package: it may import `aegis.data`, `aegis.envs`, `aegis.learner.budget` and the
+helpers, nothing from `aegis.run` up.
+"""
 
 from aegis.evaluation.plots import plot_budgets
 from aegis.evaluation.policy import Policy

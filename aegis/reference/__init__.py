@@ -1,6 +1,7 @@
 """Public facts used as data: the paper's tables and hyperparameters, DSRL's velocity tasks.
 
-Copies of ../shared/reference/ (see README.md here), shipped as package data.
+Copies of ../shared/reference/ (see README.md here), shipped as package data. A helper: it
+imports no other aegis module.
 """
 
 from __future__ import annotations

@@ -5,5 +5,6 @@ claim, the compute used) from an MLflow store, or again from the CSVs it wrote.
     Sources --data.parse--> ReportData --claims.judge / render.render_md / figures.draw--> md, PNG
 
 The markdown and figures are made from the parsed CSVs on both paths, so `--from-csv` rebuilds
-the same text. Only `store` talks to MLflow.
+the same text. Only `store` talks to MLflow. A reader beside the applications: it may import
+`aegis.tables`, `aegis.curves`, `aegis.tracking` and below, never the sweep or study package.
 """

@@ -5,8 +5,8 @@ Two pure steps, testable without MLflow, and one reader:
     runs (JobRun) --build.build_table--> ResultTable --render.render_md / _latex / _csv--> text
     `read.read_job_runs`: a sweep's job runs, through `aegis.tracking`, the only MLflow part.
 
-It may import `aegis.tracking`, `aegis.episodes`, `aegis.intervals` and `aegis.errors`; the
-CLI, `aegis.report` and `aegis.curves` import it. The names below are re-exported for callers
+A reader beside the applications: it may import `aegis.tracking`, `aegis.episodes`, `aegis.intervals` and `aegis.errors`; the
+CLI, `aegis.report` and `aegis.curves` import it, never the sweep or study package. The names below are re-exported for callers
 that want one import.
 """
 
