@@ -14,7 +14,7 @@ import json
 import os
 import sys
 from pathlib import Path
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 from typing import Any, Callable
 
 THREAD_VARS = ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS")
@@ -116,6 +116,19 @@ def run_as_main(main) -> None:
         traceback.print_exc()
         status = 1
     exit_now(status)
+
+
+class SpecFile:
+    """A worker's spec (a dataclass) as its job.json: the parent writes it, the worker reads it."""
+
+    def write(self, path: Path) -> None:
+        from aegis.atomic import atomic_write
+
+        atomic_write(path, lambda tmp: tmp.write_text(json.dumps(asdict(self), indent=2)))
+
+    @classmethod
+    def read(cls, path: Path):
+        return cls(**json.loads(Path(path).read_text()))
 
 
 @dataclass(frozen=True)

@@ -11,17 +11,17 @@ neither optuna nor mlflow.
 
 from __future__ import annotations
 
-import json
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from aegis.jobs.worker import WorkerEntry, limit_threads, lock_job_dir, run_as_main, write_result
+from aegis.jobs.worker import (SpecFile, WorkerEntry, limit_threads, lock_job_dir, run_as_main,
+                               write_result)
 
 
 @dataclass(frozen=True)
-class TrialSpec:
+class TrialSpec(SpecFile):
     """What the runner tells a trial's worker (its job.json)."""
 
     key: str
@@ -37,15 +37,6 @@ class TrialSpec:
     attempt: int = 1
     threads: int = 1
     device: str = "auto"
-
-    def write(self, path: Path) -> None:
-        from aegis.atomic import atomic_write
-
-        atomic_write(path, lambda tmp: tmp.write_text(json.dumps(asdict(self), indent=2)))
-
-    @classmethod
-    def read(cls, path: Path) -> TrialSpec:
-        return cls(**json.loads(Path(path).read_text()))
 
 
 def run_trial(spec_path: Path, started: float | None = None) -> dict[str, Any]:

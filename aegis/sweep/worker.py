@@ -8,17 +8,17 @@ a log. This module imports nothing heavy at import time, so a Slurm worker can s
 
 from __future__ import annotations
 
-import json
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from aegis.jobs.worker import WorkerEntry, limit_threads, lock_job_dir, run_as_main, write_result
+from aegis.jobs.worker import (SpecFile, WorkerEntry, limit_threads, lock_job_dir, run_as_main,
+                               write_result)
 
 
 @dataclass(frozen=True)
-class JobSpec:
+class JobSpec(SpecFile):
     """What the launcher tells a worker (the job's `job.json`)."""
 
     key: str
@@ -28,15 +28,6 @@ class JobSpec:
     attempt: int = 1
     threads: int = 1
     device: str = "auto"
-
-    def write(self, path: Path) -> None:
-        from aegis.atomic import atomic_write
-
-        atomic_write(path, lambda tmp: tmp.write_text(json.dumps(asdict(self), indent=2)))
-
-    @classmethod
-    def read(cls, path: Path) -> JobSpec:
-        return cls(**json.loads(Path(path).read_text()))
 
 
 def run_spec(spec_path: Path, started: float | None = None) -> dict[str, Any]:
