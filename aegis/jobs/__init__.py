@@ -10,6 +10,7 @@
   parent holds (one parent per directory, signals).
 - `liveness`, `logtail`, `display`, `faults` (test-only fault injection).
 
-It may import `aegis.errors`, `aegis.learner.hooks`, `aegis.atomic` and `aegis.tomlcheck`, never
+It may import `aegis.errors`, `aegis.logs`, `aegis.learner.hooks`, `aegis.atomic` and
+`aegis.tomlcheck`, never
 mlflow, optuna, `aegis.tracking`, the sweep package or the study package.
 """

@@ -13,9 +13,12 @@ from __future__ import annotations
 import json
 import os
 import sys
+import time
 from pathlib import Path
 from dataclasses import asdict, dataclass
 from typing import Any, Callable
+
+from aegis.logs import log_to_stderr
 
 THREAD_VARS = ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS")
 PARENT_ENV = "AEGIS_PARENT_PID"
@@ -154,10 +157,6 @@ class WorkerEntry:
 
     def run_redirected(self, spec_path: str) -> dict[str, Any]:
         """Entry point for submitit (Slurm): output goes to the job's job.log like a local worker's."""
-        import time
-
-        from aegis.logs import log_to_stderr
-
         started = time.perf_counter()
         redirect_output(Path(spec_path).parent / "job.log")
         log_to_stderr()
@@ -165,10 +164,6 @@ class WorkerEntry:
         return self.run(Path(spec_path), started)
 
     def main(self, argv: list[str] | None = None) -> int:
-        import time
-
-        from aegis.logs import log_to_stderr
-
         started = time.perf_counter()
         argv = sys.argv[1:] if argv is None else argv
         if len(argv) != 1:
