@@ -11,6 +11,5 @@
 - `liveness`, `logtail`, `display`, `faults` (test-only fault injection).
 
 It may import `aegis.errors`, `aegis.logs`, `aegis.learner.hooks`, `aegis.atomic` and
-`aegis.tomlcheck`, never
-mlflow, optuna, `aegis.tracking`, the sweep package or the study package.
+`aegis.tomlcheck`, never mlflow, optuna, `aegis.tracking`, the sweep package or the study package.
 """
