@@ -3,6 +3,7 @@ module move (the learner into `aegis.learner`) leaves the ones on disk loadable.
 
 import io
 import pickletools
+import shutil
 import zipfile
 from pathlib import Path
 
@@ -13,7 +14,7 @@ from aegis.learner.trainer import Trainer, make_spec
 from conftest import synthetic_arrays
 
 OLD = Path(__file__).parent / "data" / "checkpoint-before-learner-package.pt"
-"""Written at 7446daf (the trainer still `aegis.trainer`): smoke preset, seed 3, 4 of 4 steps,
+"""Written by 7446daf's code (`git archive`; the trainer still `aegis.trainer`): smoke preset, seed 3, 4 of 4 steps,
 critic_hidden=8, actor_hidden=8, time_dim=4, critic_layers=2, actor_blocks=1."""
 
 
@@ -43,13 +44,16 @@ def pickled_globals(path: Path) -> set[str]:
     return found
 
 
-def test_a_checkpoint_written_before_the_learner_moved_resumes():
-    state = load_checkpoint(OLD)
+def test_a_checkpoint_written_before_the_learner_moved_resumes(tmp_path):
+    old = tmp_path / "checkpoint.pt"
+    shutil.copyfile(OLD, old)  # training on saves to it: keep the fixture as written
+    state = load_checkpoint(old)
     assert state["step"] == 4 and state["config"]["seed"] == 3
-    trainer = Trainer.resume(OLD, _data(), cfg=_cfg(6))
+    trainer = Trainer.resume(old, _data(), cfg=_cfg(6))
     assert trainer.step == 4
     trainer.run()
-    assert trainer.step == 6
+    assert trainer.step == 6 and load_checkpoint(old)["step"] == 6
+    assert load_checkpoint(OLD)["step"] == 4
 
 
 def test_a_checkpoint_names_no_aegis_module(tmp_path):
