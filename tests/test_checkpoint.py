@@ -14,8 +14,9 @@ from aegis.learner.trainer import Trainer, make_spec
 from conftest import synthetic_arrays
 
 OLD = Path(__file__).parent / "data" / "checkpoint-before-learner-package.pt"
-"""Written by 7446daf's code (`git archive`; the trainer still `aegis.trainer`): smoke preset, seed 3, 4 of 4 steps,
-critic_hidden=8, actor_hidden=8, time_dim=4, critic_layers=2, actor_blocks=1."""
+"""Written by 7446daf's code (`git archive`; the trainer still `aegis.trainer`): smoke preset,
+seed 3, 4 of 4 steps, critic_hidden=8, actor_hidden=8, time_dim=4, critic_layers=2,
+actor_blocks=1."""
 
 
 def _data():
