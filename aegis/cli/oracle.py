@@ -8,7 +8,7 @@ from pathlib import Path
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("oracle", help="exact tabular critics (and Figure 5)",
-                       description="The exact solvers of aegis.tabular and aegis.tabular_reward on the toy MDPs.")
+                       description="The exact solvers of aegis.oracle.tabular and aegis.oracle.tabular_reward on the toy MDPs.")
     cmds = p.add_subparsers(dest="oracle_command", metavar="COMMAND", required=True)
     solve = cmds.add_parser("solve", help="print Q_f and Q_f^alpha of a toy MDP",
                             description="Iterate T_f (eq. 8) and T_f^alpha (eq. 9) to their fixed points.")
@@ -31,7 +31,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                     "the overrides (KEY=VALUE sets a config field, KEY=V1,V2,... makes it an axis, as "
                     "in `aegis sweep`), then solve eq. 18-22 exactly at the learned Q_f and V_f and "
                     "print what each pair of critics earns with appendix D's pick, as a share of the "
-                    "constrained optimum, and the learned V_r's error (aegis.oracle_check).")
+                    "constrained optimum, and the learned V_r's error (aegis.oracle.check).")
     learned.add_argument("overrides", nargs="*", metavar="KEY=VALUE",
                          help="config fields on top of the toy preset (default: penalty 8, tau_f 0.99)")
     learned.add_argument("--threads", type=int, default=1, help="torch threads (default 1)")
@@ -54,8 +54,8 @@ def handle_solve(args: argparse.Namespace) -> int:
     from rich.table import Table
 
     from aegis.cli.show import console
-    from aegis.tabular import solve_feasibility
-    from aegis.toy import make_toy
+    from aegis.oracle.tabular import solve_feasibility
+    from aegis.oracle.toy import make_toy
 
     _check(args.gamma, args.alpha)
     mdp = make_toy(args.task)
@@ -73,7 +73,7 @@ def handle_solve(args: argparse.Namespace) -> int:
 
 
 def handle_figure(args: argparse.Namespace) -> int:
-    from aegis.figures import plot_figure5
+    from aegis.oracle.figures import plot_figure5
 
     _check(args.gamma, ps=args.p)
     path = plot_figure5(args.out, args.gamma, args.p)
@@ -107,12 +107,12 @@ def handle_reward(args: argparse.Namespace) -> int:
     import numpy as np
     from rich.table import Table
 
-    from aegis.budget import budget_cap
     from aegis.cli.show import console
+    from aegis.learner.budget import budget_cap
     from aegis.errors import ConfigError
-    from aegis.tabular import implicit_value, solve_feasibility
-    from aegis.tabular_reward import budget_grid, rollout, solve_constrained_optimum, solve_reward_critics
-    from aegis.toy import velocity_mdp
+    from aegis.oracle.tabular import implicit_value, solve_feasibility
+    from aegis.oracle.tabular_reward import budget_grid, rollout, solve_constrained_optimum, solve_reward_critics
+    from aegis.oracle.toy import velocity_mdp
 
     _check(args.gamma, args.alpha)
     for name in ("tau_f", "tau_r"):
@@ -163,11 +163,11 @@ def handle_learned(args: argparse.Namespace) -> int:
     from aegis.cli.show import console
     from aegis.config import make_config
     from aegis.errors import ConfigError
-    from aegis.oracle_check import compare_reward_to_oracle
+    from aegis.learner.trainer import Trainer, make_spec
+    from aegis.oracle.check import compare_reward_to_oracle
+    from aegis.oracle.toy import is_toy
     from aegis.overrides import parse_overrides
     from aegis.run import load_task_data
-    from aegis.toy import is_toy
-    from aegis.trainer import Trainer, make_spec
 
     def fail(message: str):
         raise ConfigError(message)

@@ -16,8 +16,9 @@ from pathlib import Path
 
 from aegis.errors import DataError
 from aegis.intervals import Bootstrap, Sample, interval, seed_mean
-from aegis.tables import (FINISHED, JobRun, _num, _number_or_text, _varying_params, build_table,
-                          canonical_number, render_csv)
+from aegis.tables.build import (FINISHED, JobRun, build_table, canonical_number, number_or_text,
+                                varying_params)
+from aegis.tables.render import number_text, render_csv
 
 META, NOTES, JOBS, EPISODES, FIGURE1 = ("meta.csv", "notes.csv", "jobs.csv", "episodes.csv",
                                         "figure1.csv")
@@ -63,8 +64,9 @@ TABLES = (
 
 
 @dataclass(frozen=True)
-class JobTime:
-    """When and where one job run ran (MLflow's run times, ms since the epoch)."""
+class JobRow:
+    """When and where one job run ran (MLflow's run times, ms since the epoch): read from the
+    store (`store.read_runs`), written to jobs.csv, and parsed back from it (`data.parse`)."""
 
     run: str
     experiment: str
@@ -75,8 +77,18 @@ class JobTime:
     end_ms: int | None
     """None while RUNNING."""
     host: str
-    threads: str = ""
-    """The tag aegis.threads ('' where the launcher did not record it)."""
+    threads: int | None = None
+    """The tag aegis.threads; None where not recorded; 0 is torch's default (all cores)."""
+
+    @property
+    def cores(self) -> int:
+        """Cores its hours count for: its thread count, else one."""
+        return self.threads if self.threads else 1
+
+
+def threads_of(text: str) -> int | None:
+    """The aegis.threads tag (or jobs.csv cell) as a count; None where it holds none."""
+    return int(text) if text.strip().isdigit() else None
 
 
 @dataclass(frozen=True)
@@ -89,7 +101,7 @@ class Sources:
         return self.files.get(name)
 
 
-def build_sources(runs: Sequence[JobRun], jobs: Sequence[JobTime], meta: Mapping[str, str],
+def build_sources(runs: Sequence[JobRun], jobs: Sequence[JobRow], meta: Mapping[str, str],
                   budget: float, bootstrap: Bootstrap,
                   paper_rows: Sequence[Mapping[str, str]]) -> Sources:
     """The report's CSVs from job runs (with their episodes where read) and their times."""
@@ -119,7 +131,8 @@ def build_sources(runs: Sequence[JobRun], jobs: Sequence[JobTime], meta: Mapping
     files[JOBS] = _rows_csv(["run", "experiment", "sweep", "task", "status", "start_ms",
                              "end_ms", "host", "threads"],
                             [(j.run, j.experiment, j.sweep, j.task, j.status, j.start_ms,
-                              "" if j.end_ms is None else j.end_ms, j.host, j.threads)
+                              "" if j.end_ms is None else j.end_ms, j.host,
+                              "" if j.threads is None else j.threads)
                              for j in jobs])
     return Sources(files)
 
@@ -143,8 +156,8 @@ def _figure1(runs: Sequence[JobRun], bootstrap: Bootstrap):
     episode_rows, summary = [], []
     for task in sorted({r.task for r in with_episodes}):
         task_runs = sorted((r for r in with_episodes if r.task == task),
-                           key=lambda r: _number_or_text(r.seed))
-        pooled = _varying_params(task_runs, exclude=("seed",))
+                           key=lambda r: number_or_text(r.seed))
+        pooled = varying_params(task_runs, exclude=("seed",))
         if pooled:
             notes.append(("warning", f"{task} pools runs whose params differ: {pooled}"))
         normalized = all(not math.isnan(v) for r in task_runs for v in r.episodes.reward_normalized)
@@ -152,8 +165,8 @@ def _figure1(runs: Sequence[JobRun], bootstrap: Bootstrap):
             ep = r.episodes
             reward = ep.reward_normalized if normalized else ep.reward_return
             for i in range(len(ep)):
-                episode_rows.append((task, r.name, r.seed, _num(ep.budget[i]),
-                                     _num(ep.cost_return[i]), _num(reward[i]), normalized))
+                episode_rows.append((task, r.name, r.seed, number_text(ep.budget[i]),
+                                     number_text(ep.cost_return[i]), number_text(reward[i]), normalized))
         budgets = sorted({b for r in task_runs for b in r.episodes.budgets})
         for b in budgets:
             at = [r.episodes.at(b) for r in task_runs if b in r.episodes.budgets]
@@ -162,8 +175,8 @@ def _figure1(runs: Sequence[JobRun], bootstrap: Bootstrap):
                                      (e.reward_normalized if normalized else e.reward_return))
                            for e in at]
                 ci = interval(samples, bootstrap)
-                summary.append((task, _num(b), metric, _num(seed_mean(samples)),
-                                _num(ci and ci.low), _num(ci and ci.high), len(at),
+                summary.append((task, number_text(b), metric, number_text(seed_mean(samples)),
+                                number_text(ci and ci.low), number_text(ci and ci.high), len(at),
                                 sum(len(e) for e in at), normalized))
     return episode_rows, summary, notes
 

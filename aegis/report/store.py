@@ -6,17 +6,19 @@ from __future__ import annotations
 from collections.abc import Sequence
 from pathlib import Path
 
-from aegis.report.sources import JobTime
-from aegis.tables import FINISHED, JobRun, job_run, read_episodes, read_store, search_job_runs
+from aegis.report.sources import JobRow, threads_of
+from aegis.tables.build import FINISHED, JobRun
+from aegis.tables.read import job_run, read_episodes, search_job_runs
+from aegis.tracking.store import read_store
 from aegis.tracking import names as N
 
 ARTIFACT_DIR = "report"
 
 
 def read_runs(experiments: Sequence[str], uri: str | None = None,
-              ) -> tuple[list[JobRun], dict[str, JobTime], str]:
+              ) -> tuple[list[JobRun], dict[str, JobRow], str]:
     """(job runs with episodes, run id -> its times, the store's uri). A missing store, an
-    unknown experiment or one without job runs is a one-line DataError (aegis.tables)."""
+    unknown experiment or one without job runs is a one-line DataError (aegis.tables.read)."""
     client, uri = read_store(uri)
     runs, times = [], {}
     for name in dict.fromkeys(experiments):
@@ -24,9 +26,10 @@ def read_runs(experiments: Sequence[str], uri: str | None = None,
             episodes = read_episodes(client, r) if r.info.status == FINISHED else None
             job = job_run(r, episodes)
             runs.append(job)
-            times[job.run_id] = JobTime(job.name, name, job.tags.get(N.SWEEP, ""), job.task,
-                                        job.status, r.info.start_time or 0, r.info.end_time,
-                                        job.tags.get(N.HOST, ""), job.tags.get(N.THREADS, ""))
+            times[job.run_id] = JobRow(job.name, name, job.tags.get(N.SWEEP, ""), job.task,
+                                       job.status, r.info.start_time or 0, r.info.end_time,
+                                       job.tags.get(N.HOST, ""),
+                                       threads_of(job.tags.get(N.THREADS, "")))
     return runs, times, uri
 
 
@@ -35,11 +38,12 @@ def log_on_parents(runs: Sequence[JobRun], experiments: Sequence[str], markdown:
     """Log the markdown and `assets` (under report/<assets folder>/) on the latest parent run of
     every sweep the runs come from; the parents' ids (none when the runs have no parent)."""
     from aegis.curves import pick_parent
-    from aegis.tables import find_experiment, search_all_runs
+    from aegis.tracking.runs import search as search_all_runs
+    from aegis.tracking.store import require_experiment
     from aegis.tracking.tracker import with_lock_retries
 
     client, uri = read_store(uri)
-    ids = [e.experiment_id for e in (find_experiment(client, n, uri) for n in experiments)]
+    ids = [e.experiment_id for e in (require_experiment(client, n, uri) for n in experiments)]
     parents = search_all_runs(client, ids, N.tag_is(N.KIND, N.Kind.SWEEP))
     chosen = []
     for sweep in sorted({r.tags.get(N.SWEEP, "") for r in runs}):
