@@ -36,8 +36,11 @@ demo: setup
 demo-toy: setup
 	$(BIN)/aegis train --preset toy --task toy-two-state --threads 1
 
+# Two pytest-xdist workers: the tests run torch on one thread, and many of them wait on child
+# processes, so two at a time fill CI's 2 cores (tests/conftest.py groups them by file).
+TEST_WORKERS ?= 2
 test: setup system-deps
-	$(BIN)/python -m pytest -q
+	$(BIN)/python -m pytest -q -n $(TEST_WORKERS) --dist loadgroup
 
 bench: setup
 	$(BIN)/python benchmarks/train_step.py

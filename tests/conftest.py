@@ -13,6 +13,20 @@ from aegis.data.dataset import OfflineDataset
 # whatever else runs on the machine.
 torch.set_num_threads(1)
 
+# `make test` spreads the suite over pytest-xdist workers with --dist loadgroup. A file is one
+# group, so its module fixtures and cached trainings are built once; the files that drive the
+# real Slurm cluster share one group, because one of them kills slurmd and marks the node down.
+SHARED_GROUPS = {name: "slurm" for name in ("test_slurm_cluster.py", "test_backend_contract.py",
+                                            "test_postgres.py")}
+
+
+@pytest.hookimpl(tryfirst=True)
+def pytest_collection_modifyitems(config, items):
+    for item in items:
+        if item.get_closest_marker("xdist_group") is None:
+            name = item.path.name
+            item.add_marker(pytest.mark.xdist_group(SHARED_GROUPS.get(name, name)))
+
 
 def synthetic_arrays(lengths=(3, 2), obs_dim=17, act_dim=6, seed=0, last_timeout=True):
     """DSRL arrays for episodes of the given lengths: reward 1 per step of episode k is k + 1,

@@ -166,3 +166,17 @@ def test_ci_runs_the_readmes_test_command_and_make_installs_what_tests_need():
     assert "apt-get update" in makefile
     demo_rule = makefile.split("\ndemo:", 1)[1].split("\n\n", 1)[0]
     assert "aegis sweep sweeps/demo-alpha.toml" in demo_rule and "aegis table" in demo_rule
+
+
+def test_make_test_spreads_the_suite_over_workers_and_the_slurm_files_share_one():
+    root = Path(__file__).resolve().parent.parent
+    makefile = (root / "Makefile").read_text()
+    test_rule = makefile.split("\ntest:", 1)[1].split("\n\n", 1)[0]
+    assert "-n $(TEST_WORKERS) --dist loadgroup" in test_rule
+    # Every file that drives the real cluster runs on one worker: one of them kills slurmd.
+    from tests.conftest import SHARED_GROUPS
+
+    asks = re.compile(r'^\s+service\("slurm"\)', re.M)  # a fixture's statement, not the gate's test
+    drives_slurm = {p.name for p in (root / "tests").glob("test_*.py") if asks.search(p.read_text())}
+    assert drives_slurm >= {"test_slurm_cluster.py", "test_backend_contract.py"}
+    assert {SHARED_GROUPS.get(name) for name in drives_slurm} == {"slurm"}
