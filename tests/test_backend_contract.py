@@ -228,6 +228,25 @@ def test_a_slurm_job_without_a_result_file_waits_for_it_without_blocking(tmp_pat
     assert status.failure.error == "Slurm job 7 ended (FAILED) without a result: MemoryError: out of memory"
 
 
+def test_a_running_job_queued_again_between_two_polls_says_requeued(tmp_path):
+    # The node failed and Slurm requeued the job before any poll saw NODE_FAIL: submitit's state
+    # goes RUNNING -> PENDING, which only a requeue does.
+    from types import SimpleNamespace
+
+    from aegis.jobs.slurm import SlurmHandle, slurm_status
+
+    job = SimpleNamespace(job_id="9", state="RUNNING", done=lambda: False)
+    handle = SlurmHandle(WorkItem("j", tmp_path / "j", "t"), job)
+    fresh = SlurmHandle(WorkItem("k", tmp_path / "k", "t"), SimpleNamespace(job_id="8", state="PENDING",
+                                                                           done=lambda: False))
+    assert slurm_status(fresh, 60, now=0.0).detail == {"slurm_job_id": "8"}  # never started: plain
+    assert slurm_status(handle, 60, now=0.0).state is JobState.RUNNING
+    job.state = "PENDING"
+    status = slurm_status(handle, 60, now=1.0)
+    assert status.state is JobState.PENDING
+    assert status.detail == {"slurm_job_id": "9", "slurm_state": "PENDING", "requeued": True}
+
+
 def test_backend_slurm_without_a_slurm_table_takes_one_node_defaults(tmp_path, monkeypatch):
     import aegis.sweep.launcher as launcher
     import aegis.jobs.slurm as slurm

@@ -112,8 +112,10 @@ def test_cli_table_and_bad_levels(capsys):
     assert capsys.readouterr().err.strip() == "aegis oracle: error: --tau-r must lie in (0, 1), got 1.5"
 
 
-def test_cli_learned_trains_one_row_per_combination_and_names_a_bad_override(capsys):
+def test_cli_learned_trains_one_row_per_combination_and_names_a_bad_override(capsys, monkeypatch):
     from aegis.cli import main
+
+    monkeypatch.delenv("COLUMNS", raising=False)  # a narrow COLUMNS would cut the table's cells
 
     assert main(["oracle", "learned", "steps=60", "seed=3", "negative_budget=extrapolate,exhausted"]) == 0
     out = capsys.readouterr().out

@@ -96,6 +96,8 @@ class SlurmHandle:
     """Slurm queued the job again after ending an attempt (node failure, preemption)."""
     live: tuple[float, str] | None = None
     """(when, state) of the last squeue answer about a requeued job."""
+    started: bool = False
+    """Seen RUNNING once: PENDING after that is a requeue, even where no poll saw NODE_FAIL."""
 
 
 class SlurmBackend:
@@ -138,8 +140,14 @@ def slurm_status(handle: SlurmHandle, time_limit: int, now: float,
     job, item = handle.job, handle.item
     detail = {"slurm_job_id": str(job.job_id)}
     if not job.done():
-        started = str(job.state or "").split(" ")[0] in RUNNING_STATES
-        return JobStatus(JobState.RUNNING if started else JobState.PENDING, detail=detail)
+        state = str(job.state or "")
+        if state.split(" ")[0] in RUNNING_STATES:
+            handle.started = True
+            return JobStatus(JobState.RUNNING, detail=detail)
+        if handle.started or handle.requeued:  # queued again between two polls
+            handle.requeued = True
+            return JobStatus(JobState.PENDING, detail=detail | {"slurm_state": state, "requeued": True})
+        return JobStatus(JobState.PENDING, detail=detail)
     state = str(job.state or "")
     if job.paths.result_pickle.exists():
         error = job.exception()
