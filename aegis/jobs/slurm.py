@@ -39,6 +39,9 @@ MAY_BE_REQUEUED = ("NODE_FAIL", "PREEMPTED")
 
 FINAL_STATES = SLURM_ENDED_IT + ("COMPLETED", "FAILED")
 
+QUEUED_STATES = ("PENDING", "REQUEUED", "REQUEUE_HOLD", "REQUEUE_FED")
+"""States of a queued job: seen after RUNNING, Slurm has queued it again."""
+
 RUNNING_STATES = ("RUNNING", "COMPLETING", "CONFIGURING", "SIGNALING", "STAGE_OUT")
 """Slurm states of a started job; the others before the end (PENDING, REQUEUED, and UNKNOWN,
 which is what submitit says until sacct knows the job) are PENDING."""
@@ -139,16 +142,15 @@ def slurm_status(handle: SlurmHandle, time_limit: int, now: float,
     (beyond one squeue or sacct call, at most every `recheck_seconds`, for a requeued job)."""
     job, item = handle.job, handle.item
     detail = {"slurm_job_id": str(job.job_id)}
+    state = str(job.state or "")
     if not job.done():
-        state = str(job.state or "")
         if state.split(" ")[0] in RUNNING_STATES:
             handle.started = True
             return JobStatus(JobState.RUNNING, detail=detail)
-        if handle.started or handle.requeued:  # queued again between two polls
-            handle.requeued = True
+        if (handle.started or handle.requeued) and state.split(" ")[0] in QUEUED_STATES:
+            handle.requeued = True  # queued again between two polls, NODE_FAIL unseen
             return JobStatus(JobState.PENDING, detail=detail | {"slurm_state": state, "requeued": True})
         return JobStatus(JobState.PENDING, detail=detail)
-    state = str(job.state or "")
     if job.paths.result_pickle.exists():
         error = job.exception()
         if error is None:
