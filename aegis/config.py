@@ -155,6 +155,11 @@ class AegisConfig:
     advantage and no feasibility mask), keeping the critics and the candidate selection."""
     train_actor: bool = True
     """Train the diffusion policy (toy tasks need only the critics)."""
+    critic_warmup: int = 0
+    """Steps at the start that train the critics alone; the actor trains from step
+    critic_warmup + 1, and evaluations start after it. The critics learn in-sample (eq. 12-22
+    read only dataset actions), so they do not need the actor, and at target_tau = 0.005 Q_r
+    needs ~30k updates to reach the data's reward-to-go; a critic step costs ~1/3 of a full one."""
     precision: str = "auto"
     """'fp32', 'bf16' (autocast for the noise model's matmuls and the mask's critic forwards), or
     'auto': bf16 where the device runs it natively (AMX or AVX512-BF16, CUDA), else fp32
@@ -206,12 +211,13 @@ _NOT_IN_DIGEST = ("compile",)
 # Fields added after runs were recorded, with the value that reproduces those runs: at that
 # value a field stays out of the digest, so adding an option never orphans a stored run.
 _ADDED_LATER = {"budget_sampling": "uniform", "v_r_infeasible": "retain", "q_f_select": "mean",
-                "negative_budget": "extrapolate"}
+                "negative_budget": "extrapolate", "critic_warmup": 0}
 _UNIT = ("alpha", "tau_f", "tau_r", "gamma")
 _AT_LEAST_ONE = ("num_candidates", "diffusion_steps", "critic_batch_size", "actor_batch_size",
                  "steps", "critic_hidden", "actor_hidden", "actor_blocks",
                  "time_dim", "critic_ensemble", "eval_episodes", "log_every")
-_NON_NEGATIVE = ("penalty", "beta", "eval_every", "checkpoint_every", "actor_dropout")
+_NON_NEGATIVE = ("penalty", "beta", "eval_every", "checkpoint_every", "actor_dropout",
+                 "critic_warmup")
 _CHOICES = {"method": METHODS, "precision": PRECISIONS, "compile": COMPILE_SETTINGS,
             "reward_normalization": REWARD_NORMALIZATIONS, "budget_encoding": BUDGET_ENCODINGS,
             "budget_sampling": BUDGET_SAMPLINGS, "v_r_infeasible": V_R_INFEASIBLE,
@@ -251,6 +257,9 @@ def validate(cfg: AegisConfig) -> None:
         raise ConfigError(f"config field 'max_weight' must be >= 1, got {cfg.max_weight!r}")
     if not cfg.task:
         raise ConfigError("config field 'task' must not be empty")
+    if cfg.critic_warmup and cfg.critic_warmup >= cfg.steps:
+        raise ConfigError(f"config field 'critic_warmup' must be below steps ({cfg.steps}), "
+                          f"got {cfg.critic_warmup!r}: the actor would never train")
 
 
 # ---- presets --------------------------------------------------------------------------------

@@ -136,6 +136,8 @@ class _Evaluation:
             return self.report.metrics()
         if not self.cfg.train_actor:
             return {}
+        if trainer.step <= self.cfg.critic_warmup:  # no policy yet: how far the critics are
+            return {f"calib/{k}": v for k, v in self.calibrate(trainer.agent).items()}
         from aegis.evaluation import evaluate
 
         self.report = evaluate(trainer.agent, self.data.task, self.cfg.eval_budgets or None,
@@ -144,13 +146,18 @@ class _Evaluation:
         return {**{f"eval/{k}": v for k, v in self.report.metrics().items()},
                 **{f"calib/{k}": v for k, v in self.calibrate(trainer.agent).items()}}
 
+    def first_budget(self) -> float:
+        if self.cfg.eval_budgets:
+            return self.cfg.eval_budgets[0]
+        return self.data.task.default_budget(self.cfg.gamma)
+
     def calibrate(self, agent) -> dict[str, float]:
         """Q_f - G_c and Q_r - G_r on dataset episodes (aegis.evaluation.calibration)."""
         from aegis.evaluation.calibration import calibrate
 
         result = calibrate(self.calibration_data, self.cfg.gamma,
                            agent.critic_q_f if agent.feasibility else None, agent.critic_q_r,
-                           agent.training_reward, delta0=self.report.budgets[0],
+                           agent.training_reward, delta0=self.first_budget(),
                            cap=agent.spec.budget_cap if self.data.cost_bound < float("inf") else None)
         return result.metrics()
 

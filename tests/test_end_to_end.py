@@ -110,3 +110,33 @@ def test_a_piped_console_is_wide_enough_for_the_evaluation_table(monkeypatch, ca
     assert console().width == PIPED_WIDTH  # capsys: stdout is no terminal
     monkeypatch.setenv("COLUMNS", "100")
     assert console().width == 100  # the user's own width wins
+
+
+class _Logged:
+    def __init__(self):
+        self.rows = []
+
+    def log_params(self, params):
+        pass
+
+    def log_metrics(self, metrics, step):
+        self.rows.append((step, dict(metrics)))
+
+    def log_artifact(self, path, artifact_path=None):
+        pass
+
+
+def test_evaluations_during_the_critic_warmup_report_the_critics_alone(tmp_path, data_dir, monkeypatch):
+    from aegis.config import make_config
+    from aegis.run import run_job
+
+    monkeypatch.setenv("AEGIS_DATA_DIR", str(data_dir))
+    monkeypatch.setenv("DSRL_DATASET_DIR", str(tmp_path / "none"))
+    cfg = make_config("smoke", task=TASK, steps=90, eval_every=30, critic_warmup=45, eval_episodes=1)
+    tracker = _Logged()
+    run_job(cfg, tmp_path / "job", tracker, device="cpu")
+    evaluated = {step: m for step, m in tracker.rows if any(k.startswith(("eval/", "calib/")) for k in m)}
+    assert sorted(evaluated) == [30, 60, 90]
+    assert "calib/transitions" in evaluated[30] and not any(k.startswith("eval/") for k in evaluated[30])
+    assert "eval/fr/2.0" in evaluated[60] and "calib/transitions" in evaluated[60]
+    assert "eval/fr/2.0" in evaluated[90]

@@ -160,3 +160,40 @@ def test_run_job_finds_the_shorter_sibling_run(tmp_path):
     result = run_job(cfg, job / "c", progress=False)
     assert result.steps == 40 and (job / "c" / "continued_from.txt").read_text().strip() == str(job / "a" / "checkpoint.pt")
     assert torch.load(job / "a" / "checkpoint.pt", weights_only=True)["step"] == 20
+
+
+class ParamsAt(Hook):
+    """The actor's, its EMA copy's and Q_r's parameters after every step."""
+
+    def __init__(self):
+        self.rows = {}
+
+    def after_step(self, trainer, step):
+        agent = trainer.agent
+        self.rows[step] = {name: torch.cat([p.detach().flatten().clone() for p in net.parameters()])
+                           for name, net in (("actor", agent.actor), ("ema", agent.actor_ema),
+                                             ("q_r", agent.q_r))}
+
+
+def test_critic_warmup_trains_the_critics_alone_then_the_actor():
+    data = _data()
+    cfg = _cfg(steps=6, log_every=1, critic_warmup=3)
+    trainer = Trainer(cfg, data, make_spec(cfg, data, -1.0, 1.0), [seen := ParamsAt(), rec := Recorder()])
+    before = {name: torch.cat([p.detach().flatten().clone() for p in net.parameters()])
+              for name, net in (("actor", trainer.agent.actor), ("ema", trainer.agent.actor_ema))}
+    trainer.run()
+    for step in (1, 2, 3):
+        assert torch.equal(seen.rows[step]["actor"], before["actor"])
+        assert torch.equal(seen.rows[step]["ema"], before["ema"])
+    assert not torch.equal(seen.rows[4]["actor"], before["actor"])
+    assert not torch.equal(seen.rows[4]["ema"], before["ema"])
+    assert not torch.equal(seen.rows[1]["q_r"], seen.rows[2]["q_r"])  # the critics train from step 1
+    logged = {step: set(m) for step, m in rec.rows}
+    assert "loss/actor" not in logged[3] and "loss/q_r" in logged[3] and "loss/actor" in logged[4]
+
+
+def test_critic_warmup_must_leave_steps_for_the_actor():
+    with pytest.raises(ConfigError, match=r"^config field 'critic_warmup' must be below steps \(40\), got 40"):
+        _cfg(critic_warmup=40)
+    with pytest.raises(ConfigError, match=r"^config field 'critic_warmup' must be >= 0, got -1$"):
+        _cfg(critic_warmup=-1)

@@ -271,7 +271,7 @@ class AegisAgent(nn.Module):
             loss, m = self.loss_blocks["actor"](actor_batch)
             self._step(("actor",), loss)
             metrics |= m
-        self._update_targets()
+        self._update_targets(actor=actor_batch is not None)
         return metrics
 
     def compile_step(self, compiler=None) -> None:
@@ -347,11 +347,11 @@ class AegisAgent(nn.Module):
                       "actor/feasible_frac": feasible.float().mean(),
                       "actor/advantage": advantage.mean()}
 
-    def _update_targets(self) -> None:
+    def _update_targets(self, actor: bool = True) -> None:
         polyak_update(self.q_r_target, self.q_r, self.cfg.target_tau)
         if self.feasibility:
             polyak_update(self.q_f_target, self.q_f, self.cfg.target_tau)
-        if self.cfg.train_actor:
+        if self.cfg.train_actor and actor:
             polyak_update(self.actor_ema, self.actor, self.cfg.actor_ema_tau)
 
     # ---- acting (appendix D) --------------------------------------------------------------

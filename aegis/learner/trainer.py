@@ -141,7 +141,8 @@ class Trainer:
                 plan.before_step()
                 self.step += 1
                 critic = self.data.sample(cfg.critic_batch_size)
-                actor = self.data.sample(cfg.actor_batch_size) if cfg.train_actor else None
+                trains_actor = cfg.train_actor and self.step > cfg.critic_warmup
+                actor = self.data.sample(cfg.actor_batch_size) if trains_actor else None
                 metrics = self.agent.update(critic, actor)
                 _check_finite(metrics, self.step)
                 if self.step % cfg.log_every == 0 or self.step == cfg.steps:
