@@ -5,6 +5,9 @@ from __future__ import annotations
 
 import os
 import shutil
+import socket
+import subprocess
+import sys
 import textwrap
 from pathlib import Path
 
@@ -24,6 +27,16 @@ def alive(pid: int) -> bool:
         return Path(f"/proc/{pid}/stat").read_text().split(")")[-1].split()[0] != "Z"
     except OSError:
         return False
+
+
+def dead_identity():
+    """The identity (host, pid, start time) of a process of this host that has ended."""
+    from aegis.jobs.liveness import ProcessIdentity, process_start
+
+    proc = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(0.2)"])
+    identity = ProcessIdentity(socket.gethostname(), proc.pid, process_start(proc.pid))
+    proc.wait()
+    return identity
 
 
 @pytest.fixture(scope="session")

@@ -2,6 +2,8 @@
 proxied): a sweep logs to it over HTTP, `aegis table`, `aegis curves` and `aegis study report`
 read it back, artifacts go up and come back down through the server, and `aegis ui` only prints
 links to it. Each test has its own experiment, named uniquely: the server outlives the tests.
+What the server keeps of a run, as the SQLite store does (a tracker's params, metrics, artifacts,
+finished and stale runs): test_store_contract.
 
 Skipped without a server (AEGIS_TEST_MLFLOW), failed under AEGIS_REQUIRE_SERVICES=1."""
 
@@ -16,7 +18,6 @@ import re
 import statistics
 import subprocess
 import sys
-import urllib.parse
 import urllib.request
 import uuid
 from pathlib import Path
@@ -170,40 +171,6 @@ def test_smoke_sweep_logs_to_the_server_and_table_and_curves_read_it_back(server
             statistics.mean(fr))
     down = client.download_artifacts(parent.info.run_id, "curves/curves.csv", str(tmp_path / "c"))
     assert Path(down).read_text() == local
-    no_local_store(tmp_path)
-
-
-def test_an_artifact_goes_through_the_server_and_comes_back(server, tmp_path):
-    """The tracker a job uses, on the server: params, a metric history with NaN, an artifact."""
-    from aegis.tracking.store import ensure_experiment, open_store
-    from aegis.tracking.tracker import MlflowTracker
-
-    client = open_store(server)
-    experiment_id = ensure_experiment(client, unique("artifacts"))
-    run_id = client.create_run(experiment_id, run_name="r").info.run_id
-    payload = tmp_path / "blob.bin"
-    payload.write_bytes(os.urandom(300_000))
-    with MlflowTracker(client, run_id) as tracker:
-        tracker.log_params({"alpha": 0.9, "eval_budgets": [1.0, 2.0]})
-        tracker.log_metrics({"loss/q_f": 0.5, "eval/crr/2.0": float("nan")}, 10)
-        tracker.log_metrics({"loss/q_f": 0.25}, 20)
-        tracker.log_artifact(str(payload), "files")
-    client.set_terminated(run_id)
-
-    run = client_of(server).get_run(run_id)
-    assert run.info.artifact_uri == f"mlflow-artifacts:/{experiment_id}/{run_id}/artifacts"
-    assert run.data.params == {"alpha": "0.9", "eval_budgets": "[1.0, 2.0]"}
-    history = [(m.step, m.value) for m in client.get_metric_history(run_id, "loss/q_f")]
-    assert history == [(10, 0.5), (20, 0.25)]
-    assert math.isnan(run.data.metrics["eval/crr/2.0"])
-    assert [(a.path, a.file_size) for a in client.list_artifacts(run_id, "files")] == [
-        ("files/blob.bin", 300_000)]
-    got = client.download_artifacts(run_id, "files/blob.bin", str(tmp_path / "down"))
-    assert Path(got).read_bytes() == payload.read_bytes()
-    # And over plain HTTP, as the UI fetches it: the server's artifact proxy route.
-    query = urllib.parse.urlencode({"run_uuid": run_id, "path": "files/blob.bin"})
-    with urllib.request.urlopen(f"{server}/get-artifact?{query}", timeout=30) as response:
-        assert response.read() == payload.read_bytes()
     no_local_store(tmp_path)
 
 

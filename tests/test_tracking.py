@@ -1,5 +1,6 @@
-"""MLflow tracking: the URI rules, batching, NaN, params as strings, the events relay, and which
-RUNNING runs a new launch may mark KILLED."""
+"""MLflow tracking: the URI rules, batching, params as strings, the events file, a launcher's
+identity, and the workers that never import mlflow. What every store must keep (the relayed run,
+finished jobs, reaping, a failed run's error): test_store_contract."""
 
 from __future__ import annotations
 
@@ -14,14 +15,13 @@ import time
 import pytest
 
 from aegis.config import make_config
-from aegis.errors import ConfigError
 from aegis.jobs.events import EventTail, EventWriter
-from aegis.jobs.liveness import ProcessIdentity, process_start
+from aegis.jobs.liveness import ProcessIdentity
 from aegis.tracking import runs as R
 from aegis.tracking.store import tracking_uri
 from aegis.tracking.tracker import MlflowTracker
-from sweep_helpers import (CHEETAH, _store_template, cheetah_dataset, mlflow_uri,  # noqa: F401
-                           store)
+from sweep_helpers import (CHEETAH, _store_template, cheetah_dataset, dead_identity,  # noqa: F401
+                           mlflow_uri, store)
 
 
 def test_tracking_uri_follows_mlflow_rules(tmp_path, monkeypatch):
@@ -134,26 +134,6 @@ def test_dataset_input_names_the_file_its_bytes_and_its_card(cheetah_dataset):
     assert len(seeds) == 2  # another seed samples other data
 
 
-def test_a_dataset_input_round_trips_the_events_file_and_reaches_mlflow(store, tmp_path):
-    """What a worker's EventWriter writes is what the launcher's tracker logs (the relay itself:
-    test_launcher's smoke sweep)."""
-    client, exp = store
-    run_id = client.create_run(exp).info.run_id
-    record = {"name": "d", "digest": "0123456789abcdef", "source_type": "local",
-              "source": "/data/d.hdf5", "summary": {"stats": {"transitions": 300}}}
-    with EventWriter(tmp_path / "events.jsonl") as writer:
-        writer.log_dataset(record)
-    (event,) = EventTail(tmp_path / "events.jsonl").read()
-    assert event == {"kind": "dataset", "dataset": record}
-    with MlflowTracker(client, run_id) as tracker:
-        tracker.log_dataset(event["dataset"])
-    (logged,) = client.get_run(run_id).inputs.dataset_inputs
-    d = logged.dataset
-    assert (d.name, d.digest, d.source_type) == ("d", "0123456789abcdef", "local")
-    assert json.loads(d.source) == {"uri": "/data/d.hdf5"}
-    assert json.loads(d.profile) == {"stats": {"transitions": 300}}
-
-
 def test_events_round_trip_keeps_nan_and_waits_for_whole_lines(tmp_path):
     path = tmp_path / "events.jsonl"
     tail = EventTail(path)
@@ -175,87 +155,12 @@ def test_events_round_trip_keeps_nan_and_waits_for_whole_lines(tmp_path):
     assert tail.read() == [{"kind": "metrics", "step": 8, "metrics": {"y": 2.0}}]
 
 
-# ---- finished jobs and stale runs -----------------------------------------------------------
-
-def _job_run(client, exp, sweep, digest, status, identity=None):
-    tags = {R.KIND: "job", R.SWEEP: sweep, R.DIGEST: digest}
-    if identity is not None:
-        tags |= {R.LAUNCHER_HOST: identity.host, R.LAUNCHER_PID: str(identity.pid),
-                 R.LAUNCHER_STARTED: identity.started}
-    run_id = client.create_run(exp, tags=tags).info.run_id
-    if status != R.RUNNING:
-        client.set_terminated(run_id, status)
-    return run_id
-
-
-def _dead_identity() -> ProcessIdentity:
-    proc = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(0.2)"])
-    identity = ProcessIdentity(socket.gethostname(), proc.pid, process_start(proc.pid))
-    proc.wait()
-    return identity
-
-
-def test_finished_jobs_maps_digest_to_the_finished_run(store):
-    client, exp = store
-    done = _job_run(client, exp, "s", "d1", R.FINISHED)
-    _job_run(client, exp, "s", "d2", R.FAILED)
-    _job_run(client, exp, "s", "d3", R.KILLED)
-    _job_run(client, exp, "other-sweep", "d4", R.FINISHED)
-    assert R.finished_jobs(client, exp) == {"d1": done, "d4": R.finished_jobs(client, exp)["d4"]}
-    assert set(R.finished_jobs(client, exp)) == {"d1", "d4"}
-
-
 def test_process_identity_tells_a_recycled_pid_from_the_launcher():
     me = ProcessIdentity.current()
     assert me.is_alive() is True
     assert ProcessIdentity(me.host, me.pid, me.started + "0").is_alive() is False
-    assert _dead_identity().is_alive() is False
+    assert dead_identity().is_alive() is False
     assert ProcessIdentity("some-other-host", me.pid, me.started).is_alive() is None
-
-
-def test_reaping_marks_only_this_sweeps_runs_of_dead_launchers(store):
-    from aegis.sweep.launcher import reap_stale_runs
-
-    client, exp = store
-    me = ProcessIdentity.current()
-    dead = _dead_identity()
-    stale = _job_run(client, exp, "s", "d1", R.RUNNING, dead)
-    mine = _job_run(client, exp, "s", "d2", R.RUNNING, me)  # an earlier launch in this process
-    remote = _job_run(client, exp, "s", "d3", R.RUNNING,
-                      ProcessIdentity("some-other-host", 1, "x"))
-    other_sweep = _job_run(client, exp, "t", "d4", R.RUNNING, dead)
-    untagged = _job_run(client, exp, "s", "d5", R.RUNNING)
-    assert sorted(reap_stale_runs(client, exp, "s", me)) == sorted([stale, mine])
-    status = {r: client.get_run(r).info.status for r in (stale, mine, remote, other_sweep, untagged)}
-    assert status == {stale: R.KILLED, mine: R.KILLED, remote: R.RUNNING,
-                      other_sweep: R.RUNNING, untagged: R.RUNNING}
-    assert "ended without finishing" in client.get_run(stale).data.tags[R.ERROR]
-
-
-def test_a_live_launcher_of_the_same_sweep_is_an_error(store):
-    from aegis.sweep.launcher import reap_stale_runs
-
-    client, exp = store
-    proc = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(30)"])
-    try:
-        other = ProcessIdentity(socket.gethostname(), proc.pid, process_start(proc.pid))
-        run_id = _job_run(client, exp, "s", "d1", R.RUNNING, other)
-        with pytest.raises(ConfigError, match=f"being run by launcher pid {proc.pid} on this host"):
-            reap_stale_runs(client, exp, "s", ProcessIdentity.current())
-        assert client.get_run(run_id).info.status == R.RUNNING
-    finally:
-        proc.kill()
-        proc.wait()
-
-
-def test_end_run_records_error_and_log_tail(store):
-    client, exp = store
-    run_id = client.create_run(exp).info.run_id
-    R.end_run(client, run_id, R.FAILED, error="killed by signal SIGSEGV", note="x" * 9000 + "END")
-    run = client.get_run(run_id)
-    assert run.info.status == R.FAILED and run.info.end_time
-    assert run.data.tags[R.ERROR] == "killed by signal SIGSEGV"
-    assert run.data.tags[R.NOTE].endswith("END") and len(run.data.tags[R.NOTE]) == R.MAX_TAG_CHARS
 
 
 def test_the_trainer_and_the_sweep_worker_never_import_mlflow():
@@ -363,49 +268,3 @@ def test_a_tracking_server_that_does_not_answer_is_one_error_at_once(tmp_path, m
     err = capsys.readouterr().err
     assert err.startswith(f"aegis sweep: error: cannot reach the MLflow server {url}: ")
     assert time.monotonic() - start < 30
-
-
-def _report(tracker, artifact):
-    """One job's reporting, as run_job makes it: params (a list among them), metrics at steps
-    with a NaN, the dataset, an artifact."""
-    tracker.log_params({"alpha": 0.9, "eval_budgets": [1.0, 2.0], "task": "T"})
-    tracker.log_metrics({"loss/q_f": 0.5, "eval/crr/2.0": float("nan")}, 10)
-    tracker.log_metrics({"loss/q_f": 0.25}, 20)
-    tracker.log_dataset({"name": "d", "digest": "0123456789abcdef", "source_type": "local",
-                         "source": "/data/d.hdf5", "summary": {"episodes": 3}})
-    tracker.log_artifact(str(artifact))
-
-
-def _logged(client, run_id):
-    run = client.get_run(run_id)
-    history = [(m.step, m.value) for m in client.get_metric_history(run_id, "loss/q_f")]
-    (crr,) = client.get_metric_history(run_id, "eval/crr/2.0")
-    (d,) = run.inputs.dataset_inputs
-    return (run.data.params, history, (crr.step, math.isnan(crr.value)),
-            (d.dataset.name, d.dataset.digest, d.dataset.source, d.dataset.profile),
-            sorted(a.path for a in client.list_artifacts(run_id)))
-
-
-def test_every_tracking_path_lands_the_same_run_in_mlflow(store, tmp_path):
-    """The tracker contract: a job reporting straight to MLflow (trials today) and one whose
-    worker writes events that the launcher replays (sweep jobs) leave the same run behind."""
-    from aegis.jobs.events import replay
-
-    client, exp = store
-    artifact = tmp_path / "metrics.json"
-    artifact.write_text("{}")
-    direct = client.create_run(exp).info.run_id
-    with MlflowTracker(client, direct) as tracker:
-        _report(tracker, artifact)
-    relayed = client.create_run(exp).info.run_id
-    with EventWriter(tmp_path / "events.jsonl") as writer:
-        _report(writer, artifact)
-    with MlflowTracker(client, relayed) as tracker:
-        for event in EventTail(tmp_path / "events.jsonl").read():
-            sent_later = replay(event, tracker)
-            if sent_later:
-                tracker.log_artifact(*sent_later)
-    assert _logged(client, direct) == _logged(client, relayed)
-    params, history, crr, _, artifacts = _logged(client, direct)
-    assert params == {"alpha": "0.9", "eval_budgets": "[1.0, 2.0]", "task": "T"}
-    assert history == [(10, 0.5), (20, 0.25)] and crr == (10, True) and artifacts == ["metrics.json"]

@@ -63,16 +63,22 @@ STATUS_ATTR = "attributes.status"
 
 
 def tag_is(key: str, value: str) -> str:
-    """The search filter `tags."key" = 'value'` (a quote in value escaped)."""
-    return f"tags.\"{key}\" = '{_quote(value)}'"
+    """The search filter `tags."key" = 'value'`; a value holding a single quote goes in double
+    quotes instead. MLflow's filter grammar has no escapes (`'it\\'s'` matches nothing), so a value
+    holding both kinds of quote cannot be searched for: a ValueError."""
+    return f"tags.\"{key}\" = {_literal(str(value))}"
 
 
 def status_is(status: RunStatus) -> str:
     return f"{STATUS_ATTR} = '{RunStatus(status)}'"
 
 
-def _quote(value: str) -> str:
-    return str(value).replace("'", "\\'")
+def _literal(value: str) -> str:
+    if "'" not in value:
+        return f"'{value}'"
+    if '"' not in value:
+        return f'"{value}"'
+    raise ValueError(f"MLflow's search cannot match a value holding both kinds of quote: {value!r}")
 
 
 # ---- metric keys --------------------------------------------------------------------------------
