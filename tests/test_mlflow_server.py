@@ -1,5 +1,5 @@
 """aegis against a real MLflow tracking server (infra/ci/mlflow.sh: PostgreSQL behind it, artifacts
-proxied): a sweep logs to it over HTTP, `aegis table`, `aegis curves` and `aegis study report`
+proxied): a sweep logs to it over HTTP, `aegis table`, `aegis curves`, `aegis report` and `aegis study report`
 read it back, artifacts go up and come back down through the server, and `aegis ui` only prints
 links to it. Each test has its own experiment, named uniquely: the server outlives the tests.
 What the server keeps of a run, as the SQLite store does (a tracker's params, metrics, artifacts,
@@ -25,6 +25,7 @@ from pathlib import Path
 import pytest
 
 from sweep_helpers import CHEETAH, cheetah_dataset  # noqa: F401
+from test_report import md_rows
 from tests.services import service
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -74,7 +75,7 @@ def no_local_store(cwd: Path) -> None:
 # ---- a sweep on the server, read back --------------------------------------------------------
 
 @pytest.mark.slow
-def test_smoke_sweep_logs_to_the_server_and_table_and_curves_read_it_back(server, tmp_path,
+def test_smoke_sweep_logs_to_the_server_and_table_curves_and_report_read_it_back(server, tmp_path,
                                                                           cheetah_dataset):
     experiment = unique("smoke-server")
     env = {"AEGIS_DATA_DIR": str(cheetah_dataset.parent)}
@@ -171,6 +172,22 @@ def test_smoke_sweep_logs_to_the_server_and_table_and_curves_read_it_back(server
             statistics.mean(fr))
     down = client.download_artifacts(parent.info.run_id, "curves/curves.csv", str(tmp_path / "c"))
     assert Path(down).read_text() == local
+
+    # aegis report: Table 4's HalfCheetahVel cells from the server, its files logged back on the
+    # sweep's parent run through the proxy.
+    report = aegis("report", "--experiment", experiment, "--out", str(tmp_path / "rep" / "repro.md"),
+                   "--resamples", "500", cwd=tmp_path)
+    assert report.returncode == 0, report.stderr
+    t4 = md_rows((tmp_path / "rep" / "repro.md").read_text(), "Table 4")
+    for alpha in ("0.5", "0.9"):
+        fr = statistics.mean(results[f"HalfCheetahVel-a{alpha}-n8-s{s}"]["metrics"]["eval/fr/2.0"]
+                             for s in (0, 1))
+        cell, paper = t4[("HalfCheetahVel", alpha)][:2]
+        assert cell.startswith(f"{fr:.2f} ± ") and " (2; " in cell and paper == "1.00"
+    logged = {a.path for a in client.list_artifacts(parent.info.run_id, "report")}
+    assert "report/repro.md" in logged
+    table4 = client.download_artifacts(parent.info.run_id, "report/repro/table4.csv", str(tmp_path / "r"))
+    assert Path(table4).read_text() == (tmp_path / "rep" / "repro" / "table4.csv").read_text()
     no_local_store(tmp_path)
 
 
