@@ -28,6 +28,7 @@ BUDGET_SAMPLINGS = ("uniform", "mixed")
 V_R_INFEASIBLE = ("retain", "drop")
 NEGATIVE_BUDGETS = ("extrapolate", "exhausted")
 Q_F_SELECT = ("mean", "max")
+CANDIDATE_PICKS = ("q_r", "first_feasible")
 
 
 @dataclass(frozen=True)
@@ -136,6 +137,11 @@ class AegisConfig:
     """How appendix D's filter Q_f(s, a) <= delta reads the Q_f ensemble: 'mean', or 'max'
     (the most pessimistic member). Picking the best Q_r among candidates that pass the filter
     favours those whose Q_f is underestimated; 'max' is the cost-side counterpart of Q_r's min."""
+    candidate_pick: str = "q_r"
+    """Which candidate passing appendix D's filter Q_f <= delta acts: 'q_r', the highest Q_r
+    (appendix D), or 'first_feasible', the first of the policy's samples that passes (Q_r then
+    shapes the policy through eq. 24's weights only). An argmax over N off-data candidates picks
+    up Q_r's errors; without a feasible candidate both fall back to the smallest Q_f. AEGIS only."""
     target_tau: float = 0.005
     """Polyak rate of the Q_f and Q_r target networks used by the V losses (IQL)."""
     actor_ema_tau: float = 0.001
@@ -211,7 +217,8 @@ _NOT_IN_DIGEST = ("compile",)
 # Fields added after runs were recorded, with the value that reproduces those runs: at that
 # value a field stays out of the digest, so adding an option never orphans a stored run.
 _ADDED_LATER = {"budget_sampling": "uniform", "v_r_infeasible": "retain", "q_f_select": "mean",
-                "negative_budget": "extrapolate", "critic_warmup": 0}
+                "negative_budget": "extrapolate", "critic_warmup": 0,
+                "candidate_pick": "q_r"}
 _UNIT = ("alpha", "tau_f", "tau_r", "gamma")
 _AT_LEAST_ONE = ("num_candidates", "diffusion_steps", "critic_batch_size", "actor_batch_size",
                  "steps", "critic_hidden", "actor_hidden", "actor_blocks",
@@ -221,7 +228,8 @@ _NON_NEGATIVE = ("penalty", "beta", "eval_every", "checkpoint_every", "actor_dro
 _CHOICES = {"method": METHODS, "precision": PRECISIONS, "compile": COMPILE_SETTINGS,
             "reward_normalization": REWARD_NORMALIZATIONS, "budget_encoding": BUDGET_ENCODINGS,
             "budget_sampling": BUDGET_SAMPLINGS, "v_r_infeasible": V_R_INFEASIBLE,
-            "q_f_select": Q_F_SELECT, "negative_budget": NEGATIVE_BUDGETS}
+            "q_f_select": Q_F_SELECT, "negative_budget": NEGATIVE_BUDGETS,
+            "candidate_pick": CANDIDATE_PICKS}
 
 
 def validate(cfg: AegisConfig) -> None:
@@ -257,6 +265,9 @@ def validate(cfg: AegisConfig) -> None:
         raise ConfigError(f"config field 'max_weight' must be >= 1, got {cfg.max_weight!r}")
     if not cfg.task:
         raise ConfigError("config field 'task' must not be empty")
+    if cfg.candidate_pick != "q_r" and cfg.method != "aegis":
+        raise ConfigError(f"config field 'candidate_pick' = {cfg.candidate_pick!r} needs method "
+                          f"'aegis' (there is no feasibility filter in {cfg.method!r})")
     if cfg.critic_warmup and cfg.critic_warmup >= cfg.steps:
         raise ConfigError(f"config field 'critic_warmup' must be below steps ({cfg.steps}), "
                           f"got {cfg.critic_warmup!r}: the actor would never train")

@@ -10,6 +10,7 @@ from aegis.learner.agent import AegisAgent, AgentSpec
 from aegis.config import make_config
 from aegis.learner.diffusion import ddpm_sample, noise_actions, vp_beta_schedule
 from aegis.learner.networks import NoiseModel
+from aegis.errors import ConfigError
 from aegis.learner.selection import select_feasible_highest_reward, select_highest_reward, selection_details
 
 T = torch.tensor
@@ -63,6 +64,26 @@ def test_selection_details_name_the_fallback_and_q_r_changing_the_first_feasible
     assert d.fallback.tolist() == [False, True, False]
     assert d.disagree.tolist() == [True, False, False]
     assert d.min_q_f.tolist() == pytest.approx([0.1, 4.0, 0.0])
+
+
+def test_first_feasible_pick_takes_the_policys_first_sample_within_budget():
+    q_r = T([[5.0, 9.0, 1.0, 7.0], [5.0, 9.0, 1.0, 7.0], [1.0, 2.0, 3.0, 4.0]])
+    q_f = T([[3.0, 1.0, 0.5, 0.1], [4.0, 6.0, 5.0, 7.0], [9.0, 9.0, 0.0, 9.0]])
+    d = selection_details(q_r, q_f, T([2.0, 2.0, 2.0]), pick="first_feasible")
+    # Row 0: feasible 1, 2, 3: the first is 1 (Q_r would take 1 too: 9 is the highest).
+    # Row 1: nothing feasible, the smallest Q_f as with Q_r's pick. Row 2: only 2 is feasible.
+    assert d.index.tolist() == [1, 0, 2]
+    assert d.disagree.tolist() == [False, False, False]
+    q_f = T([[1.0, 3.0, 0.5, 0.1]])
+    assert selection_details(q_r[:1], q_f, T([2.0]), pick="first_feasible").index.tolist() == [0]
+    assert selection_details(q_r[:1], q_f, T([2.0])).index.tolist() == [3]
+
+
+def test_candidate_pick_is_for_aegis_only():
+    with pytest.raises(ConfigError, match=r"^config field 'candidate_pick' = 'first_feasible' needs method 'aegis'"):
+        make_config("smoke", method="idql-saute", candidate_pick="first_feasible")
+    with pytest.raises(ConfigError, match=r"^config field 'candidate_pick' must be one of q_r, first_feasible"):
+        make_config("smoke", candidate_pick="best")
 
 
 def _spec():

@@ -29,6 +29,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--q-f-select", choices=("mean", "max"), default=None,
                    help="how the Q_f <= delta filter reads the Q_f ensemble: its mean or its most "
                         "pessimistic member (default: the run's q_f_select)")
+    p.add_argument("--pick", choices=("q_r", "first_feasible"), default=None,
+                   help="which candidate within the budget acts: the highest Q_r (appendix D) or "
+                        "the policy's first sample that passes the filter (default: the run's "
+                        "candidate_pick)")
     p.add_argument("--dataset", default=None,
                    help="DSRL file whose return range normalizes CRR (default: the run's data)")
     p.add_argument("--out", type=Path, default=None,
@@ -57,6 +61,8 @@ def handle(args: argparse.Namespace) -> int:
         agent.cfg = cfg = cfg.replace(num_candidates=args.candidates)
     if args.q_f_select is not None:
         agent.cfg = cfg = cfg.replace(q_f_select=args.q_f_select)
+    if args.pick is not None:
+        agent.cfg = cfg = cfg.replace(candidate_pick=args.pick)
     if is_toy(cfg.task):
         raise ConfigError(f"'{args.checkpoint}' was trained on the toy task {cfg.task}; "
                           "aegis eval needs a MuJoCo task")

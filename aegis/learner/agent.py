@@ -391,7 +391,7 @@ class AegisAgent(nn.Module):
         nan = np.full(rows, np.nan)
         if self.feasibility:
             q_f = self.selection_q_f(obs_n, cand).view(rows, n)
-            choice = selection_details(q_r, q_f, delta)
+            choice = selection_details(q_r, q_f, delta, self.cfg.candidate_pick)
             idx = choice.index
             details = dict(fallback=choice.fallback.cpu().numpy(), min_q_f=choice.min_q_f.cpu().numpy(),
                            disagree=choice.disagree.cpu().numpy(), v_f=v_f.cpu().numpy(),

@@ -34,12 +34,16 @@ class Selection:
     sample), so Q_r's ranking changed the action, (E,). False at a fallback."""
 
 
-def selection_details(q_r: torch.Tensor, q_f: torch.Tensor, delta: torch.Tensor) -> Selection:
-    """`select_feasible_highest_reward` with its diagnostics. q_r, q_f: (E, N); delta: (E,)."""
+def selection_details(q_r: torch.Tensor, q_f: torch.Tensor, delta: torch.Tensor,
+                      pick: str = "q_r") -> Selection:
+    """`select_feasible_highest_reward` with its diagnostics; pick = 'first_feasible' takes the
+    first candidate that passes the filter instead (AegisConfig.candidate_pick).
+    q_r, q_f: (E, N); delta: (E,)."""
     feasible = q_f <= delta.unsqueeze(-1)
     any_feasible = feasible.any(-1)
     best_feasible = torch.where(feasible, q_r, torch.full_like(q_r, -torch.inf)).argmax(-1)
     first_feasible = feasible.to(torch.int8).argmax(-1)  # argmax returns the first maximum
-    index = torch.where(any_feasible, best_feasible, q_f.argmin(-1))
+    chosen = first_feasible if pick == "first_feasible" else best_feasible
+    index = torch.where(any_feasible, chosen, q_f.argmin(-1))
     return Selection(index=index, fallback=~any_feasible, min_q_f=q_f.min(-1).values,
                      disagree=any_feasible & (best_feasible != first_feasible))
