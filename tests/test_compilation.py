@@ -172,3 +172,29 @@ def test_auto_compiles_a_run_whose_expected_time_repays_it(monkeypatch):
     assert result.metrics["train/compiled"] == 1.0
     assert trainer.compile_reason.startswith("compile = 'auto' -> on: compiling (~0 s) would be 0.0% of the")
     assert trainer.agent.compiled_sampler is not None  # evaluations inside the run compile too
+
+
+def test_auto_times_full_steps_only_after_a_critic_warmup(monkeypatch):
+    import aegis.learner.compilation as compilation
+    from aegis.learner.compilation import PROBE_STEPS
+    from aegis.learner.hooks import Hook
+
+    monkeypatch.setitem(compilation.COMPILE_SECONDS, "cpu", 1e-6)
+    monkeypatch.setattr(compilation, "_torch_compile", lambda fn: fn)
+    monkeypatch.setattr(compilation, "compile_dynamic", lambda fn: fn)
+
+    class Reasons(Hook):
+        def __init__(self):
+            self.at = {}
+
+        def after_step(self, trainer, step):
+            self.at[step] = trainer.compile_reason
+
+    seen = Reasons()
+    warmup = 30
+    trainer = _trainer(steps=warmup + 2 + PROBE_STEPS + 10, log_every=100, critic_warmup=warmup)
+    trainer.hooks.append(seen)
+    trainer.run()
+    # undecided (eager) through the warmup and the probe of full steps, decided right after
+    assert all(seen.at[s] == "" for s in range(1, warmup + 3 + PROBE_STEPS))
+    assert seen.at[warmup + 3 + PROBE_STEPS].startswith("compile = 'auto' -> on")

@@ -168,10 +168,12 @@ class Trainer:
 
 class _CompilePlan:
     """When the step gets compiled: at once for 'on', never for 'off'; for 'auto', after timing
-    PROBE_STEPS eager steps (two warm-up steps first), by `should_compile`'s rule."""
+    PROBE_STEPS eager steps (two warm-up steps first), by `should_compile`'s rule. A critic
+    warmup's steps cost about a third of a full one, so 'auto' times full steps only: the
+    warmup runs eager."""
 
     def __init__(self, trainer: Trainer, first: int):
-        self.trainer, self.first = trainer, first
+        self.trainer, self.first = trainer, max(first, trainer.cfg.critic_warmup)
         self.decided = False
         self.timer = 0.0
         if trainer.cfg.compile != "auto":
@@ -181,6 +183,8 @@ class _CompilePlan:
         if self.decided:
             return
         done = self.trainer.step - self.first
+        if done < 0:
+            return
         if done == 2:
             self.timer = time.perf_counter()
         elif done == 2 + PROBE_STEPS or self.trainer.step >= self.trainer.cfg.steps - 1:
