@@ -219,6 +219,14 @@ _NOT_IN_DIGEST = ("compile",)
 _ADDED_LATER = {"budget_sampling": "uniform", "v_r_infeasible": "retain", "q_f_select": "mean",
                 "negative_budget": "extrapolate", "critic_warmup": 0,
                 "candidate_pick": "q_r"}
+
+
+def fields_added_later() -> dict[str, Any]:
+    """Config fields added after runs were recorded, with the value those runs had: a run whose
+    params lack one ran with this value (readers group such runs with the ones that log it)."""
+    return dict(_ADDED_LATER)
+
+
 _UNIT = ("alpha", "tau_f", "tau_r", "gamma")
 _AT_LEAST_ONE = ("num_candidates", "diffusion_steps", "critic_batch_size", "actor_batch_size",
                  "steps", "critic_hidden", "actor_hidden", "actor_blocks",
@@ -393,4 +401,5 @@ def _type_name(name: str) -> str:
         kind, "a list of numbers")
 
 
-__all__ = ["AegisConfig", "PRESETS", "make_config", "config_from_dict", "field_docs"]
+__all__ = ["AegisConfig", "PRESETS", "make_config", "config_from_dict", "field_docs",
+           "fields_added_later"]

@@ -26,6 +26,7 @@ from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from aegis.config import fields_added_later
 from aegis.errors import ConfigError, DataError
 from aegis.tables.build import GAP, JobRun, canonical_number, number_or_text
 from aegis.tables.read import job_run, quoted, search_job_runs
@@ -148,7 +149,10 @@ def group_runs(runs: Iterable[CurveRun]) -> tuple[list[Group], list[str]]:
 
 
 def _config(run: CurveRun) -> tuple[tuple[str, str], ...]:
-    return tuple(sorted((k, canonical_number(v)) for k, v in run.params.items() if k != "seed"))
+    """The run's params minus the seed; a field added after the run was recorded reads as the
+    value the run had, so the run groups with later runs of its config."""
+    params = {**{k: str(v) for k, v in fields_added_later().items()}, **run.params}
+    return tuple(sorted((k, canonical_number(v)) for k, v in params.items() if k != "seed"))
 
 
 def _varying(configs: Sequence[tuple[tuple[str, str], ...]]) -> list[str]:

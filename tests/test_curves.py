@@ -88,6 +88,15 @@ def test_grouping_drops_only_the_seed():
     assert cells(curves, f"{HC} tau_f=0.9", FR) == {1: (0.5, 0.0, 1.0, 2)}
 
 
+def test_a_run_recorded_before_a_field_existed_groups_with_its_config():
+    # seed 0 predates candidate_pick and critic_warmup; seed 1 logs their defaults, seed 2 not
+    runs = [run(0, {FR: [(1, 1.0)]}), run(1, {FR: [(1, 0.0)]}, candidate_pick="q_r", critic_warmup=0),
+            run(2, {FR: [(1, 0.5)]}, candidate_pick="first_feasible")]
+    groups, _ = group_runs(runs)
+    assert [(g.label, [r.seed for r in g.runs]) for g in groups] == [
+        (f"{HC} candidate_pick=first_feasible", ["2"]), (f"{HC} candidate_pick=q_r", ["0", "1"])]
+
+
 def test_a_rerun_counts_once_and_a_finished_run_beats_a_running_one():
     runs = [run(0, {FR: [(1, 0.1)]}, start=1), run(0, {FR: [(1, 0.3)]}, start=2),
             run(1, {FR: [(1, 0.9)]}, start=3), run(1, {FR: [(1, 0.5)]}, status="RUNNING", start=4)]

@@ -19,6 +19,7 @@ from aegis.errors import ConfigError, DataError
 from aegis.reference import read_csv
 from aegis.tables import (JobRun, build_table, cell_texts, average_texts, render_csv,
                           render_latex, render_md, select_runs)
+from aegis.tables.build import varying_params
 
 ROOT = Path(__file__).resolve().parents[1]
 HC, SW = "HalfCheetahVel", "SwimmerVel"
@@ -120,6 +121,17 @@ def test_cells_pooling_different_configs_warn_and_where_narrows():
         select_runs(runs, ["tau=0.9"])
     with pytest.raises(ConfigError, match="--where must be KEY=VALUE, got 'penalty'"):
         select_runs(runs, ["penalty"])
+
+
+def test_a_run_recorded_before_a_field_existed_reads_as_its_value_then():
+    old, new = job(HC, 0.9, 0, 1.0, 0.5), job(HC, 0.9, 1, 1.0, 0.7)
+    new = JobRun(**{**new.__dict__, "params": {**new.params, "candidate_pick": "q_r"}})
+    other = JobRun(**{**job(HC, 0.9, 2, 0.0, 0.1).__dict__,
+                      "params": {**new.params, "seed": "2", "candidate_pick": "first_feasible"}})
+    # the run without the param ran with its default, q_r: no pooling warning, --where keeps it
+    assert build_table([old, new], "alpha").warnings == ()
+    assert [r.seed for r in select_runs([old, new, other], ["candidate_pick=q_r"])] == ["0", "1"]
+    assert "candidate_pick (first_feasible, q_r)" in varying_params([old, new, other], ("seed",))
 
 
 def test_levels_are_canonical_numbers():

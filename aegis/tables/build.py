@@ -15,6 +15,7 @@ from collections import defaultdict
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 
+from aegis.config import fields_added_later
 from aegis.episodes import Episodes
 from aegis.errors import ConfigError, DataError
 from aegis.intervals import Bootstrap, Interval, Sample, interval
@@ -53,6 +54,14 @@ class JobRun:
     def task(self) -> str:
         return self.tags.get(N.TASK) or self.params.get("task", "?")
 
+    def param(self, key: str, missing: str = "") -> str:
+        """The run's param `key`; a config field added after the run was recorded reads as the
+        value the run had (`aegis.config.fields_added_later`)."""
+        if key in self.params:
+            return self.params[key]
+        later = fields_added_later()
+        return str(later[key]) if key in later else missing
+
     @property
     def seed(self) -> str:
         return self.params.get("seed", "?")
@@ -67,7 +76,7 @@ class JobRun:
         method."""
         if by == "method":
             return self.tags.get(N.METHOD) or self.params.get("method", "?")
-        return canonical_number(self.params.get(by, "?"))
+        return canonical_number(self.param(by, "?"))
 
 
 @dataclass(frozen=True)
@@ -151,10 +160,10 @@ def select_runs(runs: Iterable[JobRun], where: Sequence[str]) -> list[JobRun]:
         key, value = key.strip(), value.strip()
         if not sep or not key:
             raise ConfigError(f"--where must be KEY=VALUE, got '{clause}'")
-        if not any(key in r.params for r in runs):
+        if not any(key in r.params for r in runs) and key not in fields_added_later():
             known = sorted({k for r in runs for k in r.params})
             raise ConfigError(f"--where: no job run has param '{key}'; params: {', '.join(known)}")
-        runs = [r for r in runs if canonical_number(r.params.get(key, "")) == canonical_number(value)]
+        runs = [r for r in runs if canonical_number(r.param(key)) == canonical_number(value)]
     return runs
 
 
@@ -319,7 +328,7 @@ def varying_params(runs: Sequence[JobRun], exclude: Sequence[str]) -> str:
     keys = sorted({k for r in runs for k in r.params} - set(exclude))
     varying = []
     for k in keys:
-        values = sorted({canonical_number(r.params.get(k, "")) for r in runs})
+        values = sorted({canonical_number(r.param(k)) for r in runs})
         if len(values) > 1:
             varying.append(f"{k} ({', '.join(values)})")
     return "; ".join(varying)
