@@ -31,7 +31,7 @@ from aegis.errors import ConfigError, DataError
 from aegis.tables.build import GAP, JobRun, canonical_number, number_or_text
 from aegis.tables.read import job_run, quoted, search_job_runs
 from aegis.tables.render import markdown_table, number_text
-from aegis.tracking.names import metric_key
+from aegis.tracking.names import Kind, metric_key, tag_is
 from aegis.tracking.runs import search as search_all_runs
 from aegis.tracking.store import read_store, require_experiment
 from aegis.tracking.runs import FINISHED, KIND, PARENT, RUNNING, SWEEP
@@ -151,8 +151,8 @@ def group_runs(runs: Iterable[CurveRun]) -> tuple[list[Group], list[str]]:
 def _config(run: CurveRun) -> tuple[tuple[str, str], ...]:
     """The run's params minus the seed; a field added after the run was recorded reads as the
     value the run had, so the run groups with later runs of its config."""
-    params = {**{k: str(v) for k, v in fields_added_later().items()}, **run.params}
-    return tuple(sorted((k, canonical_number(v)) for k, v in params.items() if k != "seed"))
+    keys = (set(run.params) | set(fields_added_later())) - {"seed"}
+    return tuple(sorted((k, canonical_number(run.param(k))) for k in keys))
 
 
 def _varying(configs: Sequence[tuple[tuple[str, str], ...]]) -> list[str]:
@@ -381,8 +381,9 @@ def log_on_parent(experiment: str, runs: Sequence[JobRun], paths: Sequence[Path]
 
     client, uri = read_store(uri)
     exp = require_experiment(client, experiment, uri)
-    filt = f"tags.`{KIND}` = 'sweep'" + (f" and tags.`{SWEEP}` = {quoted(sweep, '--sweep')}"
-                                         if sweep else "")
+    if sweep:
+        quoted(sweep, "--sweep")  # the same one-line error as the job runs' search
+    filt = tag_is(KIND, Kind.SWEEP) + (f" and {tag_is(SWEEP, sweep)}" if sweep else "")
     parent = pick_parent(runs, search_all_runs(client, [exp.experiment_id], filt))
     if parent is None:
         return None
