@@ -28,7 +28,7 @@ BUDGET_SAMPLINGS = ("uniform", "mixed")
 V_R_INFEASIBLE = ("retain", "drop")
 NEGATIVE_BUDGETS = ("extrapolate", "exhausted")
 Q_F_SELECT = ("mean", "max")
-CANDIDATE_PICKS = ("q_r", "first_feasible")
+CANDIDATE_PICKS = ("q_r", "first_feasible", "weighted")
 
 
 @dataclass(frozen=True)
@@ -139,9 +139,13 @@ class AegisConfig:
     favours those whose Q_f is underestimated; 'max' is the cost-side counterpart of Q_r's min."""
     candidate_pick: str = "q_r"
     """Which candidate passing appendix D's filter Q_f <= delta acts: 'q_r', the highest Q_r
-    (appendix D), or 'first_feasible', the first of the policy's samples that passes (Q_r then
-    shapes the policy through eq. 24's weights only). An argmax over N off-data candidates picks
-    up Q_r's errors; without a feasible candidate both fall back to the smallest Q_f. AEGIS only."""
+    (appendix D), 'first_feasible', the first of the policy's samples that passes (Q_r then
+    shapes the policy through eq. 24's weights only), or 'weighted', one passing sample drawn
+    with probability proportional to eq. 24's weight exp(beta Q_r): the candidates are draws
+    from the policy, so this resamples them toward the policy eq. 23 trains for, between the
+    argmax (beta -> inf) and the first sample (beta -> 0). An argmax over N off-data candidates
+    picks up Q_r's errors; without a feasible candidate all three fall back to the smallest Q_f.
+    AEGIS only."""
     target_tau: float = 0.005
     """Polyak rate of the Q_f and Q_r target networks used by the V losses (IQL)."""
     actor_ema_tau: float = 0.001

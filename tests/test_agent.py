@@ -79,10 +79,49 @@ def test_first_feasible_pick_takes_the_policys_first_sample_within_budget():
     assert selection_details(q_r[:1], q_f, T([2.0])).index.tolist() == [3]
 
 
+def test_weighted_pick_draws_feasible_candidates_in_proportion_to_exp_beta_q_r():
+    # Candidates 0, 2, 3 pass the filter, with Q_r chosen so that their weights exp(beta Q_r) at
+    # beta = 2 are 1 : 2 : 3; candidate 1 is infeasible, however high its Q_r.
+    beta = 2.0
+    q_r = T([[0.0, 50.0, math.log(2.0) / beta, math.log(3.0) / beta]]).repeat(60000, 1)
+    q_f = T([[1.0, 3.0, 0.5, 0.1]]).repeat(60000, 1)
+    g = torch.Generator().manual_seed(0)
+    d = selection_details(q_r, q_f, torch.full((60000,), 2.0), pick="weighted", beta=beta, generator=g)
+    share = torch.bincount(d.index, minlength=4).double() / 60000
+    assert share[1] == 0.0
+    assert share.tolist() == pytest.approx([1 / 6, 0.0, 2 / 6, 3 / 6], abs=0.01)
+    assert not d.fallback.any()
+
+
+def test_weighted_pick_tends_to_the_argmax_and_to_a_uniform_feasible_draw():
+    q_r = T([[5.0, 9.0, 1.0, 7.0], [5.0, 9.0, 1.0, 7.0]])
+    q_f = T([[1.0, 3.0, 0.5, 0.1], [4.0, 6.0, 5.0, 7.0]])
+    delta = T([2.0, 2.0])
+    g = torch.Generator().manual_seed(0)
+    d = selection_details(q_r, q_f, delta, pick="weighted", beta=1e4, generator=g)
+    # Row 0: the highest feasible Q_r (7 at candidate 3), as appendix D; row 1: no candidate
+    # is feasible, so the smallest Q_f, as with every pick.
+    assert d.index.tolist() == [3, 0]
+    assert d.fallback.tolist() == [False, True]
+    draws = selection_details(q_r[:1].repeat(30000, 1), q_f[:1].repeat(30000, 1), torch.full((30000,), 2.0),
+                              pick="weighted", beta=0.0, generator=g).index
+    assert (torch.bincount(draws, minlength=4).double() / 30000).tolist() == pytest.approx(
+        [1 / 3, 0.0, 1 / 3, 1 / 3], abs=0.01)
+
+
+def test_weighted_pick_repeats_with_its_generator_and_needs_beta():
+    q_r, q_f, delta = torch.randn(50, 8), torch.rand(50, 8), torch.full((50,), 0.5)
+    first = selection_details(q_r, q_f, delta, "weighted", 3.0, torch.Generator().manual_seed(7)).index
+    again = selection_details(q_r, q_f, delta, "weighted", 3.0, torch.Generator().manual_seed(7)).index
+    assert torch.equal(first, again)
+    with pytest.raises(ValueError, match="needs beta"):
+        selection_details(q_r, q_f, delta, "weighted")
+
+
 def test_candidate_pick_is_for_aegis_only():
     with pytest.raises(ConfigError, match=r"^config field 'candidate_pick' = 'first_feasible' needs method 'aegis'"):
         make_config("smoke", method="idql-saute", candidate_pick="first_feasible")
-    with pytest.raises(ConfigError, match=r"^config field 'candidate_pick' must be one of q_r, first_feasible"):
+    with pytest.raises(ConfigError, match=r"^config field 'candidate_pick' must be one of q_r, first_feasible, weighted"):
         make_config("smoke", candidate_pick="best")
 
 

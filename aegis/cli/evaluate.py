@@ -6,6 +6,8 @@ import argparse
 import sys
 from pathlib import Path
 
+from aegis.config import CANDIDATE_PICKS
+
 
 COMPILE_ROWS = 1000
 """Measured (benchmarks/evaluate.py): at 10 episodes x N = 256 the compiled sampler is 2.4x
@@ -29,10 +31,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--q-f-select", choices=("mean", "max"), default=None,
                    help="how the Q_f <= delta filter reads the Q_f ensemble: its mean or its most "
                         "pessimistic member (default: the run's q_f_select)")
-    p.add_argument("--pick", choices=("q_r", "first_feasible"), default=None,
-                   help="which candidate within the budget acts: the highest Q_r (appendix D) or "
-                        "the policy's first sample that passes the filter (default: the run's "
-                        "candidate_pick)")
+    p.add_argument("--pick", choices=CANDIDATE_PICKS, default=None,
+                   help="which candidate within the budget acts: the highest Q_r (appendix D), "
+                        "the policy's first sample that passes the filter, or one drawn by eq. "
+                        "24's weight exp(beta Q_r) (default: the run's candidate_pick)")
     p.add_argument("--dataset", default=None,
                    help="DSRL file whose return range normalizes CRR (default: the run's data)")
     p.add_argument("--out", type=Path, default=None,

@@ -142,6 +142,7 @@ class AegisAgent(nn.Module):
             if self.bf16 else contextlib.nullcontext
         self.sample_generator = torch.Generator(device=self.device).manual_seed(cfg.seed)
         self._check_generator = torch.Generator(device=self.device).manual_seed(cfg.seed)
+        self.pick_generator = torch.Generator().manual_seed(cfg.seed)  # candidate_pick = 'weighted'
         self.eager_losses = {"reward": self._reward_losses, "actor": self._actor_loss}
         if self.feasibility:
             self.eager_losses["feasibility"] = self._feasibility_losses
@@ -391,7 +392,8 @@ class AegisAgent(nn.Module):
         nan = np.full(rows, np.nan)
         if self.feasibility:
             q_f = self.selection_q_f(obs_n, cand).view(rows, n)
-            choice = selection_details(q_r, q_f, delta, self.cfg.candidate_pick)
+            choice = selection_details(q_r, q_f, delta, self.cfg.candidate_pick, self.cfg.beta,
+                                       self.pick_generator)
             idx = choice.index
             details = dict(fallback=choice.fallback.cpu().numpy(), min_q_f=choice.min_q_f.cpu().numpy(),
                            disagree=choice.disagree.cpu().numpy(), v_f=v_f.cpu().numpy(),
@@ -447,10 +449,13 @@ class AegisAgent(nn.Module):
     def full_state(self) -> dict:
         return {"networks": self.state_dict(),
                 "optimizers": {k: o.state_dict() for k, o in self.optimizers.items()},
-                "sample_generator": self.sample_generator.get_state()}
+                "sample_generator": self.sample_generator.get_state(),
+                "pick_generator": self.pick_generator.get_state()}
 
     def load_full_state(self, state: dict) -> None:
         self.load_state_dict(state["networks"])
         for k, o in self.optimizers.items():
             o.load_state_dict(state["optimizers"][k])
         self.sample_generator.set_state(state["sample_generator"])
+        if "pick_generator" in state:  # checkpoints from before candidate_pick = 'weighted'
+            self.pick_generator.set_state(state["pick_generator"])

@@ -34,16 +34,35 @@ class Selection:
     sample), so Q_r's ranking changed the action, (E,). False at a fallback."""
 
 
+def resample_by_weight(q_r: torch.Tensor, feasible: torch.Tensor, beta: float,
+                       generator: torch.Generator | None = None) -> torch.Tensor:
+    """One candidate per row, drawn with probability w_i / sum_j w_j, w = 1{feasible} exp(beta Q_r)
+    (eq. 24's weight; V_r(s, delta) is the same for every candidate of a row, so it cancels).
+    Candidates drawn from the policy and resampled so are draws from the policy that eq. 23
+    trains toward (self-normalized importance sampling). Rows with no feasible candidate get
+    index 0, for the caller's fallback. q_r, feasible: (E, N) -> indices (E,)."""
+    logits = torch.where(feasible, beta * q_r.float(), torch.full_like(q_r, -torch.inf, dtype=torch.float32))
+    logits = torch.where(feasible.any(-1, keepdim=True), logits, torch.zeros_like(logits))
+    probs = torch.softmax(logits, -1)
+    return torch.multinomial(probs.cpu(), 1, generator=generator).squeeze(-1).to(q_r.device)
+
+
 def selection_details(q_r: torch.Tensor, q_f: torch.Tensor, delta: torch.Tensor,
-                      pick: str = "q_r") -> Selection:
+                      pick: str = "q_r", beta: float | None = None,
+                      generator: torch.Generator | None = None) -> Selection:
     """`select_feasible_highest_reward` with its diagnostics; pick = 'first_feasible' takes the
-    first candidate that passes the filter instead (AegisConfig.candidate_pick).
-    q_r, q_f: (E, N); delta: (E,)."""
+    first candidate that passes the filter instead, 'weighted' one drawn by eq. 24's weight at
+    inverse temperature beta (AegisConfig.candidate_pick). q_r, q_f: (E, N); delta: (E,)."""
     feasible = q_f <= delta.unsqueeze(-1)
     any_feasible = feasible.any(-1)
     best_feasible = torch.where(feasible, q_r, torch.full_like(q_r, -torch.inf)).argmax(-1)
     first_feasible = feasible.to(torch.int8).argmax(-1)  # argmax returns the first maximum
-    chosen = first_feasible if pick == "first_feasible" else best_feasible
+    if pick == "weighted":
+        if beta is None:
+            raise ValueError("pick = 'weighted' needs beta")
+        chosen = resample_by_weight(q_r, feasible, beta, generator)
+    else:
+        chosen = first_feasible if pick == "first_feasible" else best_feasible
     index = torch.where(any_feasible, chosen, q_f.argmin(-1))
     return Selection(index=index, fallback=~any_feasible, min_q_f=q_f.min(-1).values,
                      disagree=any_feasible & (best_feasible != first_feasible))
