@@ -91,6 +91,7 @@ def test_weighted_pick_draws_feasible_candidates_in_proportion_to_exp_beta_q_r()
     assert share[1] == 0.0
     assert share.tolist() == pytest.approx([1 / 6, 0.0, 2 / 6, 3 / 6], abs=0.01)
     assert not d.fallback.any()
+    assert torch.equal(d.disagree, d.index != 0)  # Q_r changed the action unless it drew the first sample
 
 
 def test_weighted_pick_tends_to_the_argmax_and_to_a_uniform_feasible_draw():

@@ -30,8 +30,8 @@ class Selection:
     min_q_f: torch.Tensor
     """The smallest Q_f among the candidates, (E,): delta_t below it forces the fallback."""
     disagree: torch.Tensor
-    """The highest-Q_r feasible candidate is not the first feasible one (the policy's own
-    sample), so Q_r's ranking changed the action, (E,). False at a fallback."""
+    """The chosen candidate is not the first feasible one (the policy's own sample), so Q_r
+    changed the action, (E,). False at a fallback and under pick = 'first_feasible'."""
 
 
 def resample_by_weight(q_r: torch.Tensor, feasible: torch.Tensor, beta: float,
@@ -65,4 +65,4 @@ def selection_details(q_r: torch.Tensor, q_f: torch.Tensor, delta: torch.Tensor,
         chosen = first_feasible if pick == "first_feasible" else best_feasible
     index = torch.where(any_feasible, chosen, q_f.argmin(-1))
     return Selection(index=index, fallback=~any_feasible, min_q_f=q_f.min(-1).values,
-                     disagree=any_feasible & (best_feasible != first_feasible))
+                     disagree=any_feasible & (chosen != first_feasible))
