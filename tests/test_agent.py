@@ -167,6 +167,24 @@ def test_act_returns_actions_in_the_env_space():
     assert agent.normalize_actions(x).tolist() == [[-1.0, 1.0], [0.0, 0.0]]
 
 
+def test_weighted_pick_continues_its_draws_across_a_checkpoint():
+    cfg = make_config("smoke", num_candidates=8, candidate_pick="weighted")
+    obs, budgets = np.random.randn(6, 4).astype(np.float32), np.full(6, 50.0, np.float32)
+    agent = AegisAgent(cfg, _spec())
+    agent.act(obs, budgets)
+    state = agent.full_state()
+    expected = agent.decide(obs, budgets)
+    restored = AegisAgent(cfg, _spec())
+    restored.load_full_state(state)
+    again = restored.decide(obs, budgets)
+    assert np.array_equal(again.actions, expected.actions)
+    # The same candidates (the sample generator is restored) with the pick's generator from a
+    # fresh seed, as an older checkpoint loads, draw other actions.
+    fresh = AegisAgent(cfg, _spec())
+    fresh.load_full_state({k: v for k, v in state.items() if k != "pick_generator"})
+    assert not np.array_equal(fresh.decide(obs, budgets).actions, expected.actions)
+
+
 def test_budget_code_is_clipped():
     agent = AegisAgent(make_config("smoke"), _spec())
     assert agent.budget_code(T([-500.0, 50.0, 100.0, 1e4])).squeeze(-1).tolist() == [-1.0, 0.5, 1.0, 1.0]
