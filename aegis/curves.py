@@ -253,8 +253,40 @@ def format_point(point: Point | None) -> str:
     return f"{point.mean:.2f} [{point.low:.2f}, {point.high:.2f}] ({point.n})"
 
 
+def halfway_step(steps: int, critic_warmup: int = 0) -> int:
+    """S/2 of a run whose actor trains S = steps - critic_warmup steps: the critic warmup
+    trains no policy, so a curve's midpoint is halfway through the actor's steps."""
+    return critic_warmup + (steps - critic_warmup) // 2
+
+
+def halfway_rows(curves: Curves) -> list[list[str]]:
+    """Per group: the mean CRR at S/2 and at S (its `steps`), their change, and the lowest FR any
+    seed had after the first policy evaluation: is the curve still falling where it is read?"""
+    crr, fr = metric_key("crr", curves.budget), metric_key("fr", curves.budget)
+    rows = []
+    for g in curves.groups:
+        params = dict(g.params)
+        try:
+            steps, warmup = int(float(params["steps"])), int(float(params.get("critic_warmup", "0")))
+        except (KeyError, ValueError):
+            continue
+        half = halfway_step(steps, warmup)
+        at = {p.step: p for p in curves.curve(g.label, crr)}
+        a, b = at.get(half), at.get(steps)
+        change = (f"{b.mean - a.mean:+.3f}" if a is not None and b is not None
+                  and a.mean is not None and b.mean is not None else GAP)
+        later = [v for r in g.runs
+                 for _, v in sorted((k, v) for k, v in _by_step(r.history.get(fr, ())).items() if k > warmup)[1:]
+                 if math.isfinite(v)]
+        rows.append([g.label, f"{steps - warmup}", format_point(a) if a else f"{GAP} (none at {half})",
+                     format_point(b) if b else f"{GAP} (none at {steps})", change,
+                     f"{min(later):.2f}" if later else GAP])
+    return rows
+
+
 def render_md(curves: Curves) -> str:
-    """One row per group at its last step; a metric whose last step is earlier says so (@step)."""
+    """One row per group at its last step; a metric whose last step is earlier says so (@step).
+    With CRR among the metrics, a second table reads each curve at S/2 and S (`halfway_rows`)."""
     header = ["group", "seeds", "step", *curves.metrics]
     rows = []
     for g in curves.groups:
@@ -273,6 +305,13 @@ def render_md(curves: Curves) -> str:
                 "in brackets (bootstrap over seeds for 3 or more, min-max for 2), seed count in "
                 "parentheses."]
     out += [f"- {n}" for n in curves.notes]
+    halfway = halfway_rows(curves) if metric_key("crr", curves.budget) in curves.metrics else []
+    if halfway:
+        out += ["", *markdown_table(["group", "S (the actor's steps)", "CRR at S/2", "CRR at S",
+                                     "change", "lowest FR after the first"], halfway),
+                "", "S is the group's `steps` less its `critic_warmup` (the warmup trains no "
+                    "policy), S/2 the step halfway through the actor's; the lowest FR is over "
+                    "every seed's policy evaluations after its first."]
     if curves.warnings:
         out += ["", "Warnings:"] + [f"- {w}" for w in curves.warnings]
     return "\n".join(out) + "\n"

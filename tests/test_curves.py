@@ -12,8 +12,8 @@ import pytest
 from scipy.stats import bootstrap
 
 from aegis.cli import main
-from aegis.curves import (BOOTSTRAP_SEED, CurveRun, build_curves, group_runs, metric_keys,
-                          render_md, seed_interval)
+from aegis.curves import (BOOTSTRAP_SEED, CurveRun, build_curves, group_runs, halfway_rows,
+                          halfway_step, metric_keys, render_md, seed_interval)
 from aegis.errors import ConfigError, DataError
 
 HC = "HalfCheetahVel"
@@ -51,6 +51,28 @@ def test_two_seeds_give_their_mean_and_min_max_and_one_seed_no_interval():
     md = render_md(curves)
     assert f"| {HC} a=0.5 | 3 (1 running) | 20   | 0.80 [0.60, 1.00] (2) |" in md
     assert f"| {HC} a=0.9 | 1             | 10   | 0.50 (1)              |" in md
+
+
+def test_halfway_table_reads_each_curve_at_half_the_actors_steps_and_at_its_end():
+    assert halfway_step(30000, 20000) == 25000 and halfway_step(10000) == 5000
+    # The actor trains steps 20-40 after a critic warmup of 20: S/2 is step 30, not 20.
+    runs = [run(0, {CRR: [(25, 0.1), (30, 0.40), (35, 0.0), (40, 0.35)],
+                    FR: [(25, 0.2), (30, 0.8), (35, 1.0), (40, 0.9)]}, steps=40, critic_warmup=20),
+            run(1, {CRR: [(25, 0.3), (30, 0.30), (35, 0.2), (40, 0.25)],
+                    FR: [(25, 0.0), (30, 1.0), (35, 0.7), (40, 1.0)]}, steps=40, critic_warmup=20),
+            # No warmup and no evaluation at S/2 = 15.
+            run(0, {CRR: [(10, 0.2), (20, 0.3)], FR: [(10, 1.0), (20, 1.0)]}, alpha=0.9, steps=30)]
+    curves = build_curves(runs, ["eval/fr", "eval/crr"])
+    rows = {r[0]: r[1:] for r in halfway_rows(curves)}
+    # Means 0.35 at 30 and 0.30 at 40: -0.05. The lowest FR skips each seed's first evaluation
+    # (0.2 and 0.0 at step 25), so it is seed 1's 0.7.
+    assert rows[f"{HC} a=0.5 critic_warmup=20 steps=40"] == ["20", "0.35 [0.30, 0.40] (2)", "0.30 [0.25, 0.35] (2)",
+                                            "-0.050", "0.70"]
+    assert rows[f"{HC} a=0.9 critic_warmup=0 steps=30"] == ["30", "— (none at 15)", "— (none at 30)", "—", "1.00"]
+    md = render_md(curves)
+    assert "| S (the actor's steps) | CRR at S/2" in md and "| -0.050 |" in md
+    # Without CRR among the metrics there is nothing to read halfway.
+    assert "CRR at S/2" not in render_md(build_curves(runs, ["eval/fr"]))
 
 
 def test_three_seeds_bootstrap_the_mean_reproducibly():
