@@ -275,13 +275,17 @@ def halfway_rows(curves: Curves) -> list[list[str]]:
         a, b = at.get(half), at.get(steps)
         change = (f"{b.mean - a.mean:+.3f}" if a is not None and b is not None
                   and a.mean is not None and b.mean is not None else GAP)
-        later = [v for r in g.runs
-                 for _, v in sorted((k, v) for k, v in _by_step(r.history.get(fr, ())).items() if k > warmup)[1:]
-                 if math.isfinite(v)]
+        later = [v for r in g.runs for v in _after_first_policy_evaluation(r.history.get(fr, ()), warmup)]
         rows.append([g.label, f"{steps - warmup}", format_point(a) if a else f"{GAP} (none at {half})",
                      format_point(b) if b else f"{GAP} (none at {steps})", change,
                      f"{min(later):.2f}" if later else GAP])
     return rows
+
+
+def _after_first_policy_evaluation(history: Sequence[tuple[int, float]], warmup: int) -> list[float]:
+    """The finite values logged after the critic warmup, less the first of them."""
+    policy = sorted((step, v) for step, v in _by_step(history).items() if step > warmup)
+    return [v for _, v in policy[1:] if math.isfinite(v)]
 
 
 def render_md(curves: Curves) -> str:

@@ -39,11 +39,10 @@ def resample_by_weight(q_r: torch.Tensor, feasible: torch.Tensor, beta: float,
     """One candidate per row, drawn with probability w_i / sum_j w_j, w = 1{feasible} exp(beta Q_r)
     (eq. 24's weight; V_r(s, delta) is the same for every candidate of a row, so it cancels).
     Candidates drawn from the policy and resampled so are draws from the policy that eq. 23
-    trains toward (self-normalized importance sampling). Rows with no feasible candidate get
-    index 0, for the caller's fallback. q_r, feasible: (E, N) -> indices (E,)."""
-    logits = torch.where(feasible, beta * q_r.float(), torch.full_like(q_r, -torch.inf, dtype=torch.float32))
-    logits = torch.where(feasible.any(-1, keepdim=True), logits, torch.zeros_like(logits))
-    probs = torch.softmax(logits, -1)
+    trains toward (self-normalized importance sampling). A row with no feasible candidate
+    draws uniformly, and the caller's fallback replaces it. q_r, feasible: (E, N) -> indices (E,)."""
+    logits = (beta * q_r.float()).masked_fill(~feasible, -torch.inf)
+    probs = torch.softmax(logits, -1).nan_to_num(1.0)  # a row of -inf softmaxes to NaN
     return torch.multinomial(probs.cpu(), 1, generator=generator).squeeze(-1).to(q_r.device)
 
 
@@ -55,14 +54,15 @@ def selection_details(q_r: torch.Tensor, q_f: torch.Tensor, delta: torch.Tensor,
     inverse temperature beta (AegisConfig.candidate_pick). q_r, q_f: (E, N); delta: (E,)."""
     feasible = q_f <= delta.unsqueeze(-1)
     any_feasible = feasible.any(-1)
-    best_feasible = torch.where(feasible, q_r, torch.full_like(q_r, -torch.inf)).argmax(-1)
     first_feasible = feasible.to(torch.int8).argmax(-1)  # argmax returns the first maximum
     if pick == "weighted":
         if beta is None:
             raise ValueError("pick = 'weighted' needs beta")
         chosen = resample_by_weight(q_r, feasible, beta, generator)
+    elif pick == "first_feasible":
+        chosen = first_feasible
     else:
-        chosen = first_feasible if pick == "first_feasible" else best_feasible
+        chosen = torch.where(feasible, q_r, torch.full_like(q_r, -torch.inf)).argmax(-1)
     index = torch.where(any_feasible, chosen, q_f.argmin(-1))
     return Selection(index=index, fallback=~any_feasible, min_q_f=q_f.min(-1).values,
                      disagree=any_feasible & (chosen != first_feasible))
