@@ -282,6 +282,52 @@ def halfway_rows(curves: Curves) -> list[list[str]]:
     return rows
 
 
+def plateau_rows(curves: Curves) -> list[list[str]]:
+    """Per seed of a group trained on past another group's end (the same config but a larger
+    `steps`, such as S to 3S): that seed's CRR at the shorter group's end and at its own, and the
+    change: is S on a plateau or a peak? The reading at S comes from the shorter group's run of the
+    same seed, else from the longer run's own history. A longer run still RUNNING shows its latest
+    reading instead, flagged."""
+    crr = metric_key("crr", curves.budget)
+    rows = []
+    for long in curves.groups:
+        for short in curves.groups:
+            steps = _steps_apart(long, short)
+            if steps is None:
+                continue
+            (s_long, s_short), warmup = steps, int(float(dict(long.params).get("critic_warmup", "0")))
+            shorter = {r.seed: r for r in short.runs}
+            for r in long.runs:
+                own = _by_step(r.history.get(crr, ()))
+                base = shorter.get(r.seed)
+                at_s = _by_step(base.history.get(crr, ())).get(s_short) if base else None
+                at_s = own.get(s_short) if at_s is None else at_s
+                end_step = s_long if s_long in own or not own else max(own)
+                at_end = own.get(end_step)
+                change = (f"{at_end - at_s:+.3f}" if at_s is not None and at_end is not None
+                          and math.isfinite(at_s) and math.isfinite(at_end) else GAP)
+                end_text = _value(at_end) + (f" @{end_step} ({r.status.lower()})"
+                                             if end_step != s_long else "")
+                rows.append([long.label, str(r.seed), f"{s_short - warmup}", f"{s_long - warmup}",
+                             _value(at_s), end_text, change])
+    return rows
+
+
+def _steps_apart(long: Group, short: Group) -> tuple[int, int] | None:
+    """(long's steps, short's steps) when the two groups' configs differ in `steps` alone and
+    long's is the larger; else None."""
+    a, b = dict(long.params), dict(short.params)
+    try:
+        s_long, s_short = int(float(a.pop("steps"))), int(float(b.pop("steps")))
+    except (KeyError, ValueError):
+        return None
+    return (s_long, s_short) if a == b and s_long > s_short else None
+
+
+def _value(v: float | None) -> str:
+    return f"{v:.3f}" if v is not None and math.isfinite(v) else GAP
+
+
 def _after_first_policy_evaluation(history: Sequence[tuple[int, float]], warmup: int) -> list[float]:
     """The finite values logged after the critic warmup, less the first of them."""
     policy = sorted((step, v) for step, v in _by_step(history).items() if step > warmup)
@@ -290,7 +336,8 @@ def _after_first_policy_evaluation(history: Sequence[tuple[int, float]], warmup:
 
 def render_md(curves: Curves) -> str:
     """One row per group at its last step; a metric whose last step is earlier says so (@step).
-    With CRR among the metrics, a second table reads each curve at S/2 and S (`halfway_rows`)."""
+    With CRR among the metrics, a second table reads each curve at S/2 and S (`halfway_rows`),
+    and a third each longer run at S and at its end (`plateau_rows`)."""
     header = ["group", "seeds", "step", *curves.metrics]
     rows = []
     for g in curves.groups:
@@ -316,6 +363,13 @@ def render_md(curves: Curves) -> str:
                 "", "S is the group's `steps` less its `critic_warmup` (the warmup trains no "
                     "policy), S/2 the step halfway through the actor's; the lowest FR is over "
                     "every seed's policy evaluations after its first."]
+    plateau = plateau_rows(curves) if metric_key("crr", curves.budget) in curves.metrics else []
+    if plateau:
+        out += ["", *markdown_table(["group", "seed", "S", "trained to", "CRR at S", "CRR at its end",
+                                     "change"], plateau),
+                "", "Each seed of a group that differs from another only in `steps`, trained on "
+                    "past that group's S: its CRR at S (the shorter run of the same seed) against "
+                    "its CRR at its own end. Steps count the actor's, as above."]
     if curves.warnings:
         out += ["", "Warnings:"] + [f"- {w}" for w in curves.warnings]
     return "\n".join(out) + "\n"

@@ -6,6 +6,7 @@ from __future__ import annotations
 import csv
 import io
 import math
+import re
 
 import numpy as np
 import pytest
@@ -13,7 +14,7 @@ from scipy.stats import bootstrap
 
 from aegis.cli import main
 from aegis.curves import (BOOTSTRAP_SEED, CurveRun, build_curves, group_runs, halfway_rows,
-                          halfway_step, metric_keys, render_md, seed_interval)
+                          halfway_step, metric_keys, plateau_rows, render_md, seed_interval)
 from aegis.errors import ConfigError, DataError
 
 HC = "HalfCheetahVel"
@@ -73,6 +74,29 @@ def test_halfway_table_reads_each_curve_at_half_the_actors_steps_and_at_its_end(
     assert "| S (the actor's steps) | CRR at S/2" in md and "| -0.050 |" in md
     # Without CRR among the metrics there is nothing to read halfway.
     assert "CRR at S/2" not in render_md(build_curves(runs, ["eval/fr"]))
+
+
+def test_plateau_table_reads_a_longer_run_at_the_shorter_groups_end_and_at_its_own():
+    # S = 20 actor steps after a warmup of 20; seeds 0 and 1 trained on to 3S (80 in all).
+    short = [run(0, {CRR: [(30, 0.2), (40, 0.30)]}, steps=40, critic_warmup=20),
+             run(1, {CRR: [(30, 0.1), (40, 0.25)]}, steps=40, critic_warmup=20)]
+    long = [run(0, {CRR: [(50, 0.3), (80, 0.27)]}, steps=80, critic_warmup=20),
+            # Seed 1 is still running: its latest reading stands in for its end, flagged.
+            run(1, {CRR: [(50, 0.2), (60, 0.40)]}, steps=80, critic_warmup=20, status="RUNNING"),
+            # Seed 2 has no shorter run and no reading at S of its own.
+            run(2, {CRR: [(80, 0.5)]}, steps=80, critic_warmup=20),
+            # Another alpha is another config: no row pairs it with the a=0.5 groups.
+            run(0, {CRR: [(80, 0.9)]}, alpha=0.9, steps=80, critic_warmup=20)]
+    curves = build_curves(short + long, ["eval/crr"])
+    rows = {(r[0], r[1]): r[2:] for r in plateau_rows(curves)}
+    label = f"{HC} a=0.5 steps=80"
+    assert set(rows) == {(label, "0"), (label, "1"), (label, "2")}
+    assert rows[(label, "0")] == ["20", "60", "0.300", "0.270", "-0.030"]
+    assert rows[(label, "1")] == ["20", "60", "0.250", "0.400 @60 (running)", "+0.150"]
+    assert rows[(label, "2")] == ["20", "60", "—", "0.500", "—"]
+    assert re.search(r"\| CRR at S +\| CRR at its end +\| change", render_md(curves))
+    # With no pair of groups apart in steps alone, there is no table.
+    assert "CRR at its end" not in render_md(build_curves(short, ["eval/crr"]))
 
 
 def test_three_seeds_bootstrap_the_mean_reproducibly():
