@@ -191,6 +191,10 @@ class AegisConfig:
     """Report training losses every this many steps."""
     checkpoint_every: int = 0
     """Write a resumable checkpoint every this many steps (0: only at the end)."""
+    keep_checkpoints: bool = False
+    """Also keep each of those checkpoints, and the last, as checkpoints/step-NNNNNNN.pt beside
+    checkpoint.pt, so any step can be evaluated again later (`aegis eval FILE`). Where the run's
+    files go, not what it computes, so it is left out of the config's digest."""
 
     def __post_init__(self) -> None:
         validate(self)
@@ -217,12 +221,17 @@ class AegisConfig:
         return hashlib.sha256(blob.encode()).hexdigest()[:16]
 
 
-_NOT_IN_DIGEST = ("compile",)
+_NOT_IN_DIGEST = ("compile", "keep_checkpoints")
 # Fields added after runs were recorded, with the value that reproduces those runs: at that
 # value a field stays out of the digest, so adding an option never orphans a stored run.
 _ADDED_LATER = {"budget_sampling": "uniform", "v_r_infeasible": "retain", "q_f_select": "mean",
                 "negative_budget": "extrapolate", "critic_warmup": 0,
                 "candidate_pick": "q_r"}
+
+
+def fields_not_in_digest() -> tuple[str, ...]:
+    """Config fields that say how a run runs or stores, not what it computes."""
+    return _NOT_IN_DIGEST
 
 
 def fields_added_later() -> dict[str, Any]:

@@ -26,7 +26,7 @@ from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from aegis.config import fields_added_later
+from aegis.config import fields_added_later, fields_not_in_digest
 from aegis.errors import ConfigError, DataError
 from aegis.tables.build import GAP, JobRun, canonical_number, number_or_text
 from aegis.tables.read import job_run, quoted, search_job_runs
@@ -149,9 +149,10 @@ def group_runs(runs: Iterable[CurveRun]) -> tuple[list[Group], list[str]]:
 
 
 def _config(run: CurveRun) -> tuple[tuple[str, str], ...]:
-    """The run's params minus the seed; a field added after the run was recorded reads as the
-    value the run had, so the run groups with later runs of its config."""
-    keys = (set(run.params) | set(fields_added_later())) - {"seed"}
+    """The run's params minus the seed and the fields outside the digest (how it ran, such as
+    `compile`); a field added after the run was recorded reads as the value the run had, so the
+    run groups with later runs of its config."""
+    keys = (set(run.params) | set(fields_added_later())) - {"seed", *fields_not_in_digest()}
     return tuple(sorted((k, canonical_number(run.param(k))) for k in keys))
 
 

@@ -7,6 +7,7 @@ A tracker with `log_dataset` also gets the data the job learned from (`dataset_i
 The job's directory holds:
   config.json     the resolved config
   checkpoint.pt   the last checkpoint (a rerun with the same config resumes from it)
+  checkpoints/    with keep_checkpoints, every checkpoint as step-NNNNNNN.pt
   eval.csv        one row per evaluation episode of the final evaluation (MuJoCo tasks)
   budgets.png     box plots of cost and reward returns against delta_0 (MuJoCo tasks)
   metrics.json    the last value of every metric

@@ -118,8 +118,10 @@ def test_three_seeds_bootstrap_the_mean_reproducibly():
     assert seed_interval([0.3, 0.3, 0.3]) == (0.3, 0.3)
 
 
-def test_grouping_drops_only_the_seed():
-    runs = [run(0, {FR: [(1, 1.0)]}, tau_f="0.90"), run(1, {FR: [(1, 0.0)]}, tau_f="0.9"),
+def test_grouping_drops_only_the_seed_and_how_a_run_ran():
+    # compile and keep_checkpoints say how a run ran, not what it computed: they pool.
+    runs = [run(0, {FR: [(1, 1.0)]}, tau_f="0.90", compile="on"),
+            run(1, {FR: [(1, 0.0)]}, tau_f="0.9", compile="auto", keep_checkpoints=True),
             run(1, {FR: [(1, 0.5)]}, tau_f="0.7"), run(0, {FR: [(1, 0.2)]}, task="SwimmerVel",
                                                       tau_f="0.9")]
     groups, warnings = group_runs(runs)
@@ -128,7 +130,7 @@ def test_grouping_drops_only_the_seed():
         (f"{HC} tau_f=0.7", ["1"]), (f"{HC} tau_f=0.9", ["0", "1"]),
         ("SwimmerVel tau_f=0.9", ["0"])]
     assert warnings == []
-    assert all("seed" not in dict(g.params) for g in groups)
+    assert all(not {"seed", "compile", "keep_checkpoints"} & set(dict(g.params)) for g in groups)
     assert dict(groups[1].params)["alpha"] == "0.5"
     curves = build_curves(runs, ["eval/fr"])
     assert cells(curves, f"{HC} tau_f=0.9", FR) == {1: (0.5, 0.0, 1.0, 2)}

@@ -197,3 +197,24 @@ def test_critic_warmup_must_leave_steps_for_the_actor():
         _cfg(critic_warmup=40)
     with pytest.raises(ConfigError, match=r"^config field 'critic_warmup' must be >= 0, got -1$"):
         _cfg(critic_warmup=-1)
+
+
+def test_keep_checkpoints_keeps_each_periodic_one_and_the_last_and_a_resume_adds_on(tmp_path):
+    data = _data()
+    cfg = _cfg(steps=25, checkpoint_every=10, keep_checkpoints=True)
+    spec = make_spec(cfg, data, -1.0, 1.0)
+    ckpt = tmp_path / "checkpoint.pt"
+    Trainer(cfg, data, spec, checkpoint_path=ckpt).run()
+    kept = tmp_path / "checkpoints"
+    assert sorted(p.name for p in kept.iterdir()) == ["step-0000010.pt", "step-0000020.pt",
+                                                      "step-0000025.pt"]
+    # Each is that step's checkpoint, not the last one written.
+    assert [torch.load(kept / f"step-00000{s}.pt", weights_only=True)["step"] for s in (10, 20, 25)] == [10, 20, 25]
+    assert torch.load(ckpt, weights_only=True)["step"] == 25
+    # Trained on to 40 from the last: 30 and 40 join; the kept 20 still holds step 20.
+    longer = Trainer.resume(ckpt, data, cfg=dataclasses.replace(cfg, steps=40))
+    longer.run()
+    assert sorted(p.name for p in kept.iterdir())[-2:] == ["step-0000030.pt", "step-0000040.pt"]
+    assert torch.load(kept / "step-0000020.pt", weights_only=True)["step"] == 20
+    # Off by default, and not part of what the config computes.
+    assert not _cfg().keep_checkpoints and cfg.digest() == _cfg(steps=25, checkpoint_every=10).digest()

@@ -8,6 +8,8 @@ from __future__ import annotations
 
 import logging
 import math
+import os
+import shutil
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -16,6 +18,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from aegis.atomic import atomic_write
 from aegis.learner.agent import AegisAgent, AgentSpec
 from aegis.learner.checkpoint import load_checkpoint, save_checkpoint
 from aegis.learner.compilation import PROBE_STEPS, should_compile
@@ -125,6 +128,17 @@ class Trainer:
             raise ValueError("no checkpoint path given")
         return save_checkpoint(target, self.state())
 
+    def keep(self) -> Path | None:
+        """With cfg.keep_checkpoints, checkpoint.pt as it is now under checkpoints/step-N.pt: a
+        hard link where the file system has them (the next save replaces checkpoint.pt by a new
+        file, so the link keeps this one), else a copy. A step already kept is left as it is."""
+        if not (self.cfg.keep_checkpoints and self.checkpoint_path):
+            return None
+        kept = self.checkpoint_path.parent / "checkpoints" / f"step-{self.step:07d}.pt"
+        if not kept.exists():
+            atomic_write(kept, lambda tmp: _link_or_copy(self.checkpoint_path, tmp))
+        return kept
+
     def publish(self, step: int, metrics: dict[str, float]) -> None:
         self.latest.update(metrics)
         for hook in self.hooks:
@@ -156,14 +170,24 @@ class Trainer:
                     hook.after_step(self, self.step)
                 if self.checkpoint_path and cfg.checkpoint_every and self.step % cfg.checkpoint_every == 0:
                     self.save()
+                    self.keep()
                 advance()
         seconds = time.perf_counter() - start
         if self.checkpoint_path:
             self.save()
+            self.keep()
         for hook in self.hooks:
             hook.on_train_end(self)
         done = self.step - first
         return TrainResult(self.step, seconds, done / seconds if seconds > 0 else 0.0, dict(self.latest))
+
+
+def _link_or_copy(source: Path, target: Path) -> None:
+    target.unlink(missing_ok=True)
+    try:
+        os.link(source, target)
+    except OSError:  # no hard links on this file system
+        shutil.copyfile(source, target)
 
 
 class _CompilePlan:
