@@ -184,12 +184,8 @@ def run_job(cfg: AegisConfig, out_dir: str | Path, tracker: Tracker | None = Non
     ckpt = out / "checkpoint.pt"
     atomic_write(out / "config.json", lambda tmp: tmp.write_text(json.dumps(cfg.to_dict(), indent=2)))
     tracker.log_params(cfg.to_dict())
-    start = ckpt if resume and ckpt.exists() else (shorter_run(out, cfg) if resume else None)
+    start = starting_checkpoint(out, cfg) if resume else None
     if start == ckpt:
-        previous = config_from_dict(load_checkpoint(ckpt)["config"])
-        if previous.digest() != cfg.digest():
-            raise ConfigError(f"'{ckpt}' holds a run of another config (digest {previous.digest()}, "
-                              f"this one is {cfg.digest()}); use another output directory")
         trainer = Trainer.resume(ckpt, data.dataset, all_hooks, device, progress)
     elif start is not None:
         print(f"aegis: training on from {start} (the same config, fewer steps) to step {cfg.steps}",
@@ -210,6 +206,25 @@ def run_job(cfg: AegisConfig, out_dir: str | Path, tracker: Tracker | None = Non
     return JobResult(cfg, out, result.step, result.seconds, result.steps_per_second, metrics, ckpt,
                      evaluation=evaluation.report if data.task is not None else None,
                      oracle=evaluation.report if data.mdp is not None else None)
+
+
+def starting_checkpoint(out: Path, cfg: AegisConfig) -> Path | None:
+    """The checkpoint a resumed job of `cfg` in `out` starts from: its own checkpoint.pt, else a
+    shorter run's (`shorter_run`), else None (from scratch). A checkpoint.pt of another config is
+    a ConfigError: it is never overwritten."""
+    ckpt = Path(out) / "checkpoint.pt"
+    if not ckpt.exists():
+        return shorter_run(Path(out), cfg)
+    previous = config_from_dict(load_checkpoint(ckpt)["config"])
+    if previous.digest() != cfg.digest():
+        raise ConfigError(f"'{ckpt}' holds a run of another config (digest {previous.digest()}, "
+                          f"this one is {cfg.digest()}); use another output directory")
+    return ckpt
+
+
+def checkpoint_step(path: str | Path) -> int:
+    """The training step a checkpoint was written at."""
+    return int(load_checkpoint(path)["step"])
 
 
 def shorter_run(out: Path, cfg: AegisConfig) -> Path | None:

@@ -309,6 +309,36 @@ def test_dry_run_lists_jobs_and_which_are_finished(mlflow_uri, tmp_path, capsys)
     assert client.get_experiment_by_name("elsewhere") is None
 
 
+def test_dry_run_says_where_each_job_would_start(mlflow_uri, tmp_path, capsys):
+    import torch
+
+    from aegis.cli import main
+
+    sweep_file = toy_sweep(tmp_path, "start", seeds=(0,), steps=30)
+    report = run_sweep(load_sweep(sweep_file), LaunchOptions(out=tmp_path / "runs"), live=False)
+    assert [o.outcome for o in report.outcomes] == [Outcome.FINISHED]
+    short = report.outcomes[0].job
+    short_dir = tmp_path / "runs" / short.key / short.digest
+    longer = load_sweep(sweep_file, ["steps=60"]).jobs[0]
+    long_dir = tmp_path / "runs" / longer.key / longer.digest
+
+    def plan_line() -> str:
+        assert main(["sweep", str(sweep_file), "steps=60", "--dry-run", "--out", str(tmp_path / "runs")]) == 0
+        return next(line for line in capsys.readouterr().out.splitlines() if longer.digest in line)
+
+    assert plan_line().endswith(f"run (trains on from step 30 of {short_dir})")
+    # Its own checkpoint, once it has one, comes first.
+    state = torch.load(short_dir / "checkpoint.pt", weights_only=True)
+    long_dir.mkdir(parents=True)
+    torch.save(state, long_dir / "checkpoint.pt")
+    # A checkpoint of the 30-step config there is not this job's: the worker would refuse it.
+    line = plan_line()
+    assert "run (and fail: " in line and "holds a run of another config" in line
+    state["config"]["steps"] = 60
+    torch.save(state, long_dir / "checkpoint.pt")
+    assert plan_line().endswith("run (resumes at step 30)")
+
+
 def test_dry_run_on_a_fresh_directory_creates_no_store(tmp_path, monkeypatch, capsys):
     from aegis.cli import main
 

@@ -101,9 +101,27 @@ def print_plan(the_plan, sweep, opts) -> None:
     width = max((len(j.key) for j in the_plan.jobs), default=0)
     for job in the_plan.jobs:
         run_id = the_plan.finished.get(job.digest)
-        action = f"skip (FINISHED run {run_id})" if run_id else "run"
+        action = (f"skip (FINISHED run {run_id})" if run_id
+                  else "run" + _start(opts.out_of(sweep) / job.key / job.digest, job.config))
         print(f"  {job.key:<{width}}  {job.digest}  {action}")
     print(f"{len(the_plan.to_run())} to run, {len(the_plan.skipped())} skipped as FINISHED")
+
+
+def _start(job_dir: Path, cfg) -> str:
+    """Where a job would start, as the worker decides it (`aegis.run.starting_checkpoint`)."""
+    from aegis.errors import ConfigError, DataError
+    from aegis.run import checkpoint_step, starting_checkpoint
+
+    try:
+        start = starting_checkpoint(job_dir, cfg)
+        if start is None:
+            return ""
+        step = checkpoint_step(start)
+    except (ConfigError, DataError) as err:
+        return f" (and fail: {err})"
+    if start.parent == job_dir:
+        return f" (resumes at step {step})"
+    return f" (trains on from step {step} of {start.parent})"
 
 
 def print_report(report) -> None:
