@@ -189,6 +189,8 @@ def make_store(uri: str, artifacts: Path) -> dict[str, str]:
             crr = sum(e[2] for e in feasible) / len(feasible) if feasible else float("nan")
             metrics += [Metric(f"eval/fr/{b!r}", len(feasible) / len(at), start, 100),
                         Metric(f"eval/crr/{b!r}", crr, start, 100)]
+        if i == 0:  # trained 15 of its 30 minutes; it waited the rest to be resumed
+            metrics.append(Metric("train/wall_seconds", 900.0, start, 100))
         client.log_batch(rid, metrics=metrics, params=[Param(k, str(v)) for k, v in params.items()])
         if status == "FINISHED":
             path = artifacts.parent / "upload" / rid / "eval.csv"
@@ -294,11 +296,13 @@ def test_report_figures_compute_and_parent_artifacts(report, store):
     # episodes of sd 0.011: about ±0.006), reward 0.2 + 0.1 * 4 + 0.01 seed (0.60, 0.61, 0.62).
     part = text.split("### SwimmerVel", 1)[1]
     assert "| 16 | 8.01 (8.01–8.02) | 0.61 (0.60–0.62)           | 3     | 12       |" in part
-    # 21 job runs of half an hour each, one after another, on one host.
+    # 21 job runs of half an hour each, one after another, on one host; the first trained for a
+    # quarter of an hour of its half (train/wall_seconds 900).
     assert "- Job runs: 21 (1 FAILED, 20 FINISHED), in experiments repro." in text
-    assert "- Job wall time: 10.50 hours in all" in text
-    # The 9 Table 1 runs at 2 threads, the 12 others at one core: 9 + 6 CPU-hours.
-    assert ("- CPU-hours: 15.00, each run's wall time times its torch threads (tag aegis.threads); "
+    assert ("- Job wall time: 10.25 hours in all: 1 run(s) by their train/wall_seconds (training "
+            "time summed over resumes), 20 from MLflow's start to end.") in text
+    # The 9 Table 1 runs at 2 threads, the 12 others at one core: 9 + 5.75 CPU-hours.
+    assert ("- CPU-hours: 14.75, each run's wall time times its torch threads (tag aegis.threads); "
             "12 run(s) without a count, or with torch's default (0), counted as one core.") in text
     assert "- Elapsed: 2026-09-21 14:13 to 2026-09-22 00:43 UTC, 10.50 hours." in text
     assert "- Machine: box-a (21 job runs) (tag aegis.host)." in text

@@ -34,7 +34,10 @@ class Recorder(Hook):
 
 
 def _losses(rec):
-    return [(s, {k: v for k, v in m.items() if k.startswith("loss/")}) for s, m in rec.rows]
+    """The losses of each published set that has any (the last set, train/wall_seconds alone,
+    has none)."""
+    rows = [(s, {k: v for k, v in m.items() if k.startswith("loss/")}) for s, m in rec.rows]
+    return [(s, m) for s, m in rows if m]
 
 
 def _cfg(**kw):
@@ -91,10 +94,11 @@ def test_hooks_see_start_metrics_and_end():
     rec = Recorder()
     result = Trainer(cfg, data, make_spec(cfg, data, -1.0, 1.0), [rec]).run()
     assert rec.started == 1 and rec.ended == 1
-    assert [s for s, _ in rec.rows] == [4, 8, 12]
+    # Every log step, then the run's wall time alone once training has ended.
+    assert [s for s, _ in rec.rows] == [4, 8, 12, 12] and list(rec.rows[-1][1]) == ["train/wall_seconds"]
     assert {"loss/q_f", "loss/v_f", "loss/q_r", "loss/v_r", "loss/actor", "actor/ess_frac"} <= set(rec.rows[0][1])
-    assert 0 < rec.rows[-1][1]["actor/ess_frac"] <= 1
-    assert result.step == 12 and result.metrics["loss/actor"] == rec.rows[-1][1]["loss/actor"]
+    assert 0 < rec.rows[-2][1]["actor/ess_frac"] <= 1
+    assert result.step == 12 and result.metrics["loss/actor"] == rec.rows[-2][1]["loss/actor"]
 
 
 def test_reward_normalization_uses_episode_return_range():
@@ -218,3 +222,34 @@ def test_keep_checkpoints_keeps_each_periodic_one_and_the_last_and_a_resume_adds
     assert torch.load(kept / "step-0000020.pt", weights_only=True)["step"] == 20
     # Off by default, and not part of what the config computes.
     assert not _cfg().keep_checkpoints and cfg.digest() == _cfg(steps=25, checkpoint_every=10).digest()
+
+
+def test_wall_seconds_sum_over_resumes_and_restart_for_a_longer_run(tmp_path, monkeypatch):
+    import aegis.learner.trainer as T
+
+    clock = iter(range(0, 10**6, 2))  # every perf_counter call advances 2 "seconds"
+    monkeypatch.setattr(T.time, "perf_counter", lambda: float(next(clock)))
+    data = _data()
+    cfg = _cfg(steps=20, log_every=10)
+    spec = make_spec(cfg, data, -1.0, 1.0)
+    ckpt = tmp_path / "checkpoint.pt"
+    first = Trainer(cfg, data, spec, [rec := Recorder()], checkpoint_path=ckpt)
+    result = first.run()
+    walls = [m["train/wall_seconds"] for _, m in rec.rows if "train/wall_seconds" in m]
+    # Logged at steps 10 and 20, then once more after training ends; never falling.
+    assert len(walls) == 3 and walls == sorted(walls) and walls[0] > 0
+    assert result.metrics["train/wall_seconds"] == walls[-1] == first.elapsed
+    saved = torch.load(ckpt, weights_only=True)["elapsed"]
+    assert 0 < saved <= walls[-1]
+    # The same run resumed (a finished one only re-evaluates) counts on from its checkpoint.
+    again = Trainer.resume(ckpt, data)
+    assert again.elapsed == saved
+    assert again.run().metrics["train/wall_seconds"] > saved
+    # A longer run trained on from this one starts its own clock at 0.
+    longer = Trainer.resume(ckpt, data, cfg=dataclasses.replace(cfg, steps=30))
+    assert longer.elapsed == 0.0
+    # A checkpoint written before the clock existed resumes from 0 too.
+    state = torch.load(ckpt, weights_only=True)
+    del state["elapsed"]
+    torch.save(state, ckpt)
+    assert Trainer.resume(ckpt, data).elapsed == 0.0

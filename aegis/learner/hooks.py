@@ -97,5 +97,7 @@ class PrintHook(Hook):
     def on_metrics(self, trainer: Trainer, step: int, metrics: dict[str, float]) -> None:
         shown = {k: v for k, v in metrics.items()
                  if k in self.KEYS or k.startswith(("eval/fr/", "eval/crr/", "eval/cost_return_undiscounted/", "oracle/"))}
+        if not shown:  # such as train/wall_seconds alone at the end
+            return
         text = "  ".join(f"{k}={v:.4g}" for k, v in shown.items())
         print(f"step {step}/{trainer.cfg.steps}  {text}", file=self.stream, flush=True)

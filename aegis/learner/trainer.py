@@ -97,6 +97,9 @@ class Trainer:
         self.agent = AegisAgent(cfg, spec, self.device)
         self.step = 0
         self.latest: dict[str, float] = {}
+        self.elapsed = 0.0
+        """Wall seconds this run trained before this process took it up (saved in checkpoints)."""
+        self._running_since: float | None = None
         self.compile_reason = ""
         """Why the step runs compiled or eager (`aegis.learner.compilation`), once decided."""
 
@@ -114,13 +117,24 @@ class Trainer:
         trainer.agent.load_full_state(state["agent"])
         trainer.step = int(state["step"])
         trainer.latest = dict(state.get("latest", {}))
+        # Training on from another run's checkpoint starts this run's clock at 0: that run
+        # counts its own time, so summing runs counts each second once.
+        if cfg is None or cfg.digest() == saved.digest():
+            trainer.elapsed = float(state.get("elapsed", 0.0))
         torch.set_rng_state(state["rng"]["torch"])
         return trainer
 
     def state(self) -> dict:
         return {"config": self.cfg.to_dict(), "spec": self.spec.to_dict(), "step": self.step,
                 "agent": self.agent.full_state(), "rng": {"torch": torch.get_rng_state()},
-                "latest": dict(self.latest)}
+                "latest": dict(self.latest), "elapsed": self.wall_seconds()}
+
+    def wall_seconds(self) -> float:
+        """This run's training wall time so far, evaluations included, summed over the
+        processes that resumed it (logged as train/wall_seconds): unlike MLflow's start and end
+        times, it leaves out the time a run waited between an interruption and its resume."""
+        now = time.perf_counter()
+        return self.elapsed + (now - self._running_since if self._running_since is not None else 0.0)
 
     def save(self, path: str | Path | None = None) -> Path:
         target = Path(path) if path else self.checkpoint_path
@@ -149,6 +163,7 @@ class Trainer:
         for hook in self.hooks:
             hook.on_train_start(self)
         start, first = time.perf_counter(), self.step
+        self._running_since = start
         plan = _CompilePlan(self, first)
         with _progress(self.progress, cfg.steps, self.step, cfg.task) as advance:
             while self.step < cfg.steps:
@@ -165,7 +180,8 @@ class Trainer:
                     self.publish(self.step, {**{k: float(v) for k, v in metrics.items()}, **checks,
                                              "train/steps_per_second": rate,
                                              "train/compiled": float(self.agent.step_compiled),
-                                             "train/bf16": float(self.agent.bf16)})
+                                             "train/bf16": float(self.agent.bf16),
+                                             "train/wall_seconds": self.wall_seconds()})
                 for hook in self.hooks:
                     hook.after_step(self, self.step)
                 if self.checkpoint_path and cfg.checkpoint_every and self.step % cfg.checkpoint_every == 0:
@@ -178,6 +194,9 @@ class Trainer:
             self.keep()
         for hook in self.hooks:
             hook.on_train_end(self)
+        # The clock stops with the final evaluation in it, and its reading is published alone.
+        self.elapsed, self._running_since = self.wall_seconds(), None
+        self.publish(self.step, {"train/wall_seconds": self.elapsed})
         done = self.step - first
         return TrainResult(self.step, seconds, done / seconds if seconds > 0 else 0.0, dict(self.latest))
 

@@ -191,8 +191,9 @@ def _compute_section(data: ReportData) -> list[str]:
         return out + ["No job runs.", ""]
     statuses = Counter(j.status for j in jobs)
     ended = [j for j in jobs if j.end_ms is not None]
-    job_hours = sum(j.end_ms - j.start_ms for j in ended) / 3.6e6
-    cpu_hours = sum((j.end_ms - j.start_ms) * j.cores for j in ended) / 3.6e6
+    job_hours = sum(j.hours for j in ended)
+    cpu_hours = sum(j.hours * j.cores for j in ended)
+    timed = sum(1 for j in ended if j.wall_seconds is not None)
     guessed = sum(1 for j in ended if not j.threads)
     first = min(j.start_ms for j in jobs)
     last = max((j.end_ms for j in ended), default=first)
@@ -202,7 +203,7 @@ def _compute_section(data: ReportData) -> list[str]:
         f"- Job runs: {len(jobs)} ("
         + ", ".join(f"{n} {s}" for s, n in sorted(statuses.items())) + "), in experiments "
         + ", ".join(sorted({j.experiment for j in jobs})) + ".",
-        f"- Job wall time: {job_hours:.2f} hours in all, from each run's MLflow start to its end"
+        f"- Job wall time: {job_hours:.2f} hours in all: " + _timed(timed, len(ended))
         + (f" ({running} RUNNING run(s) not counted)" if running else "") + ".",
         f"- CPU-hours: {cpu_hours:.2f}, each run's wall time times its torch threads (tag "
         "aegis.threads)" + (f"; {guessed} run(s) without a count, or with torch's default (0), "
@@ -212,6 +213,18 @@ def _compute_section(data: ReportData) -> list[str]:
                                   for h, n in sorted(hosts.items())) + " (tag aegis.host).",
         ""]
     return out
+
+
+def _timed(timed: int, ended: int) -> str:
+    """How the wall time was counted: a run's own train/wall_seconds leaves out the time it
+    waited between an interruption and its resume; MLflow's start to end does not."""
+    parts = []
+    if timed:
+        parts.append(f"{timed} run(s) by their train/wall_seconds (training time summed over "
+                     "resumes)")
+    if ended - timed:
+        parts.append(f"{ended - timed} from MLflow's start to end")
+    return ", ".join(parts) or "none ended"
 
 
 def _utc(ms: int) -> str:

@@ -79,11 +79,21 @@ class JobRow:
     host: str
     threads: int | None = None
     """The tag aegis.threads; None where not recorded; 0 is torch's default (all cores)."""
+    wall_seconds: float | None = None
+    """Its metric train/wall_seconds (training time summed over resumes); None where not logged."""
 
     @property
     def cores(self) -> int:
         """Cores its hours count for: its thread count, else one."""
         return self.threads if self.threads else 1
+
+    @property
+    def hours(self) -> float | None:
+        """Its wall hours: train/wall_seconds where logged, which leaves out the time a resumed
+        run waited to be resumed; else MLflow's start to end; None while RUNNING."""
+        if self.wall_seconds is not None:
+            return self.wall_seconds / 3600
+        return None if self.end_ms is None else (self.end_ms - self.start_ms) / 3.6e6
 
 
 def threads_of(text: str) -> int | None:
@@ -129,10 +139,11 @@ def build_sources(runs: Sequence[JobRun], jobs: Sequence[JobRow], meta: Mapping[
                                     "episodes", "reward_normalized"], summary)
     files[NOTES] = _rows_csv(["section", "kind", "text"], notes)
     files[JOBS] = _rows_csv(["run", "experiment", "sweep", "task", "status", "start_ms",
-                             "end_ms", "host", "threads"],
+                             "end_ms", "host", "threads", "wall_seconds"],
                             [(j.run, j.experiment, j.sweep, j.task, j.status, j.start_ms,
                               "" if j.end_ms is None else j.end_ms, j.host,
-                              "" if j.threads is None else j.threads)
+                              "" if j.threads is None else j.threads,
+                              "" if j.wall_seconds is None else j.wall_seconds)
                              for j in jobs])
     return Sources(files)
 

@@ -13,6 +13,7 @@ from aegis.tracking.store import read_store
 from aegis.tracking import names as N
 
 ARTIFACT_DIR = "report"
+WALL_SECONDS = "train/wall_seconds"
 
 
 def read_runs(experiments: Sequence[str], uri: str | None = None,
@@ -29,7 +30,8 @@ def read_runs(experiments: Sequence[str], uri: str | None = None,
             times[job.run_id] = JobRow(job.name, name, job.tags.get(N.SWEEP, ""), job.task,
                                        job.status, r.info.start_time or 0, r.info.end_time,
                                        job.tags.get(N.HOST, ""),
-                                       threads_of(job.tags.get(N.THREADS, "")))
+                                       threads_of(job.tags.get(N.THREADS, "")),
+                                       job.metrics.get(WALL_SECONDS))
     return runs, times, uri
 
 
