@@ -3,6 +3,7 @@ paper's tables need, and every bad file gets a one-line error naming the file an
 
 from __future__ import annotations
 
+import re
 import textwrap
 from pathlib import Path
 
@@ -63,6 +64,27 @@ def test_product_with_a_zip_group(tmp_path):
     assert sweep.run == RunOptions(workers=3, threads=2, gpus=(0, 1), retries=1, timeout=90.0)
     assert sweep.slurm == SlurmOptions(partition="gpu", time=30, gpus=1, cpus=4)
     assert sweep.experiment == "t"
+
+
+def test_command_line_limits_override_the_files_and_bad_ones_name_their_flag(tmp_path):
+    from aegis.study.studyfile import RunOptions as StudyRun
+    from aegis.sweep.launcher import LaunchOptions
+
+    sweep = load_sweep(write(tmp_path, GOOD))  # [run]: 3 workers, 2 threads, gpus 0 and 1, ...
+    # Only what is given replaces the file's; the sweep's own fields (gpus) stay.
+    assert sweep.run.overridden(workers=1, threads=None, timeout=0) == RunOptions(
+        workers=1, threads=2, gpus=(0, 1), retries=1, timeout=0.0)
+    opts = LaunchOptions.from_sweep(sweep, workers=None, threads=4, retries=None, timeout=None,
+                                    experiment="e", out=None)
+    assert (opts.workers, opts.threads, opts.retries, opts.timeout, opts.experiment) == (3, 4, 1, 90.0, "e")
+    # A study's trials are checked like workers: at least 1.
+    assert StudyRun(trials=8).overridden(trials=2, retries=3) == StudyRun(trials=2, retries=3)
+    for given, message in [({"workers": 0}, "--workers must be >= 1, got 0"),
+                           ({"trials": 0}, "--trials must be >= 1, got 0"),
+                           ({"threads": -1}, "--threads must be >= 0, got -1"),
+                           ({"timeout": -0.5}, "--timeout must be >= 0, got -0.5")]:
+        with pytest.raises(ConfigError, match=f"^{re.escape(message)}$"):
+            StudyRun().overridden(**given)
 
 
 def test_jobs_are_the_preset_plus_base_plus_axes(tmp_path):

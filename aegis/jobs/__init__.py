@@ -8,6 +8,7 @@
 - `worker`: what every worker process does first (threads before torch, output, death with its
   parent, its result file; `WorkerEntry`: a worker module's entry points); `guards`: what the
   parent holds (one parent per directory, signals).
+- `limits`: workers, threads, retries and timeout, as files give them and flags override them.
 - `liveness`, `logtail`, `display`, `faults` (test-only fault injection).
 
 It may import `aegis.errors`, `aegis.logs`, `aegis.learner.hooks`, `aegis.atomic` and

@@ -30,7 +30,6 @@ import time
 from dataclasses import dataclass, field
 from typing import Any, Callable, Protocol
 
-from aegis.errors import ConfigError
 from aegis.jobs.backend import Backend, JobState, WorkItem
 from aegis.jobs.events import EventTail
 from aegis.jobs.guards import stop_signals
@@ -244,15 +243,6 @@ def drive(backend: Backend, driver: Driver, options: SchedulerOptions, display,
         with quiet_unless(ok):
             finish(ok, scheduler.signal)
     return scheduler.signal
-
-
-def check_limits(**given: float | None) -> None:
-    """Limits given on the command line (None: not given): `workers` and `trials` at least 1,
-    the others (`threads`, `retries`, `timeout`) at least 0; else a one-line ConfigError."""
-    for name, value in given.items():
-        low = 1 if name in ("workers", "trials") else 0
-        if value is not None and value < low:
-            raise ConfigError(f"--{name} must be >= {low}, got {value:g}")
 
 
 def exit_code(signal_number: int | None, ok: bool) -> int:

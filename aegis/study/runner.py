@@ -18,6 +18,7 @@ One start:
 
 from __future__ import annotations
 
+import dataclasses
 import signal
 import sys
 import time
@@ -30,7 +31,7 @@ from aegis.jobs.backend import Backend
 from aegis.jobs.display import ProgressDisplay
 from aegis.jobs.guards import exclusive_dir
 from aegis.jobs.liveness import Owner, ProcessIdentity, owner_state
-from aegis.jobs.scheduler import SchedulerOptions, check_limits, drive, exit_code, quiet_unless
+from aegis.jobs.scheduler import SchedulerOptions, drive, exit_code, quiet_unless
 from aegis.study.objective import RUN_ATTR, RUNNER_ATTR, STUDY_TAG, WORKER_ATTR
 from aegis.study.studyfile import Study
 from aegis.study.trials import StudyTrials, TrialPlace, end_orphaned_run
@@ -65,14 +66,10 @@ class StudyOptions:
     """The command line that started the study (recorded on the parent run)."""
 
     def resolved(self, study: Study) -> StudyOptions:
-        check_limits(workers=self.workers, trials=self.trials, threads=self.threads,
-                     retries=self.retries, timeout=self.timeout)
-        run = study.run
-        values = dict(workers=self.workers or run.workers, trials=self.trials or run.trials,
-                      threads=run.threads if self.threads is None else self.threads,
-                      retries=run.retries if self.retries is None else self.retries,
-                      timeout=run.timeout if self.timeout is None else self.timeout)
-        return StudyOptions(**{**self.__dict__, **values})
+        """The study file's limits and trials where these options give none."""
+        run = study.run.overridden(workers=self.workers, trials=self.trials, threads=self.threads,
+                                   retries=self.retries, timeout=self.timeout)
+        return dataclasses.replace(self, trials=run.trials, **run.limits())
 
     def out_of(self, study: Study) -> Path:
         return (self.out or Path("runs") / "studies" / study.name).resolve()

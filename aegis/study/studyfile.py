@@ -67,6 +67,7 @@ from typing import Any
 
 from aegis.config import AegisConfig
 from aegis.errors import ConfigError
+from aegis.jobs.limits import FILE_KEYS, JobLimits, file_limits
 from aegis.jobs.slurm import SlurmOptions, slurm_options
 from aegis.overrides import Override, parse_overrides
 from aegis.tomlcheck import (base_table, checked, checked_config, header, read_toml, subtable,
@@ -158,12 +159,9 @@ class PrunerOptions:
 
 
 @dataclass(frozen=True)
-class RunOptions:
+class RunOptions(JobLimits):
     trials: int = 8
-    workers: int = 1
-    threads: int = 1
-    retries: int = 0
-    timeout: float = 0.0
+    """Trials the study should hold."""
 
 
 @dataclass(frozen=True)
@@ -217,8 +215,7 @@ _OBJECTIVE = {"kind": (str, None), "fr_threshold": (float, None), "budget": (flo
               "seeds": (list, None)}
 _SAMPLER = {"name": (str, None), "seed": (int, None), "startup_trials": (int, 0)}
 _PRUNER = {"name": (str, None), "warmup_steps": (int, 0), "startup_trials": (int, 0)}
-_RUN = {"trials": (int, 1), "workers": (int, 1), "threads": (int, 0), "retries": (int, 0),
-        "timeout": (float, 0)}
+_RUN = {"trials": (int, 1), **FILE_KEYS}
 _PARAM = ("type", "low", "high", "log", "step", "choices")
 
 
@@ -280,10 +277,7 @@ def parse_study(data: dict[str, Any], path: Path, overrides: tuple[str, ...] = (
     objective = _objective(subtable(data, "objective", fail), fail)
     sampler = _sampler(subtable(data, "sampler", fail), fail)
     pruner = _pruner(subtable(data, "pruner", fail), objective, fail)
-    run_values = checked(subtable(data, "run", fail), _RUN, "run", fail)
-    if "timeout" in run_values:
-        run_values["timeout"] = float(run_values["timeout"])
-    run = RunOptions(**run_values)
+    run = RunOptions(**file_limits(checked(subtable(data, "run", fail), _RUN, "run", fail)))
     slurm = slurm_options(data["slurm"], fail) if "slurm" in data else None
     study = Study(name, path, experiment, description, preset, tuple(base.items()), space,
                   objective, sampler, pruner, run, slurm, overrides)

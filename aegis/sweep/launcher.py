@@ -30,9 +30,10 @@ from aegis.errors import ConfigError
 from aegis.jobs.backend import Backend, WorkItem
 from aegis.jobs.display import ProgressDisplay, eta_seconds
 from aegis.jobs.guards import exclusive_dir
+from aegis.jobs.limits import JobLimits
 from aegis.jobs.liveness import Owner, ProcessIdentity, owner_state
 from aegis.jobs.logtail import failure_note
-from aegis.jobs.scheduler import (Attempt, End, Ending, SchedulerOptions, check_limits, drive,
+from aegis.jobs.scheduler import (Attempt, End, Ending, SchedulerOptions, drive,
                                   exit_code)
 from aegis.sweep.sweepfile import Job, Sweep, select
 from aegis.sweep.worker import JobSpec
@@ -44,12 +45,7 @@ if TYPE_CHECKING:
 
 
 @dataclass(frozen=True)
-class LaunchOptions:
-    workers: int = 1
-    threads: int = 1
-    retries: int = 0
-    timeout: float = 0.0
-    """Seconds per attempt (0: none)."""
+class LaunchOptions(JobLimits):
     only: tuple[str, ...] = ()
     experiment: str = ""
     """Default: the sweep's experiment."""
@@ -62,11 +58,10 @@ class LaunchOptions:
 
     @classmethod
     def from_sweep(cls, sweep: Sweep, **overrides: Any) -> LaunchOptions:
+        """The sweep file's limits with the command line's where given (None: not given)."""
+        limits = {k: overrides.pop(k, None) for k in JobLimits().limits()}
         given = {k: v for k, v in overrides.items() if v is not None}
-        check_limits(**{k: given.get(k) for k in ("workers", "threads", "retries", "timeout")})
-        values = dict(workers=sweep.run.workers, threads=sweep.run.threads,
-                      retries=sweep.run.retries, timeout=sweep.run.timeout)
-        return cls(**{**values, **given})
+        return cls(**sweep.run.overridden(**limits).limits(), **given)
 
     def experiment_of(self, sweep: Sweep) -> str:
         return self.experiment or sweep.experiment

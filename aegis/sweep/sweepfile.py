@@ -46,6 +46,7 @@ from typing import Any
 
 from aegis.config import AegisConfig
 from aegis.errors import ConfigError
+from aegis.jobs.limits import FILE_KEYS, JobLimits, file_limits
 from aegis.jobs.slurm import SlurmOptions, slurm_options
 from aegis.overrides import Override, parse_overrides
 from aegis.tomlcheck import (base_table, canonical_task, checked, checked_config, header, read_toml,
@@ -60,12 +61,9 @@ class SweepFileError(ConfigError):
 
 
 @dataclass(frozen=True)
-class RunOptions:
-    workers: int = 1
-    threads: int = 1
+class RunOptions(JobLimits):
     gpus: tuple[int, ...] = ()
-    retries: int = 0
-    timeout: float = 0.0
+    """CUDA devices the jobs share out (each job one, round robin)."""
 
 
 @dataclass(frozen=True)
@@ -99,8 +97,7 @@ class Sweep:
 
 
 _TOP = ("name", "description", "experiment", "base", "axes", "zip", "run", "slurm")
-_RUN = {"workers": (int, 1), "threads": (int, 0), "gpus": (list, None), "retries": (int, 0),
-        "timeout": (float, 0)}
+_RUN = {**FILE_KEYS, "gpus": (list, None)}
 
 
 def load_sweep(path: str | Path, overrides: Sequence[str] = ()) -> Sweep:
@@ -317,6 +314,4 @@ def _run_options(table: dict[str, Any], fail) -> RunOptions:
             fail(f"'run.gpus' must list device indices (integers >= 0), got {gpus!r}")
     if len(set(gpus)) != len(gpus):
         fail(f"'run.gpus' lists a device twice: {gpus!r}")
-    if "timeout" in values:
-        values["timeout"] = float(values["timeout"])
-    return RunOptions(gpus=tuple(gpus), **values)
+    return RunOptions(gpus=tuple(gpus), **file_limits(values))
