@@ -279,8 +279,14 @@ def halfway_rows(curves: Curves) -> list[list[str]]:
         later = [v for r in g.runs for v in _after_first_policy_evaluation(r.history.get(fr, ()), warmup)]
         rows.append([g.label, f"{steps - warmup}", format_point(a) if a else f"{GAP} (none at {half})",
                      format_point(b) if b else f"{GAP} (none at {steps})", change,
-                     f"{min(later):.2f}" if later else GAP])
+                     f"{min(later):.2f}" if later else GAP, job_hours(g)])
     return rows
+
+
+def job_hours(group: Group) -> str:
+    """The median wall hours of the group's FINISHED runs (`JobRun.hours`), with their count."""
+    hours = [h for r in group.runs if r.status == FINISHED and (h := r.hours) is not None]
+    return f"{statistics.median(hours):.2f} ({len(hours)})" if hours else GAP
 
 
 def plateau_rows(curves: Curves) -> list[list[str]]:
@@ -360,10 +366,13 @@ def render_md(curves: Curves) -> str:
     halfway = halfway_rows(curves) if metric_key("crr", curves.budget) in curves.metrics else []
     if halfway:
         out += ["", *markdown_table(["group", "S (the actor's steps)", "CRR at S/2", "CRR at S",
-                                     "change", "lowest FR after the first"], halfway),
+                                     "change", "lowest FR after the first", "hours a job"], halfway),
                 "", "S is the group's `steps` less its `critic_warmup` (the warmup trains no "
                     "policy), S/2 the step halfway through the actor's; the lowest FR is over "
-                    "every seed's policy evaluations after its first."]
+                    "every seed's policy evaluations after its first. Hours a job: the median "
+                    "over FINISHED runs (count in parentheses) of each run's train/wall_seconds, "
+                    "its training time summed over resumes, or for a run that predates it, "
+                    "MLflow's start to end."]
     plateau = plateau_rows(curves) if metric_key("crr", curves.budget) in curves.metrics else []
     if plateau:
         out += ["", *markdown_table(["group", "seed", "S", "trained to", "CRR at S", "CRR at its end",

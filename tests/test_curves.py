@@ -4,6 +4,7 @@ without the seed, absent metrics, and a round trip through a real MLflow store w
 from __future__ import annotations
 
 import csv
+import dataclasses
 import io
 import math
 import re
@@ -68,8 +69,8 @@ def test_halfway_table_reads_each_curve_at_half_the_actors_steps_and_at_its_end(
     # Means 0.35 at 30 and 0.30 at 40: -0.05. The lowest FR skips each seed's first evaluation
     # (0.2 and 0.0 at step 25), so it is seed 1's 0.7.
     assert rows[f"{HC} a=0.5 critic_warmup=20 steps=40"] == ["20", "0.35 [0.30, 0.40] (2)", "0.30 [0.25, 0.35] (2)",
-                                            "-0.050", "0.70"]
-    assert rows[f"{HC} a=0.9 critic_warmup=0 steps=30"] == ["30", "— (none at 15)", "— (none at 30)", "—", "1.00"]
+                                            "-0.050", "0.70", "—"]
+    assert rows[f"{HC} a=0.9 critic_warmup=0 steps=30"] == ["30", "— (none at 15)", "— (none at 30)", "—", "1.00", "—"]
     md = render_md(curves)
     assert "| S (the actor's steps) | CRR at S/2" in md and "| -0.050 |" in md
     # Without CRR among the metrics there is nothing to read halfway.
@@ -97,6 +98,20 @@ def test_plateau_table_reads_a_longer_run_at_the_shorter_groups_end_and_at_its_o
     assert re.search(r"\| CRR at S +\| CRR at its end +\| change", render_md(curves))
     # With no pair of groups apart in steps alone, there is no table.
     assert "CRR at its end" not in render_md(build_curves(short, ["eval/crr"]))
+
+
+def test_hours_a_job_take_the_runs_own_wall_seconds_else_mlflows_start_to_end():
+    hour = 3_600_000
+    runs = [run(0, {CRR: [(10, 0.1)], "train/wall_seconds": [(10, 1800.0)]}, steps=10),
+            # Resumed the next day: MLflow's 20 hours are not what it took; its 1.5 hours are.
+            dataclasses.replace(run(1, {CRR: [(10, 0.2)], "train/wall_seconds": [(10, 5400.0)]},
+                                    steps=10), start_time=0, end_time=20 * hour),
+            # Predates the metric: MLflow's start to end.
+            dataclasses.replace(run(2, {CRR: [(10, 0.3)]}, steps=10), start_time=hour, end_time=3 * hour),
+            run(3, {CRR: [(10, 0.3)], "train/wall_seconds": [(10, 99.0)]}, steps=10, status="RUNNING")]
+    assert [r.hours for r in runs] == [0.5, 1.5, 2.0, 99.0 / 3600]
+    (row,) = halfway_rows(build_curves(runs, ["eval/crr"]))
+    assert row[-1] == "1.50 (3)"  # the median of 0.5, 1.5 and 2.0; the RUNNING run is left out
 
 
 def test_three_seeds_bootstrap_the_mean_reproducibly():

@@ -20,7 +20,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                     "95% interval (percentile bootstrap for 3 or more seeds, min-max for 2, none "
                     "for 1). Writes curves.csv and curves.png to --out, prints each group's last "
                     "step as a markdown table, then (with CRR) each group's CRR at S/2 and at S, S "
-                    "being the actor's steps (steps less critic_warmup), then each seed of a "
+                    "being the actor's steps (steps less critic_warmup) and the median hours a job, then each seed of a "
                     "config trained on past another's S (the same config but steps) at S and at "
                     "its end, and logs both files on the sweep's parent run "
                     "(artifacts curves/). The store is $MLFLOW_TRACKING_URI, else ./mlflow.db.")

@@ -17,7 +17,7 @@ from pathlib import Path
 from aegis.errors import DataError
 from aegis.intervals import Bootstrap, Sample, interval, seed_mean
 from aegis.tables.build import (FINISHED, JobRun, build_table, canonical_number, number_or_text,
-                                varying_params)
+                                varying_params, wall_hours)
 from aegis.tables.render import number_text, render_csv
 
 META, NOTES, JOBS, EPISODES, FIGURE1 = ("meta.csv", "notes.csv", "jobs.csv", "episodes.csv",
@@ -89,11 +89,8 @@ class JobRow:
 
     @property
     def hours(self) -> float | None:
-        """Its wall hours: train/wall_seconds where logged, which leaves out the time a resumed
-        run waited to be resumed; else MLflow's start to end; None while RUNNING."""
-        if self.wall_seconds is not None:
-            return self.wall_seconds / 3600
-        return None if self.end_ms is None else (self.end_ms - self.start_ms) / 3.6e6
+        """Its wall hours (`aegis.tables.build.wall_hours`)."""
+        return wall_hours(self.wall_seconds, self.start_ms, self.end_ms)
 
 
 def threads_of(text: str) -> int | None:

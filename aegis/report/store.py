@@ -7,13 +7,12 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from aegis.report.sources import JobRow, threads_of
-from aegis.tables.build import FINISHED, JobRun
+from aegis.tables.build import FINISHED, WALL_SECONDS, JobRun
 from aegis.tables.read import job_run, read_episodes, search_job_runs
 from aegis.tracking.store import read_store
 from aegis.tracking import names as N
 
 ARTIFACT_DIR = "report"
-WALL_SECONDS = "train/wall_seconds"
 
 
 def read_runs(experiments: Sequence[str], uri: str | None = None,

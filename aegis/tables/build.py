@@ -35,6 +35,18 @@ AVERAGE = "Average"
 OVER_EPISODES, OVER_SEEDS = "seeds and episodes", "seeds"
 
 
+WALL_SECONDS = "train/wall_seconds"
+"""A run's training time summed over resumes (`aegis.learner.trainer.Trainer.wall_seconds`)."""
+
+
+def wall_hours(wall_seconds: float | None, start_ms: int, end_ms: int | None) -> float | None:
+    """A job run's wall hours: its train/wall_seconds where logged, which leaves out the time
+    a resumed run waited to be resumed; else MLflow's start to end; None while it has neither."""
+    if wall_seconds is not None:
+        return wall_seconds / 3600
+    return None if end_ms is None else (end_ms - start_ms) / 3.6e6
+
+
 @dataclass(frozen=True)
 class JobRun:
     """What a table needs of one MLflow run: its status, params, tags and latest metric values."""
@@ -49,6 +61,13 @@ class JobRun:
     metrics: Mapping[str, float] = field(default_factory=dict)
     episodes: Episodes | None = None
     """The final evaluation's episodes (its eval.csv), when read."""
+    end_time: int | None = None
+    """Milliseconds since the epoch (MLflow's run end); None while RUNNING."""
+
+    @property
+    def hours(self) -> float | None:
+        """Its wall hours (`wall_hours`)."""
+        return wall_hours(self.metrics.get(WALL_SECONDS), self.start_time, self.end_time)
 
     @property
     def task(self) -> str:

@@ -38,7 +38,7 @@ def job_run(run, episodes: Episodes | None = None) -> JobRun:
     """A JobRun of an MLflow run, with each metric's latest value."""
     return JobRun(run.info.run_id, run.info.run_name or run.info.run_id, run.info.status,
                   run.info.start_time or 0, dict(run.data.params), dict(run.data.tags),
-                  dict(run.data.metrics), episodes)
+                  dict(run.data.metrics), episodes, run.info.end_time)
 
 
 def read_episodes(client, run) -> Episodes | None:
