@@ -101,6 +101,20 @@ def test_hooks_see_start_metrics_and_end():
     assert result.step == 12 and result.metrics["loss/actor"] == rec.rows[-2][1]["loss/actor"]
 
 
+def test_print_hook_writes_a_line_per_log_step_and_none_for_the_wall_time_alone():
+    import io
+
+    from aegis.learner.hooks import PrintHook
+
+    data = _data()
+    cfg = _cfg(steps=8, log_every=4)
+    out = io.StringIO()
+    Trainer(cfg, data, make_spec(cfg, data, -1.0, 1.0), [PrintHook(out)]).run()
+    lines = out.getvalue().splitlines()
+    assert [line.split()[1] for line in lines] == ["4/8", "8/8"]
+    assert all("loss/q_f=" in line and "wall_seconds" not in line for line in lines)
+
+
 def test_reward_normalization_uses_episode_return_range():
     data = _data()  # episodes of 40, 30 and 50 steps with rewards 1, 2 and 3 per step
     spec = make_spec(_cfg(), data, -1.0, 1.0)
