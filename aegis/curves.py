@@ -12,12 +12,14 @@ the seed. The interval at one step is over the seeds' values there: with 3 or mo
 percentile bootstrap of their mean (fixed random_state, so a rerun gives the same numbers); with 2,
 their min and max; with 1, none. A NaN value (CRR with no feasible episode) is left out and n
 counts the values that entered the mean. RUNNING runs count too, flagged, so a sweep can be watched
-while it runs.
+while it runs. A job resumed after its launcher stopped has a new run per attempt; its curve joins
+the attempts (`stitch`).
 """
 
 from __future__ import annotations
 
 import csv
+import dataclasses
 import io
 import math
 import statistics
@@ -34,7 +36,7 @@ from aegis.tables.render import markdown_table, number_text
 from aegis.tracking.names import Kind, metric_key, tag_is
 from aegis.tracking.runs import search as search_all_runs
 from aegis.tracking.store import read_store, require_experiment
-from aegis.tracking.runs import FINISHED, KIND, PARENT, RUNNING, SWEEP
+from aegis.tracking.runs import FAILED, FINISHED, KILLED, KIND, PARENT, RUNNING, SWEEP
 
 EVAL_METRICS = ("eval/fr", "eval/crr", "eval/cost_return_undiscounted", "eval/fallback_rate",
                 "eval/disagree_rate", "eval/v_f_initial", "eval/first_in_budget_step",
@@ -124,7 +126,10 @@ def metric_keys(names: Sequence[str], budget: float = DEFAULT_BUDGET) -> dict[st
 
 def group_runs(runs: Iterable[CurveRun]) -> tuple[list[Group], list[str]]:
     """(groups, warnings): runs whose params are equal apart from the seed, one run per seed
-    (a FINISHED run over a RUNNING one, then the latest; two FINISHED ones are a warning)."""
+    (a FINISHED run over a RUNNING one, then the latest; two FINISHED ones are a warning).
+    A KILLED or FAILED run is an earlier attempt of its seed's job: the launcher gives a resumed
+    job a new run, which logs only the steps after its checkpoint, so the chosen run's curve is
+    stitched onto the earlier attempts' (`stitch`). Alone, such runs make no curve."""
     by_seed: dict[tuple, dict[str, list[CurveRun]]] = defaultdict(lambda: defaultdict(list))
     for r in runs:
         by_seed[_config(r)][r.seed].append(r)
@@ -132,20 +137,37 @@ def group_runs(runs: Iterable[CurveRun]) -> tuple[list[Group], list[str]]:
     for config, seeds in by_seed.items():
         chosen = []
         for seed, same in seeds.items():
-            pick = max(same, key=lambda r: (r.status == FINISHED, r.start_time))
+            live = [r for r in same if r.status in (FINISHED, RUNNING)]
+            if not live:
+                continue
+            pick = max(live, key=lambda r: (r.status == FINISHED, r.start_time))
             done = [r for r in same if r.status == FINISHED]
             if len(done) > 1:
                 warnings.append(f"{len(done)} FINISHED runs of one job ({pick.task}, seed {seed}): "
                                 + ", ".join(r.run_id for r in done)
                                 + f"; counted once (latest, {pick.run_id})")
-            chosen.append(pick)
-        grouped[config] = sorted(chosen, key=lambda r: number_or_text(r.seed))
+            chosen.append(stitch(pick, [r for r in same if r.status not in (FINISHED, RUNNING)
+                                        and r.start_time < pick.start_time]))
+        if chosen:
+            grouped[config] = sorted(chosen, key=lambda r: number_or_text(r.seed))
     varying = _varying(list(grouped))
     groups = [Group(_label(rs[0].task, dict(config), varying), rs[0].task, config, tuple(rs))
               for config, rs in grouped.items()]
     groups.sort(key=lambda g: (g.task, [number_or_text(dict(g.params).get(k, ""))
                                         for k in varying]))
     return groups, warnings
+
+
+def stitch(run: CurveRun, earlier: Sequence[CurveRun]) -> CurveRun:
+    """`run` with each metric's history preceded by the earlier attempts', oldest first; where
+    two attempts logged one step (a resume evaluates its checkpoint's step again), the later
+    value stands (`_by_step`)."""
+    if not earlier:
+        return run
+    attempts = sorted(earlier, key=lambda r: r.start_time) + [run]
+    keys = dict.fromkeys(k for r in attempts for k in r.history)
+    history = {k: tuple(point for r in attempts for point in r.history.get(k, ())) for k in keys}
+    return dataclasses.replace(run, history=history)
 
 
 def _config(run: CurveRun) -> tuple[tuple[str, str], ...]:
@@ -450,11 +472,12 @@ def read_curve_runs(experiment: str, keys: Iterable[str], sweep: str = "",
     client, uri = read_store(uri)
     runs = search_job_runs(client, uri, experiment, sweep)
     statuses = (FINISHED,) if finished_only else (FINISHED, RUNNING)
-    kept = [r for r in runs if r.info.status in statuses]
-    if not kept:
+    if not any(r.info.status in statuses for r in runs):
         counts = Counter(r.info.status for r in runs)
         raise DataError(f"experiment '{experiment}' has no {' or '.join(statuses)} job runs ("
                         + ", ".join(f"{n} {s}" for s, n in sorted(counts.items())) + ")")
+    # KILLED and FAILED runs too: they may be earlier attempts of a job (group_runs).
+    kept = [r for r in runs if r.info.status in statuses or r.info.status in (KILLED, FAILED)]
     keys = list(keys)
     out = []
     for r in kept:

@@ -172,6 +172,26 @@ def test_a_rerun_counts_once_and_a_finished_run_beats_a_running_one():
     assert not curves.groups[0].running
 
 
+def test_a_resumed_job_s_curve_is_stitched_onto_its_killed_attempts():
+    # Seed 0 was killed twice (after step 20, then after 30) and resumed; each attempt re-logs
+    # its checkpoint's step, and the latest value of a step stands.
+    runs = [run(0, {CRR: [(10, 0.1), (20, 0.2)], FR: [(10, 1.0)]}, status="KILLED", start=1),
+            run(0, {CRR: [(20, 0.25), (30, 0.3)]}, status="KILLED", start=2),
+            run(0, {CRR: [(30, 0.35), (40, 0.4)]}, start=3),
+            # A KILLED run newer than the one chosen is not an earlier attempt of it.
+            run(0, {CRR: [(50, 9.0)]}, status="KILLED", start=4),
+            # Seed 1 has only a FAILED run: no curve of its own.
+            run(1, {CRR: [(10, 0.9)]}, status="FAILED", start=5)]
+    curves = build_curves(runs, ["eval/fr", "eval/crr"])
+    assert [r.seed for r in curves.groups[0].runs] == ["0"]
+    assert {s: v[0] for s, v in cells(curves, HC, CRR).items()} == {
+        10: 0.1, 20: 0.25, 30: 0.35, 40: 0.4}
+    assert cells(curves, HC, FR) == {10: (1.0, None, None, 1)}
+    # Only KILLED or FAILED runs: nothing to draw.
+    with pytest.raises(DataError, match="no FINISHED job run logged"):
+        build_curves(runs[:2], ["eval/crr"])
+
+
 def test_missing_metrics_are_absent_and_nan_is_left_out_of_n():
     old = run(0, {FR: [(10, 1.0)], CRR: [(10, math.nan)]})  # an older run: no calib metrics
     new = run(1, {FR: [(10, 0.5)], CRR: [(10, 0.4)], GAP: [(10, 0.3), (10, 0.2)]})

@@ -15,7 +15,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser = subparsers.add_parser(
         "curves", help="learning curves of a sweep's runs: mean and 95%% interval over seeds",
         description="Read the FINISHED and RUNNING job runs (tag aegis.kind=job) of an MLflow "
-                    "experiment with each metric's full history, group them by config with the "
+                    "experiment with each metric's full history (a resumed job's curve joined to "
+                    "its KILLED or FAILED earlier attempts'), group them by config with the "
                     "seed removed, and at each evaluation step take the mean over seeds with a "
                     "95% interval (percentile bootstrap for 3 or more seeds, min-max for 2, none "
                     "for 1). Writes curves.csv and curves.png to --out, prints each group's last "
