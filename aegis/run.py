@@ -184,7 +184,8 @@ def run_job(cfg: AegisConfig, out_dir: str | Path, tracker: Tracker | None = Non
     ckpt = out / "checkpoint.pt"
     atomic_write(out / "config.json", lambda tmp: tmp.write_text(json.dumps(cfg.to_dict(), indent=2)))
     tracker.log_params(cfg.to_dict())
-    start = starting_checkpoint(out, cfg) if resume else None
+    found = starting_checkpoint(out, cfg) if resume else None
+    start = found[0] if found else None
     if start == ckpt:
         trainer = Trainer.resume(ckpt, data.dataset, all_hooks, device, progress)
     elif start is not None:
@@ -208,29 +209,31 @@ def run_job(cfg: AegisConfig, out_dir: str | Path, tracker: Tracker | None = Non
                      oracle=evaluation.report if data.mdp is not None else None)
 
 
-def starting_checkpoint(out: Path, cfg: AegisConfig) -> Path | None:
-    """The checkpoint a resumed job of `cfg` in `out` starts from: its own checkpoint.pt, else a
-    shorter run's (`shorter_run`), else None (from scratch). A checkpoint.pt of another config is
-    a ConfigError: it is never overwritten."""
+def starting_checkpoint(out: Path, cfg: AegisConfig) -> tuple[Path, int] | None:
+    """The checkpoint a resumed job of `cfg` in `out` starts from, and its step: its own
+    checkpoint.pt, else a shorter run's (`shorter_run`), else None (from scratch). A
+    checkpoint.pt of another config is a ConfigError: it is never overwritten."""
     ckpt = Path(out) / "checkpoint.pt"
     if not ckpt.exists():
-        return shorter_run(Path(out), cfg)
-    previous = config_from_dict(load_checkpoint(ckpt)["config"])
+        return _shorter_run(Path(out), cfg)
+    state = load_checkpoint(ckpt)
+    previous = config_from_dict(state["config"])
     if previous.digest() != cfg.digest():
         raise ConfigError(f"'{ckpt}' holds a run of another config (digest {previous.digest()}, "
                           f"this one is {cfg.digest()}); use another output directory")
-    return ckpt
-
-
-def checkpoint_step(path: str | Path) -> int:
-    """The training step a checkpoint was written at."""
-    return int(load_checkpoint(path)["step"])
+    return ckpt, int(state["step"])
 
 
 def shorter_run(out: Path, cfg: AegisConfig) -> Path | None:
     """The checkpoint, among `out`'s sibling directories, of the same config with fewer steps
     that trained furthest (a sweep keeps each config of a job in its own directory), so that
     a run with more steps trains on from it instead of from scratch; None if there is none."""
+    found = _shorter_run(out, cfg)
+    return found[0] if found else None
+
+
+def _shorter_run(out: Path, cfg: AegisConfig) -> tuple[Path, int] | None:
+    """`shorter_run` with the step its checkpoint was written at."""
     from aegis.learner.trainer import continues
 
     best, best_step = None, -1
@@ -249,7 +252,7 @@ def shorter_run(out: Path, cfg: AegisConfig) -> Path | None:
             continue
         if continues(saved, cfg, step) and step > best_step:
             best, best_step = sibling.parent / "checkpoint.pt", step
-    return best
+    return (best, best_step) if best is not None else None
 
 
 def _write_artifacts(out: Path, report, tracker: Tracker) -> None:

@@ -110,15 +110,15 @@ def print_plan(the_plan, sweep, opts) -> None:
 def _start(job_dir: Path, cfg) -> str:
     """Where a job would start, as the worker decides it (`aegis.run.starting_checkpoint`)."""
     from aegis.errors import ConfigError, DataError
-    from aegis.run import checkpoint_step, starting_checkpoint
+    from aegis.run import starting_checkpoint
 
     try:
-        start = starting_checkpoint(job_dir, cfg)
-        if start is None:
-            return ""
-        step = checkpoint_step(start)
+        found = starting_checkpoint(job_dir, cfg)
     except (ConfigError, DataError) as err:
         return f" (and fail: {err})"
+    if found is None:
+        return ""
+    start, step = found
     if start.parent == job_dir:
         return f" (resumes at step {step})"
     return f" (trains on from step {step} of {start.parent})"
