@@ -288,11 +288,10 @@ def halfway_rows(curves: Curves) -> list[list[str]]:
     crr, fr = metric_key("crr", curves.budget), metric_key("fr", curves.budget)
     rows = []
     for g in curves.groups:
-        params = dict(g.params)
-        try:
-            steps, warmup = int(float(params["steps"])), int(float(params.get("critic_warmup", "0")))
-        except (KeyError, ValueError):
+        length = _run_length(g)
+        if length is None:
             continue
+        steps, warmup = length
         half = halfway_step(steps, warmup)
         at = {p.step: p for p in curves.curve(g.label, crr)}
         a, b = at.get(half), at.get(steps)
@@ -321,10 +320,10 @@ def plateau_rows(curves: Curves) -> list[list[str]]:
     rows = []
     for long in curves.groups:
         for short in curves.groups:
-            steps = _steps_apart(long, short)
-            if steps is None:
+            apart = _steps_apart(long, short)
+            if apart is None:
                 continue
-            (s_long, s_short), warmup = steps, int(float(dict(long.params).get("critic_warmup", "0")))
+            s_long, s_short, warmup = apart
             shorter = {r.seed: r for r in short.runs}
             for r in long.runs:
                 own = _by_step(r.history.get(crr, ()))
@@ -342,15 +341,23 @@ def plateau_rows(curves: Curves) -> list[list[str]]:
     return rows
 
 
-def _steps_apart(long: Group, short: Group) -> tuple[int, int] | None:
-    """(long's steps, short's steps) when the two groups' configs differ in `steps` alone and
-    long's is the larger; else None."""
-    a, b = dict(long.params), dict(short.params)
+def _run_length(group: Group) -> tuple[int, int] | None:
+    """(steps, critic_warmup) of the group's config; None where `steps` is not a logged number."""
+    params = dict(group.params)
     try:
-        s_long, s_short = int(float(a.pop("steps"))), int(float(b.pop("steps")))
+        return int(float(params["steps"])), int(float(params.get("critic_warmup", "0")))
     except (KeyError, ValueError):
         return None
-    return (s_long, s_short) if a == b and s_long > s_short else None
+
+
+def _steps_apart(long: Group, short: Group) -> tuple[int, int, int] | None:
+    """(long's steps, short's steps, their critic_warmup) when the two groups' configs differ in
+    `steps` alone and long's is the larger; else None."""
+    a, b = _run_length(long), _run_length(short)
+    if a is None or b is None or a[0] <= b[0]:
+        return None
+    rest = [{k: v for k, v in g.params if k != "steps"} for g in (long, short)]
+    return (a[0], b[0], a[1]) if rest[0] == rest[1] else None
 
 
 def _value(v: float | None) -> str:
@@ -385,7 +392,8 @@ def render_md(curves: Curves) -> str:
                 "in brackets (bootstrap over seeds for 3 or more, min-max for 2), seed count in "
                 "parentheses."]
     out += [f"- {n}" for n in curves.notes]
-    halfway = halfway_rows(curves) if metric_key("crr", curves.budget) in curves.metrics else []
+    has_crr = metric_key("crr", curves.budget) in curves.metrics
+    halfway = halfway_rows(curves) if has_crr else []
     if halfway:
         out += ["", *markdown_table(["group", "S (the actor's steps)", "CRR at S/2", "CRR at S",
                                      "change", "lowest FR after the first", "hours a job"], halfway),
@@ -395,7 +403,7 @@ def render_md(curves: Curves) -> str:
                     "over FINISHED runs (count in parentheses) of each run's train/wall_seconds, "
                     "its training time summed over resumes, or for a run that predates it, "
                     "MLflow's start to end."]
-    plateau = plateau_rows(curves) if metric_key("crr", curves.budget) in curves.metrics else []
+    plateau = plateau_rows(curves) if has_crr else []
     if plateau:
         out += ["", *markdown_table(["group", "seed", "S", "trained to", "CRR at S", "CRR at its end",
                                      "change"], plateau),
