@@ -42,3 +42,25 @@ def service(name: str) -> str:
     if required() and name not in AFTER_THE_SUITE:
         pytest.fail(f"{reason}: {variable} is unset and AEGIS_REQUIRE_SERVICES is on")
     pytest.skip(reason)
+
+
+# sacct's states for a job that has not ended yet; slurmctld sends a job's end to slurmdbd after
+# the job's own process has exited, so a test that reads sacct right after submitit has seen the
+# result can still read one of these.
+NOT_ENDED = ("PENDING", "RUNNING", "COMPLETING", "REQUEUED", "RESIZING", "SUSPENDED")
+
+
+def sacct_jobs(*selection: str, seconds: float = 60) -> list[tuple[str, str]]:
+    """(JobName, State) of the jobs `sacct -X` selects (e.g. "-S", since or "-j", ids), read again
+    until none is still in NOT_ENDED or `seconds` pass, whichever comes first."""
+    import subprocess
+    import time
+
+    deadline = time.monotonic() + seconds
+    while True:
+        out = subprocess.run(["sacct", "-n", "-X", "-P", "-o", "JobName,State", *selection],
+                             capture_output=True, text=True, check=True).stdout
+        jobs = [tuple(line.split("|", 1)) for line in out.splitlines()]
+        if not any(state.startswith(NOT_ENDED) for _, state in jobs) or time.monotonic() > deadline:
+            return jobs
+        time.sleep(1)

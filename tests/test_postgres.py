@@ -12,7 +12,6 @@ import os
 import socket
 import subprocess
 import sys
-import time
 import uuid
 from pathlib import Path
 
@@ -22,7 +21,7 @@ import pytest
 from aegis.study.runner import StudyOptions, run_study
 from aegis.study.storage import open_storage
 from aegis.study.studyfile import load_study
-from services import service
+from services import sacct_jobs, service
 from sweep_helpers import _store_template, cheetah_dataset, mlflow_uri  # noqa: F401
 from test_study import by_state, most_at_once, study_file, trial_runs
 
@@ -237,14 +236,7 @@ def test_trials_as_slurm_jobs_on_postgres_complete_exactly_the_trial_count(
     job_ids = sorted(p.name.split("_")[0] for p in (tmp_path / "submitit").glob("*_result.pkl"))
     assert len(job_ids) == 3
     # Slurm's own record (accounting reaches sacct a few seconds after submitit sees the result)
-    deadline = time.monotonic() + 60
-    while True:
-        states = sorted(subprocess.run(
-            ["sacct", "-n", "-X", "-P", "-o", "JobName,State", "-j", ",".join(job_ids)],
-            capture_output=True, text=True, check=True).stdout.split())
-        if not any(s.endswith(("|RUNNING", "|COMPLETING")) for s in states) or time.monotonic() > deadline:
-            break
-        time.sleep(1)
+    states = sorted(f"{name}|{state}" for name, state in sacct_jobs("-j", ",".join(job_ids)))
     assert states == ["pgs-trial0|COMPLETED", "pgs-trial1|COMPLETED", "pgs-trial2|COMPLETED"]
     trials = tmp_path / "runs" / "studies" / "pgs"
     for t in study.trials:  # each trial's value came from its own job's result

@@ -15,7 +15,7 @@ import pytest
 
 from aegis.tracking import runs as R
 from sweep_helpers import cheetah_dataset  # noqa: F401
-from tests.services import service
+from tests.services import sacct_jobs, service
 
 ROOT = Path(__file__).resolve().parent.parent
 SMOKE_KEYS = {f"HalfCheetahVel-a{a}-n8-s{s}" for a in (0.5, 0.9) for s in (0, 1)}
@@ -41,12 +41,9 @@ def _job_runs(uri: str, experiment: str):
 
 
 def _slurm_jobs(since: str) -> dict[str, list[str]]:
-    """Job name -> the states of its Slurm jobs since `since` (sacct's time format)."""
-    out = subprocess.run(["sacct", "-n", "-X", "-P", "-S", since, "-o", "JobName,State"],
-                         capture_output=True, text=True, check=True).stdout
+    """Job name -> the states of its Slurm jobs since `since` (sacct's time format), once ended."""
     jobs: dict[str, list[str]] = {}
-    for line in out.splitlines():
-        name, state = line.split("|")
+    for name, state in sacct_jobs("-S", since):
         jobs.setdefault(name, []).append(state)
     return jobs
 
