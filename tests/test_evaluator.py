@@ -4,6 +4,7 @@ costs arrive at known steps, so FR, CRR and the returns can be computed by hand.
 from __future__ import annotations
 
 import csv
+import dataclasses
 import math
 
 import numpy as np
@@ -293,6 +294,40 @@ def test_fallback_rate_first_in_budget_step_and_v_f_on_a_scripted_decider():
     assert m["fallback_rate/0.6"] == pytest.approx(6 / 17) and "v_f_initial/1.0" in m
     row = report.to_rows()[0]
     assert row["fallback_decisions"] == 2 and row["first_in_budget_step"] == 2
+
+
+class LateDecider(ScriptedDecider):
+    """Falls back only once delta_t < -1, so only after the budget has gone negative."""
+
+    def decide(self, observations, budgets):
+        decision = super().decide(observations, budgets)
+        return dataclasses.replace(decision, fallback=budgets < -1.0)
+
+
+def test_fallbacks_before_the_violation_say_whether_an_overspend_was_seen_coming():
+    # Costs at steps 1 and 2, gamma 0.5: from 0.6 the budget runs 0.6, 1.2, 0.4, -1.2, so the
+    # 10- and 5-step episodes first go negative at t = 3 and the 2-step one stays feasible.
+    # ScriptedDecider falls back at every t (delta < 1.9): 3 decisions before the violation,
+    # whatever it does after. From 1.0 the budget is 1, 2, 2, 2...: no episode overspends.
+    report = run([0.6, 1.0], policy=ScriptedDecider())
+    res = report.results
+    np.testing.assert_array_equal(res.first_violation[:3], [3, -1, 3])
+    np.testing.assert_array_equal(res.fallback_decisions[:3], [10, 2, 5])
+    np.testing.assert_array_equal(res.fallbacks_before_violation[:3], [3, np.nan, 3])
+    assert np.isnan(res.fallbacks_before_violation[3:]).all()
+    assert report.summary(0.6).overspend_warned == 1.0
+    assert report.summary(1.0).overspend_warned is None and "overspend_warned/1.0" not in report.metrics()
+    assert report.to_rows()[0]["fallbacks_before_violation"] == 3
+    assert report.to_rows()[1]["fallbacks_before_violation"] is None
+    # falling back only after the budget went negative (-1.2, -2.4, ...) warns of nothing
+    late = run([0.6], policy=LateDecider()).results
+    np.testing.assert_array_equal(late.fallback_decisions, [7, 0, 2])
+    np.testing.assert_array_equal(late.fallbacks_before_violation, [0, np.nan, 0])
+    assert run([0.6], policy=LateDecider()).summary(0.6).overspend_warned == 0.0
+    # a policy that does not report its decisions reports nothing here either
+    plain = run([0.6])
+    assert np.isnan(plain.results.fallbacks_before_violation).all()
+    assert plain.summary(0.6).overspend_warned is None
 
 
 def test_an_episode_never_in_budget_counts_its_length_and_plain_policies_report_nothing():

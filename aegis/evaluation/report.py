@@ -58,6 +58,11 @@ class EpisodeResults:
     """delta after the last step."""
     first_violation: np.ndarray
     """The first t with delta_t < 0, or -1."""
+    fallbacks_before_violation: np.ndarray
+    """In an over-budget episode, the fallbacks among the decisions made before its budget first
+    went negative: 0 means every pick passed the filter until then (Q_f was optimistic on the
+    states it led to), more means the critic saw no way within the budget first. NaN for a
+    feasible episode or a policy that does not report its decisions."""
     fallback_decisions: np.ndarray
     """Decisions at which no candidate had Q_f <= delta_t, so appendix D's fallback took the
     smallest Q_f whatever its reward (NaN: the policy does not report its decisions)."""
@@ -110,6 +115,9 @@ class BudgetSummary:
     """Mean over episodes of Q_f(s_t, a_t) - G_c(t) along the policy's own trajectory."""
     filter_overspend: float | None = None
     """Mean over episodes of the share of steps the filter passed and the episode overspent."""
+    overspend_warned: float | None = None
+    """Share of the over-budget episodes with a fallback before the budget first went negative
+    (None without over-budget episodes or decision reports)."""
     q_r_gap_policy: float | None = None
     """Mean over episodes of Q_r(s_t, delta_t, a_t) - G_r(t) along the policy's own trajectory."""
 
@@ -192,6 +200,7 @@ class EvaluationReport:
                 "cost_return_undiscounted": float(res.cost_return_undiscounted[i]),
                 "min_budget": float(res.min_budget[i]), "final_budget": float(res.final_budget[i]),
                 "first_violation": int(res.first_violation[i]),
+                "fallbacks_before_violation": _cell(res.fallbacks_before_violation[i]),
                 "fallback_decisions": _cell(res.fallback_decisions[i]),
                 "disagree_decisions": _cell(res.disagree_decisions[i]),
                 "first_in_budget_step": _cell(res.first_in_budget_step[i]),
@@ -235,7 +244,13 @@ def _decision_summary(ep: EpisodeResults) -> dict[str, float | None]:
             "disagree_rate": float(ep.disagree_decisions.sum() / decisions),
             "first_in_budget_step": float(np.mean(first)),
             "v_f_initial": _nanmean(ep.v_f_initial), "q_f_gap_policy": _nanmean(ep.q_f_gap_policy),
-            "filter_overspend": _nanmean(ep.filter_overspend), "q_r_gap_policy": _nanmean(ep.q_r_gap_policy)}
+            "filter_overspend": _nanmean(ep.filter_overspend), "q_r_gap_policy": _nanmean(ep.q_r_gap_policy),
+            "overspend_warned": _warned(ep.fallbacks_before_violation)}
+
+
+def _warned(before: np.ndarray) -> float | None:
+    over = before[~np.isnan(before)]
+    return float(np.mean(over > 0)) if len(over) else None
 
 
 def _nanmean(values: np.ndarray) -> float | None:

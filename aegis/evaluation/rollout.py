@@ -122,7 +122,7 @@ def _run(policy: Policy, envs: list[gym.Env], spec: TaskSpec, delta0: np.ndarray
         terminated=terminated, reward_return=r["reward"], reward_return_undiscounted=r["reward_und"],
         cost_return=r["cost"], cost_return_undiscounted=r["cost_und"], min_budget=min_budget,
         final_budget=delta, first_violation=first_violation,
-        **log.results(length, terminated, gamma))
+        **log.results(length, terminated, gamma, first_violation))
 
 
 def _check_inputs(spec: TaskSpec, budgets: Sequence[float] | None, episodes: int, gamma: float,
@@ -169,7 +169,9 @@ class _DecisionLog:
 
     def __init__(self, n: int, steps: int, known: bool):
         fill = 0.0 if known else np.nan
+        self.known = known
         self.fallback, self.disagree = np.full(n, fill), np.full(n, fill)
+        self.fallback_at = np.zeros((n, steps), dtype=bool)
         self.first_in_budget = np.full(n, -1.0 if known else np.nan)
         self.v_f_initial = np.full(n, np.nan)
         self.q_f, self.delta = np.full((n, steps), np.nan), np.full((n, steps), np.nan)
@@ -184,18 +186,28 @@ class _DecisionLog:
         self.delta[live, t] = delta
         fallback = np.asarray(decision.fallback, dtype=bool)
         self.fallback[live] += fallback
+        self.fallback_at[live, t] = fallback
         self.disagree[live] += np.asarray(decision.disagree, dtype=bool)
         first = live[~fallback & (self.first_in_budget[live] < 0)]
         self.first_in_budget[first] = t
         if t == 0:
             self.v_f_initial[live] = np.asarray(decision.v_f, dtype=np.float64)
 
-    def results(self, length: np.ndarray, terminated: np.ndarray, gamma: float) -> dict[str, np.ndarray]:
+    def results(self, length: np.ndarray, terminated: np.ndarray, gamma: float,
+                first_violation: np.ndarray) -> dict[str, np.ndarray]:
         gap, overspend = policy_calibration(self.q_f, self.delta, self.costs, length, terminated, gamma)
         reward_gap = reward_calibration(self.q_r, self.rewards, length, terminated, gamma)
         return {"q_r_gap_policy": reward_gap, "fallback_decisions": self.fallback, "disagree_decisions": self.disagree,
+                "fallbacks_before_violation": self.before_violation(first_violation),
                 "first_in_budget_step": self.first_in_budget, "v_f_initial": self.v_f_initial,
                 "q_f_gap_policy": gap, "filter_overspend": overspend}
+
+    def before_violation(self, first_violation: np.ndarray) -> np.ndarray:
+        """Per over-budget episode, the fallbacks among its decisions t < first violation (those
+        made while delta_t >= 0); NaN for a feasible episode or an unreported policy."""
+        t = np.arange(self.fallback_at.shape[1])[None, :]
+        count = (self.fallback_at & (t < first_violation[:, None])).sum(1).astype(np.float64)
+        return np.where((first_violation >= 0) & self.known, count, np.nan)
 
 
 def discounted_to_go(x: np.ndarray, gamma: float) -> np.ndarray:
