@@ -145,7 +145,9 @@ class AegisConfig:
     from the policy, so this resamples them toward the policy eq. 23 trains for, between the
     argmax (beta -> inf) and the first sample (beta -> 0). An argmax over N off-data candidates
     picks up Q_r's errors; without a feasible candidate all three fall back to the smallest Q_f.
-    AEGIS only."""
+    IDQL-Sauté has no filter, so its pick reads every candidate: 'weighted' is then IDQL's own
+    resampling of the policy's samples by their weights, 'first_feasible' the policy's first
+    sample."""
     target_tau: float = 0.005
     """Polyak rate of the Q_f and Q_r target networks used by the V losses (IQL)."""
     actor_ema_tau: float = 0.001
@@ -286,9 +288,6 @@ def validate(cfg: AegisConfig) -> None:
         raise ConfigError(f"config field 'max_weight' must be >= 1, got {cfg.max_weight!r}")
     if not cfg.task:
         raise ConfigError("config field 'task' must not be empty")
-    if cfg.candidate_pick != "q_r" and cfg.method != "aegis":
-        raise ConfigError(f"config field 'candidate_pick' = {cfg.candidate_pick!r} needs method "
-                          f"'aegis' (there is no feasibility filter in {cfg.method!r})")
     if cfg.critic_warmup and cfg.critic_warmup >= cfg.steps:
         raise ConfigError(f"config field 'critic_warmup' must be below steps ({cfg.steps}), "
                           f"got {cfg.critic_warmup!r}: the actor would never train")

@@ -119,9 +119,21 @@ def test_weighted_pick_repeats_with_its_generator_and_needs_beta():
         selection_details(q_r, q_f, delta, "weighted")
 
 
-def test_candidate_pick_is_for_aegis_only():
-    with pytest.raises(ConfigError, match=r"^config field 'candidate_pick' = 'first_feasible' needs method 'aegis'"):
-        make_config("smoke", method="idql-saute", candidate_pick="first_feasible")
+def test_idql_saute_picks_among_every_candidate_by_the_same_rule():
+    cfg = dict(num_candidates=16, method="idql-saute", penalty=100.0)
+    obs, budgets = np.random.randn(40, 4).astype(np.float32), np.full(40, -5.0, np.float32)
+    agents = {pick: AegisAgent(make_config("smoke", candidate_pick=pick, **cfg), _spec())
+              for pick in ("q_r", "weighted")}
+    agents["weighted"].load_full_state(agents["q_r"].full_state())
+    argmax, weighted = (agents[p].decide(obs, budgets) for p in ("q_r", "weighted"))
+    # the same candidates (same sampler state), no filter whatever the budget: the argmax takes
+    # the highest Q_r of each row, the weighted draw often another one
+    assert not argmax.fallback.any() and np.isnan(argmax.q_f).all()
+    assert (weighted.q_r <= argmax.q_r + 1e-6).all() and (weighted.q_r < argmax.q_r - 1e-6).any()
+    assert make_config("smoke", method="idql-saute", candidate_pick="first_feasible").method == "idql-saute"
+
+
+def test_candidate_pick_names_its_choices():
     with pytest.raises(ConfigError, match=r"^config field 'candidate_pick' must be one of q_r, first_feasible, weighted"):
         make_config("smoke", candidate_pick="best")
 

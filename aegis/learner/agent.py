@@ -34,7 +34,7 @@ from aegis.config import AegisConfig
 from aegis.learner.diffusion import ddpm_sample, noise_actions, vp_beta_schedule
 from aegis.learner.hardware import resolve_precision
 from aegis.learner.networks import NoiseModel, StateActionValue, StateValue, polyak_update
-from aegis.learner.selection import select_highest_reward, selection_details
+from aegis.learner.selection import selection_details
 
 log = logging.getLogger(__name__)
 
@@ -398,8 +398,10 @@ class AegisAgent(nn.Module):
             details = dict(fallback=choice.fallback.cpu().numpy(), min_q_f=choice.min_q_f.cpu().numpy(),
                            disagree=choice.disagree.cpu().numpy(), v_f=v_f.cpu().numpy(),
                            q_f=q_f[torch.arange(rows, device=self.device), idx].cpu().numpy())
-        else:
-            idx = select_highest_reward(q_r)
+        else:  # no filter: the pick reads every candidate (q_r: select_highest_reward)
+            everything = torch.full((rows,), torch.inf, device=self.device)
+            idx = selection_details(q_r, torch.zeros_like(q_r), everything, self.cfg.candidate_pick,
+                                    self.cfg.beta, self.pick_generator).index
             details = dict(fallback=np.zeros(rows, bool), min_q_f=nan, disagree=np.zeros(rows, bool),
                            v_f=nan, q_f=nan)
         at = torch.arange(rows, device=self.device)
