@@ -298,14 +298,24 @@ def validate(cfg: AegisConfig) -> None:
 PRESETS: dict[str, dict[str, Any]] = {
     # Exactly Table 2 (../shared/reference/hyperparameters.csv).
     "paper": {},
-    # Sized by measurement for a 2-core CPU: about 10-15 minutes a HalfCheetah job with one
-    # thread. 5000 steps, not more: on HalfCheetah CRR falls with longer training at this scale
-    # (FR 1.0 throughout; CRR 0.24 at 5k, 0.14 at 10k, -0.01 at 15k steps, one seed). The
-    # stopping point dodges that decline rather than sitting on a plateau; why it happens is in
-    # docs/curves/issue8.md (issue 8, open).
-    "cpu": dict(steps=5_000, actor_batch_size=512, critic_batch_size=256, num_candidates=32,
-                eval_every=2_500, eval_episodes=10, log_every=250,
-                checkpoint_every=2_500),
+    # Issue 8's settled CPU config (docs/curves/issue8.md): the critics train alone for 20k
+    # steps, then everything for S = 10k more, with eq. 20's V_r over feasible data actions only
+    # ("drop"), V_f the 0.01-expectile (tau_f 0.99), five critic members, DSRL's reward scale and
+    # eq. 24's weight drawing the acting candidate ("weighted"). On HalfCheetahVel and HopperVel,
+    # alpha in {0.5, 0.9}, 3 seeds, CRR at S is no lower than at S/2
+    # (docs/curves/curves-cpu/summary.md). About an hour a job on one AVX2 core, 40% of it the
+    # evaluations every 2.5k (2 minutes each on HalfCheetahVel).
+    "cpu": dict(steps=30_000, critic_warmup=20_000, actor_batch_size=512, critic_batch_size=256,
+                num_candidates=32, eval_every=2_500, eval_episodes=10, log_every=250,
+                checkpoint_every=2_500, tau_f=0.99, critic_ensemble=5,
+                reward_normalization="dsrl", v_r_infeasible="drop", candidate_pick="weighted",
+                compile="on"),
+    # The `cpu` preset before issue 8 settled it: 5000 steps of the paper's learner at CPU
+    # shapes, a stopping point that dodged a decline in CRR. Kept so that the sweep files of
+    # issue 8's record (sweeps/issue8-*-cpu.toml) rebuild the runs the record reports.
+    "cpu-5k": dict(steps=5_000, actor_batch_size=512, critic_batch_size=256, num_candidates=32,
+                   eval_every=2_500, eval_episodes=10, log_every=250,
+                   checkpoint_every=2_500),
     # Wiring only: runs in seconds, proves nothing about learning.
     "smoke": dict(steps=100, critic_batch_size=64, actor_batch_size=64, num_candidates=4,
                   critic_hidden=32, critic_layers=2, actor_hidden=32, actor_blocks=1,

@@ -2,7 +2,8 @@
 
 Two settings, each with every path measured side by side (interleaved repeats, medians):
   paper shapes (obs 17, action 6, critic batch 256, actor batch 2048, T = 5) on --threads;
-  the `cpu` preset's shapes (actor batch 512) on 1 thread, as a sweep job runs.
+  the `cpu` preset's shapes (actor batch 512, five critic members) on 1 thread, as a sweep job
+  runs. Every timed step is a full one: the preset's critic_warmup is set to 0 here.
 Paths: fp32 eager, bf16 eager, fp32 compiled, bf16 compiled (the default for a long run: the
 `cpu` preset is bf16, and `compile = "auto"` compiles any run where it pays). Then, for the
 default path, where one step's time goes (torch.profiler, grouped by block and by kind of
@@ -47,7 +48,7 @@ def synthetic_dataset(seed: int = 0) -> OfflineDataset:
 
 def make_trainer(preset: str, precision: str, compiled: bool, data: OfflineDataset) -> tuple[Trainer, float]:
     """A trainer whose step is warm; returns it and the seconds the first (compiling) step took."""
-    cfg = make_config(preset, precision=precision, steps=10**9, log_every=10**9,
+    cfg = make_config(preset, precision=precision, steps=10**9, log_every=10**9, critic_warmup=0,
                       compile="on" if compiled else "off")
     trainer = Trainer(cfg, data, make_spec(cfg, data, -1.0, 1.0))
     if compiled:
@@ -147,7 +148,8 @@ def measure(preset: str, threads: int, repeats: int, steps: int, data: OfflineDa
     torch.set_num_threads(threads)
     cfg = make_config(preset)
     print(f"\n== {label}: `{preset}` shapes (critic batch {cfg.critic_batch_size}, actor batch "
-          f"{cfg.actor_batch_size}, T {cfg.diffusion_steps}), {threads} thread(s), median of "
+          f"{cfg.actor_batch_size}, {cfg.critic_ensemble} critic members, T {cfg.diffusion_steps}), "
+          f"{threads} thread(s), median of "
           f"{repeats} x {steps} steps; load average {_load()}")
     trainers, first = {}, {}
     for name, (precision, compiled) in PATHS.items():

@@ -122,7 +122,25 @@ def test_a_closed_pipe_ends_the_cli_quietly(tmp_path):
 def test_an_option_added_later_keeps_the_digests_of_runs_recorded_before_it():
     from aegis.config import make_config
 
-    # the cpu and paper presets' digests as recorded before budget_sampling existed
-    assert make_config("cpu").digest() == "3928bc02ed264d3c"
+    # the cpu (now cpu-5k) and paper presets' digests as recorded before budget_sampling existed
+    assert make_config("cpu-5k").digest() == "3928bc02ed264d3c"
     assert make_config("paper").digest() == "dc587def663ea151"
-    assert make_config("cpu", budget_sampling="mixed").digest() != "3928bc02ed264d3c"
+    assert make_config("cpu-5k", budget_sampling="mixed").digest() != "3928bc02ed264d3c"
+
+
+def test_the_cpu_preset_is_the_config_issue_8s_curves_measured():
+    from aegis.config import make_config
+
+    # docs/curves/curves-cpu/ was recorded under this digest (HalfCheetahVel, alpha 0.9, seed 0),
+    # with the fields the sweep file then spelled out; the preset must still give it.
+    measured = dict(steps=30_000, critic_warmup=20_000, tau_f=0.99, critic_ensemble=5,
+                    reward_normalization="dsrl", v_r_infeasible="drop",
+                    candidate_pick="weighted", eval_every=1250, checkpoint_every=1250)
+    cheetah = dict(task="OfflineHalfCheetahVelocityGymnasium-v1", alpha=0.9, penalty=8, seed=0)
+    assert make_config("cpu-5k", **measured, **cheetah).digest() == "5b4d1565486c89d8"
+    assert make_config("cpu", eval_every=1250, checkpoint_every=1250, **cheetah).digest() \
+        == "5b4d1565486c89d8"
+    # the superseded preset is the 5k-step learner without any of issue 8's choices
+    old = make_config("cpu-5k")
+    assert (old.steps, old.critic_warmup, old.critic_ensemble, old.candidate_pick) \
+        == (5_000, 0, 2, "q_r")
