@@ -302,7 +302,7 @@ PRESETS: dict[str, dict[str, Any]] = {
     # steps, then everything for S = 10k more, with eq. 20's V_r over feasible data actions only
     # ("drop"), V_f the 0.01-expectile (tau_f 0.99), five critic members, DSRL's reward scale and
     # eq. 24's weight drawing the acting candidate ("weighted"). On HalfCheetahVel and HopperVel,
-    # alpha in {0.5, 0.9}, 3 seeds, CRR at S is no lower than at S/2
+    # alpha in {0.5, 0.9}, the mean CRR over 3 seeds at S is at least its value at S/2 less 0.03
     # (docs/curves/curves-cpu/summary.md). About an hour a job on one AVX2 core, 40% of it the
     # evaluations every 2.5k (2 minutes each on HalfCheetahVel).
     "cpu": dict(steps=30_000, critic_warmup=20_000, actor_batch_size=512, critic_batch_size=256,
