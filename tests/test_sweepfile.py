@@ -244,7 +244,9 @@ BASE = '[base]\npreset = "toy"\ntask = "toy-two-state"\n'
     ('name = "t"\n' + BASE + '[run]\ngpus = [1, 1]\n', "'run.gpus' lists a device twice"),
     ('name = "t"\n' + BASE + '[slurm]\ntime = 0\n', "'slurm.time' must be >= 1, got 0"),
     ('name = "t"\n' + BASE + '[axes]\nseed = [0, 1]\n[[zip]]\nsteps = [1, 1.0]\n',
-     "'zip[1].steps' lists 1.0 twice"),
+     "zip group 1 lists the row steps = 1.0 twice"),
+    ('name = "t"\n' + BASE + '[[zip]]\nseed = [0, 0]\nsteps = [10, 10]\n',
+     "zip group 1 lists the row seed = 0, steps = 10 twice"),
 ])
 def test_bad_file_is_one_line_naming_file_and_key(tmp_path, text, message):
     path = write(tmp_path, text)

@@ -13,8 +13,8 @@
     alpha = [0.5, 0.9]
 
     [[zip]]                             # optional, repeatable: equal-length lists that vary together,
-    method = ["aegis", "idql-saute"]    # one dimension of the product
-    penalty = [8, 100]
+    method = ["aegis", "idql-saute"]    # one dimension of the product; a list may repeat a
+    penalty = [8, 100]                  # value, no two rows may be the same
 
     [run]                               # optional; all have defaults
     workers = 2                         # jobs at a time
@@ -174,12 +174,18 @@ def parse_sweep(data: dict[str, Any], path: Path, overrides: tuple[str, ...] = (
         group_dims = []
         for key, values in group.items():
             where = f"zip[{i}].{key}"
-            group_dims.append((key, _axis(values, where, fail)))
+            group_dims.append((key, _axis(values, where, fail, unique=False)))
             _claim(key, where, seen, base, fail)
         lengths = {len(v) for _, v in group_dims}
         if len(lengths) > 1:
             fail(f"zip group {i} has lists of unequal length: "
                  + ", ".join(f"{k} ({len(v)})" for k, v in group_dims))
+        # a field may repeat a value (eval_budgets = [[], [], [1, 2], []]); a whole row may not
+        rows = list(zip(*(v for _, v in group_dims)))
+        for j, row in enumerate(rows):
+            if row in rows[:j]:
+                fail(f"zip group {i} lists the row "
+                     + ", ".join(f"{k} = {group[k][j]!r}" for k, _ in group_dims) + " twice")
         dimensions.append(tuple(group_dims))
     for dim in dimensions:
         for key, values in dim:
@@ -282,14 +288,14 @@ def _fmt(value: Any) -> str:
 
 
 
-def _axis(values: Any, where: str, fail) -> tuple[Any, ...]:
+def _axis(values: Any, where: str, fail, unique: bool = True) -> tuple[Any, ...]:
     if not isinstance(values, list):
         fail(f"'{where}' must be a list of values, got {values!r}")
     if not values:
         fail(f"'{where}' is an empty list")
     canon = [tuple(v) if isinstance(v, list) else v for v in values]
     for i, v in enumerate(canon):
-        if v in canon[:i]:
+        if unique and v in canon[:i]:
             fail(f"'{where}' lists {values[i]!r} twice")
     return tuple(canon)
 
