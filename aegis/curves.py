@@ -40,7 +40,8 @@ from aegis.tracking.runs import FAILED, FINISHED, KILLED, KIND, PARENT, RUNNING,
 
 EVAL_METRICS = ("eval/fr", "eval/crr", "eval/cost_return_undiscounted", "eval/fallback_rate",
                 "eval/disagree_rate", "eval/v_f_initial", "eval/first_in_budget_step",
-                "eval/q_f_gap_policy", "eval/filter_overspend", "eval/q_r_gap_policy")
+                "eval/q_f_gap_policy", "eval/filter_overspend", "eval/overspend_warned",
+                "eval/q_r_gap_policy")
 """Logged per initial budget, as `<name>/<delta0>`."""
 CALIB_METRICS = ("calib/q_f_gap_mean", "calib/q_f_gap_p90", "calib/q_r_gap_mean",
                  "calib/q_r_gap_p90")
