@@ -436,8 +436,10 @@ def plot_curves(curves: Curves, path: str | Path) -> Path:
     n = len(curves.metrics)
     cols = min(3, n)
     rows = math.ceil(n / cols)
-    fig, axes = plt.subplots(rows, cols, figsize=(4.3 * cols + 2.5, 3.2 * rows), squeeze=False,
-                             layout="constrained")
+    # The legend goes below the panels: group labels run to ~90 characters, and beside them
+    # they squeezed the panels and ran over the title.
+    fig, axes = plt.subplots(rows, cols, figsize=(4.3 * cols, 3.2 * rows + 0.25 * len(curves.groups)),
+                             squeeze=False, layout="constrained")
     colors = plt.get_cmap("tab10" if len(curves.groups) <= 10 else "tab20").colors
     for ax, key in zip(axes.flat, curves.metrics):
         for i, g in enumerate(curves.groups):
@@ -463,7 +465,7 @@ def plot_curves(curves: Curves, path: str | Path) -> Path:
                           linestyle="--" if g.running else "-",
                           label=g.label + (" (running)" if g.running else ""))
                for i, g in enumerate(curves.groups)]
-    fig.legend(handles=handles, loc="outside right upper", fontsize="small")
+    fig.legend(handles=handles, loc="outside lower center", fontsize="small")
     if curves.title:
         fig.suptitle(curves.title)
     path = Path(path)
