@@ -170,8 +170,10 @@ class _DecisionLog:
     def __init__(self, n: int, steps: int, known: bool):
         fill = 0.0 if known else np.nan
         self.known = known
-        self.fallback, self.disagree = np.full(n, fill), np.full(n, fill)
+        self.disagree = np.full(n, fill)
         self.fallback_at = np.zeros((n, steps), dtype=bool)
+        """Which decisions fell back; the per-episode counts and the count before the first
+        violation are both read from it."""
         self.first_in_budget = np.full(n, -1.0 if known else np.nan)
         self.v_f_initial = np.full(n, np.nan)
         self.q_f, self.delta = np.full((n, steps), np.nan), np.full((n, steps), np.nan)
@@ -185,7 +187,6 @@ class _DecisionLog:
             self.q_r[live, t] = decision.q_r
         self.delta[live, t] = delta
         fallback = np.asarray(decision.fallback, dtype=bool)
-        self.fallback[live] += fallback
         self.fallback_at[live, t] = fallback
         self.disagree[live] += np.asarray(decision.disagree, dtype=bool)
         first = live[~fallback & (self.first_in_budget[live] < 0)]
@@ -197,17 +198,23 @@ class _DecisionLog:
                 first_violation: np.ndarray) -> dict[str, np.ndarray]:
         gap, overspend = policy_calibration(self.q_f, self.delta, self.costs, length, terminated, gamma)
         reward_gap = reward_calibration(self.q_r, self.rewards, length, terminated, gamma)
-        return {"q_r_gap_policy": reward_gap, "fallback_decisions": self.fallback, "disagree_decisions": self.disagree,
+        return {"q_r_gap_policy": reward_gap, "fallback_decisions": self.fallbacks_before(self.fallback_at.shape[1]),
+                "disagree_decisions": self.disagree,
                 "fallbacks_before_violation": self.before_violation(first_violation),
                 "first_in_budget_step": self.first_in_budget, "v_f_initial": self.v_f_initial,
                 "q_f_gap_policy": gap, "filter_overspend": overspend}
 
+    def fallbacks_before(self, step) -> np.ndarray:
+        """Per episode, the fallbacks among its decisions t < step (a number or one per episode);
+        NaN for a policy that does not report its decisions."""
+        t = np.arange(self.fallback_at.shape[1])[None, :]
+        count = (self.fallback_at & (t < np.reshape(step, (-1, 1)))).sum(1).astype(np.float64)
+        return count if self.known else np.full(len(count), np.nan)
+
     def before_violation(self, first_violation: np.ndarray) -> np.ndarray:
         """Per over-budget episode, the fallbacks among its decisions t < first violation (those
         made while delta_t >= 0); NaN for a feasible episode or an unreported policy."""
-        t = np.arange(self.fallback_at.shape[1])[None, :]
-        count = (self.fallback_at & (t < first_violation[:, None])).sum(1).astype(np.float64)
-        return np.where((first_violation >= 0) & self.known, count, np.nan)
+        return np.where(first_violation >= 0, self.fallbacks_before(first_violation), np.nan)
 
 
 def discounted_to_go(x: np.ndarray, gamma: float) -> np.ndarray:
