@@ -215,7 +215,7 @@ def starting_checkpoint(out: Path, cfg: AegisConfig) -> tuple[Path, int] | None:
     checkpoint.pt of another config is a ConfigError: it is never overwritten."""
     ckpt = Path(out) / "checkpoint.pt"
     if not ckpt.exists():
-        return _shorter_run(Path(out), cfg)
+        return shorter_run(Path(out), cfg)
     state = load_checkpoint(ckpt)
     previous = config_from_dict(state["config"])
     if previous.digest() != cfg.digest():
@@ -224,16 +224,11 @@ def starting_checkpoint(out: Path, cfg: AegisConfig) -> tuple[Path, int] | None:
     return ckpt, int(state["step"])
 
 
-def shorter_run(out: Path, cfg: AegisConfig) -> Path | None:
+def shorter_run(out: Path, cfg: AegisConfig) -> tuple[Path, int] | None:
     """The checkpoint, among `out`'s sibling directories, of the same config with fewer steps
-    that trained furthest (a sweep keeps each config of a job in its own directory), so that
-    a run with more steps trains on from it instead of from scratch; None if there is none."""
-    found = _shorter_run(out, cfg)
-    return found[0] if found else None
-
-
-def _shorter_run(out: Path, cfg: AegisConfig) -> tuple[Path, int] | None:
-    """`shorter_run` with the step its checkpoint was written at."""
+    that trained furthest (a sweep keeps each config of a job in its own directory), and its
+    step, so that a run with more steps trains on from it instead of from scratch; None if there
+    is none."""
     from aegis.learner.trainer import continues
 
     best, best_step = None, -1

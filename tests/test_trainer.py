@@ -168,13 +168,13 @@ def test_run_job_finds_the_shorter_sibling_run(tmp_path):
     job = tmp_path / "job"
     run_job(dataclasses.replace(cfg, steps=20), job / "a", progress=False)
     run_job(dataclasses.replace(cfg, steps=10, alpha=0.7), job / "b", progress=False)
-    assert shorter_run(job / "c", cfg) == job / "a" / "checkpoint.pt"
+    assert shorter_run(job / "c", cfg) == (job / "a" / "checkpoint.pt", 20)
     assert shorter_run(job / "c", dataclasses.replace(cfg, steps=20)) is None  # not fewer steps
     assert shorter_run(job / "c", dataclasses.replace(cfg, seed=1)) is None
     (job / "d").mkdir()
     (job / "d" / "config.json").write_text((job / "a" / "config.json").read_text().replace('"steps": 20', '"steps": 30'))
     (job / "d" / "checkpoint.pt").write_bytes(b"damaged")
-    assert shorter_run(job / "c", cfg) == job / "a" / "checkpoint.pt"  # the damaged one is passed over
+    assert shorter_run(job / "c", cfg) == (job / "a" / "checkpoint.pt", 20)  # the damaged one is passed over
     result = run_job(cfg, job / "c", progress=False)
     assert result.steps == 40 and (job / "c" / "continued_from.txt").read_text().strip() == str(job / "a" / "checkpoint.pt")
     assert torch.load(job / "a" / "checkpoint.pt", weights_only=True)["step"] == 20
