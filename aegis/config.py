@@ -295,6 +295,10 @@ def validate(cfg: AegisConfig) -> None:
 
 # ---- presets --------------------------------------------------------------------------------
 
+# The CPU presets' network inputs and evaluation, sized for a 2-core machine.
+_CPU_SHAPES = dict(actor_batch_size=512, critic_batch_size=256, num_candidates=32, eval_every=2_500,
+                   eval_episodes=10, log_every=250, checkpoint_every=2_500)
+
 PRESETS: dict[str, dict[str, Any]] = {
     # Exactly Table 2 (../shared/reference/hyperparameters.csv).
     "paper": {},
@@ -305,17 +309,13 @@ PRESETS: dict[str, dict[str, Any]] = {
     # alpha in {0.5, 0.9}, the mean CRR over 3 seeds at S is at least its value at S/2 less 0.03
     # (docs/curves/curves-cpu/summary.md). About an hour a job on one AVX2 core, 40% of it the
     # evaluations every 2.5k (2 minutes each on HalfCheetahVel).
-    "cpu": dict(steps=30_000, critic_warmup=20_000, actor_batch_size=512, critic_batch_size=256,
-                num_candidates=32, eval_every=2_500, eval_episodes=10, log_every=250,
-                checkpoint_every=2_500, tau_f=0.99, critic_ensemble=5,
+    "cpu": dict(_CPU_SHAPES, steps=30_000, critic_warmup=20_000, tau_f=0.99, critic_ensemble=5,
                 reward_normalization="dsrl", v_r_infeasible="drop", candidate_pick="weighted",
                 compile="on"),
     # The `cpu` preset before issue 8 settled it: 5000 steps of the paper's learner at CPU
     # shapes, a stopping point that dodged a decline in CRR. Kept so that the sweep files of
     # issue 8's record (sweeps/issue8-*-cpu.toml) rebuild the runs the record reports.
-    "cpu-5k": dict(steps=5_000, actor_batch_size=512, critic_batch_size=256, num_candidates=32,
-                   eval_every=2_500, eval_episodes=10, log_every=250,
-                   checkpoint_every=2_500),
+    "cpu-5k": dict(_CPU_SHAPES, steps=5_000),
     # Wiring only: runs in seconds, proves nothing about learning.
     "smoke": dict(steps=100, critic_batch_size=64, actor_batch_size=64, num_candidates=4,
                   critic_hidden=32, critic_layers=2, actor_hidden=32, actor_blocks=1,
