@@ -16,6 +16,8 @@ AEGIS_TEST_DOCKER set; in the suite itself they skip.
 from __future__ import annotations
 
 import os
+import subprocess
+import time
 
 import pytest
 
@@ -53,9 +55,6 @@ NOT_ENDED = ("PENDING", "RUNNING", "COMPLETING", "REQUEUED", "RESIZING", "SUSPEN
 def sacct_jobs(*selection: str, seconds: float = 60) -> list[tuple[str, str]]:
     """(JobName, State) of the jobs `sacct -X` selects (e.g. "-S", since or "-j", ids), read again
     until none is still in NOT_ENDED or `seconds` pass, whichever comes first."""
-    import subprocess
-    import time
-
     deadline = time.monotonic() + seconds
     while True:
         out = subprocess.run(["sacct", "-n", "-X", "-P", "-o", "JobName,State", *selection],
