@@ -40,17 +40,19 @@ def _job_runs(uri: str, experiment: str):
     return client, runs
 
 
-def _slurm_jobs(since: str) -> dict[str, list[str]]:
-    """Job name -> the states of its Slurm jobs since `since` (sacct's time format), once ended."""
+def _slurm_jobs(runs: Path, *job_ids: str) -> dict[str, list[str]]:
+    """Job name -> the states of `job_ids` and of the Slurm jobs submitit submitted from under
+    `runs` (its .submitit/ files are named by job id), once ended. Selected by id, not by start
+    time: a previous test's jobs of the same names can end in the second this one starts."""
+    ids = [p.name.split("_")[0] for p in runs.rglob(".submitit/*_submission.sh")] + list(job_ids)
     jobs: dict[str, list[str]] = {}
-    for name, state in sacct_jobs("-S", since):
+    for name, state in sacct_jobs("-j", ",".join(ids)):
         jobs.setdefault(name, []).append(state)
     return jobs
 
 
 @pytest.mark.slow  # 4 smoke jobs, 2 at a time on the node's 2 CPUs: ~40-100 s
 def test_smoke_sweep_runs_every_job_as_a_slurm_job(cluster_env, tmp_path):
-    since = time.strftime("%Y-%m-%dT%H:%M:%S")
     res = subprocess.run([sys.executable, "-m", "aegis", "sweep", str(ROOT / "sweeps/smoke.toml"),
                           "--backend", "slurm", "--no-progress", "--out", str(tmp_path / "runs")],
                          cwd=tmp_path, env=cluster_env, capture_output=True, text=True, timeout=300)
@@ -67,7 +69,7 @@ def test_smoke_sweep_runs_every_job_as_a_slurm_job(cluster_env, tmp_path):
         (log,) = (tmp_path / "runs" / run.info.run_name).glob("*/job.log")
         assert "(submitit)" in log.read_text()  # run by submitit on the node
     # one Slurm job per sweep job, each COMPLETED in Slurm's accounting
-    slurm = _slurm_jobs(since)
+    slurm = _slurm_jobs(tmp_path / "runs")
     assert {k: slurm.get(k) for k in SMOKE_KEYS} == {k: ["COMPLETED"] for k in SMOKE_KEYS}
     assert len(list((tmp_path / "runs/.submitit").glob("*_submission.sh"))) == 4
 
@@ -75,7 +77,6 @@ def test_smoke_sweep_runs_every_job_as_a_slurm_job(cluster_env, tmp_path):
 @pytest.mark.slow  # the launcher holds a CPU: 2 smoke jobs one after the other, ~60-140 s
 def test_launch_sweep_sbatch_runs_the_launcher_as_a_batch_job(cluster_env, tmp_path):
     # The launcher takes one of the node's CPUs, so one job runs at a time: two jobs (seed=0).
-    since = time.strftime("%Y-%m-%dT%H:%M:%S")
     env = cluster_env | {"AEGIS_VENV": str(Path(sys.executable).parent.parent)}
     del env["MLFLOW_TRACKING_URI"]  # the sbatch file's default: mlflow.db in the submit directory
     res = subprocess.run(["sbatch", "--parsable", "--wait", str(ROOT / "infra/slurm/launch-sweep.sbatch"),
@@ -91,14 +92,13 @@ def test_launch_sweep_sbatch_runs_the_launcher_as_a_batch_job(cluster_env, tmp_p
     keys = {k for k in SMOKE_KEYS if k.endswith("-s0")}
     assert {r.info.run_name for r in runs} == keys and {r.info.status for r in runs} == {R.FINISHED}
     assert (tmp_path / "runs/smoke").is_dir()  # job directories under the submit directory
-    slurm = _slurm_jobs(since)
+    slurm = _slurm_jobs(tmp_path / "runs", job_id)
     assert slurm["aegis-sweep"] == ["COMPLETED"]
     assert {k: slurm.get(k) for k in keys} == {k: ["COMPLETED"] for k in keys}
 
 
 @pytest.mark.slow  # until a job runs, then seconds
 def test_scancel_of_the_launcher_job_cancels_its_jobs_and_kills_their_runs(cluster_env, tmp_path):
-    since = time.strftime("%Y-%m-%dT%H:%M:%S")
     env = cluster_env | {"AEGIS_VENV": str(Path(sys.executable).parent.parent)}
     launcher = subprocess.run(["sbatch", "--parsable", str(ROOT / "infra/slurm/launch-sweep.sbatch"),
                                str(ROOT / "sweeps/smoke.toml"), "seed=0"], cwd=tmp_path, env=env,
@@ -123,7 +123,7 @@ def test_scancel_of_the_launcher_job_cancels_its_jobs_and_kills_their_runs(clust
 
     log = (tmp_path / f"aegis-sweep-{launcher}.log").read_text()
     assert "0 finished, 0 skipped (already FINISHED), 0 failed, 2 killed" in log
-    slurm = _slurm_jobs(since)
+    slurm = _slurm_jobs(tmp_path / "runs", launcher)
     assert slurm["aegis-sweep"] == ["CANCELLED by 0"]
     assert all(slurm[k] == ["CANCELLED by 0"] for k in keys if k in slurm), slurm
     client, runs = _job_runs(cluster_env["MLFLOW_TRACKING_URI"], "smoke")
