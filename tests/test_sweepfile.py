@@ -116,6 +116,26 @@ def test_other_varied_fields_appear_in_the_job_name(tmp_path):
     assert sweep.jobs[0].config.eval_budgets == (1.0, 2.0)
 
 
+def test_a_zip_whose_named_fields_tell_its_rows_apart_names_no_more(tmp_path):
+    sweep = load_sweep(write(tmp_path, """
+        name = "z"
+        [base]
+        preset = "toy"
+        task = "toy-two-state"
+        [[zip]]
+        alpha = [0.5, 0.9]
+        eval_budgets = [[], [1.0, 2.0]]
+        [[zip]]
+        seed = [0, 0]
+        steps = [10, 20]
+    """))
+    # alpha alone tells the first group's rows apart; seed repeats, so the second names steps
+    assert [j.key for j in sweep.jobs] == [
+        "toy-two-state-a0.5-n8-s0-steps=10", "toy-two-state-a0.5-n8-s0-steps=20",
+        "toy-two-state-a0.9-n8-s0-steps=10", "toy-two-state-a0.9-n8-s0-steps=20"]
+    assert [j.config.eval_budgets for j in sweep.jobs][2] == (1.0, 2.0)
+
+
 def test_job_key_follows_the_conventions():
     cfg = make_config("paper", task=CHEETAH, alpha=0.9, penalty=8, seed=0)
     assert job_key(cfg) == "HalfCheetahVel-a0.9-n8-s0"

@@ -203,7 +203,7 @@ def parse_sweep(data: dict[str, Any], path: Path, overrides: tuple[str, ...] = (
 def expand(preset: str, base: dict[str, Any],
            dimensions: Sequence[tuple[tuple[str, tuple[Any, ...]], ...]], fail) -> tuple[Job, ...]:
     """The product of the dimensions (a zip group advances its lists together)."""
-    varied = [key for dim in dimensions for key, _ in dim]
+    varied = [key for dim in dimensions for key in _named_keys(dim)]
     ranges = [range(len(dim[0][1])) for dim in dimensions]
     jobs, keys = [], {}
     for picks in itertools.product(*ranges):
@@ -216,6 +216,16 @@ def expand(preset: str, base: dict[str, Any],
         keys[key] = dict(values)
         jobs.append(Job(key, cfg, values))
     return tuple(jobs)
+
+
+def _named_keys(dim: tuple[tuple[str, tuple[Any, ...]], ...]) -> list[str]:
+    """The keys of a dimension that its jobs' names show. A zip group whose named fields (alpha,
+    penalty, ...) already tell its rows apart names no more: in Table 4's zip of alpha with
+    eval_budgets, `a0.9` says which row it is."""
+    named = [vals for key, vals in dim if key in NAMED_FIELDS]
+    if named and len(set(zip(*named))) == len(dim[0][1]):
+        return [key for key, _ in dim if key in NAMED_FIELDS]
+    return [key for key, _ in dim]
 
 
 def job_key(cfg: AegisConfig, varied: Iterable[str] = ()) -> str:
@@ -263,7 +273,6 @@ def select(jobs: Sequence[Job], only: Sequence[str]) -> list[Job]:
 # ---- helpers ------------------------------------------------------------------------------------
 
 
-
 def _equal(a: Any, b: Any) -> bool:
     if isinstance(a, float) and isinstance(b, float):
         return a == b or (math.isnan(a) and math.isnan(b))
@@ -280,12 +289,6 @@ def _fmt(value: Any) -> str:
     if isinstance(value, str) and ("/" in value or "\\" in value):
         return Path(value).stem
     return str(value)
-
-
-
-
-
-
 
 
 def _axis(values: Any, where: str, fail, unique: bool = True) -> tuple[Any, ...]:
@@ -306,10 +309,6 @@ def _claim(key: str, where: str, seen: dict[str, str], base: dict[str, Any], fai
     if key in base:
         fail(f"'{key}' is set in [base] and varied in {where}; keep one")
     seen[key] = where
-
-
-
-
 
 
 def _run_options(table: dict[str, Any], fail) -> RunOptions:
