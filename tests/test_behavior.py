@@ -376,6 +376,62 @@ def test_a_time_limit_stops_training_and_takes_checkpoints_at_fractions_of_the_s
         train_behavior(CHEETAH, steps=10, progress=False, max_seconds=0)
 
 
+def test_a_stopped_training_resumes_to_the_same_weights_as_one_that_never_stopped(tmp_path):
+    straight = load_weights(CHEETAH, train_behavior(CHEETAH, seed=0, steps=200, progress=False,
+                                                    out_path=tmp_path / "straight.pt"))
+    state = tmp_path / "state.pt"
+    # An already-passed deadline stops at step 100, 50 updates after the 50 random warm-up
+    # steps, leaving the state; the second call goes on from it to 200.
+    out = train_behavior(CHEETAH, seed=0, steps=200, progress=False, out_path=tmp_path / "r.pt",
+                         max_seconds=1e-9, state_file=state)
+    assert load_weights(CHEETAH, out)["training"]["steps"] == 100 and state.exists()
+    resumed = load_weights(CHEETAH, train_behavior(CHEETAH, seed=0, steps=200, progress=False,
+                                                   out_path=tmp_path / "r.pt", state_file=state))
+    assert not state.exists()  # removed once the planned steps are reached
+    assert resumed["training"]["steps"] == 200 and "planned_steps" not in resumed["training"]
+    assert [r["steps"] for r in resumed["policies"]] == [r["steps"] for r in straight["policies"]]
+    for mine, theirs in zip(resumed["policies"], straight["policies"]):
+        for name, value in mine["state"].items():
+            assert torch.equal(value, theirs["state"][name]), (mine["name"], name)
+
+
+def test_a_killed_training_resumes_from_its_last_periodic_state(tmp_path, monkeypatch):
+    # A kill cannot be handled, so the state is also saved every steps // STATE_SAVES steps
+    # (at least 100): stand in for a kill at step 250 by failing the run there.
+    import aegis.behavior.train as train
+
+    state = tmp_path / "state.pt"
+    real = train._Replay.add
+    calls = []
+
+    def add_then_die(self, *args):
+        calls.append(1)
+        if len(calls) == 250:
+            raise KeyboardInterrupt
+        real(self, *args)
+
+    monkeypatch.setattr(train._Replay, "add", add_then_die)
+    with pytest.raises(KeyboardInterrupt):
+        train_behavior(CHEETAH, seed=0, steps=400, progress=False, out_path=tmp_path / "r.pt",
+                       state_file=state)
+    saved = torch.load(state, weights_only=False)
+    assert saved["steps_done"] == 200 and len(saved["replay"]["goal"]) == 200
+
+
+def test_a_saved_training_state_for_other_settings_is_refused(tmp_path):
+    state = tmp_path / "state.pt"
+    train_behavior(CHEETAH, seed=0, steps=400, progress=False, out_path=tmp_path / "r.pt",
+                   max_seconds=1e-9, state_file=state)
+    with pytest.raises(AegisError, match=f"{state}: a stopped training with steps = 400, "
+                                         "not 500; rerun with its settings or delete it"):
+        train_behavior(CHEETAH, seed=0, steps=500, progress=False, out_path=tmp_path / "r.pt",
+                       state_file=state)
+    state.write_bytes(b"torn")
+    with pytest.raises(AegisError, match="not a behavior training state"):
+        train_behavior(CHEETAH, seed=0, steps=400, progress=False, out_path=tmp_path / "r.pt",
+                       state_file=state)
+
+
 def test_sigterm_ends_a_time_limited_training_with_its_checkpoints(tmp_path):
     import os
     import signal

@@ -196,18 +196,21 @@ def test_data_make_calls_the_builder_with_the_builtin_path(dirs, monkeypatch, ca
     assert "episodes 264, feasible at delta0 = 2.0: 0.4, early overlap share 0.3" in out
 
 
-def test_data_behavior_calls_the_trainer(monkeypatch, capsys):
+def test_data_behavior_calls_the_trainer(monkeypatch, capsys, tmp_path):
     from aegis.cli import main
 
+    monkeypatch.setenv("AEGIS_DATA_DIR", str(tmp_path))
     calls = []
 
-    def train_behavior(task, seed=0, steps=None, progress=True, max_seconds=None):
-        calls.append((task, seed, steps, progress))
+    def train_behavior(task, seed=0, steps=None, progress=True, max_seconds=None, state_file=None):
+        calls.append((task, seed, steps, progress, state_file))
         return Path("/weights/x.pt")
 
     fake_module(monkeypatch, "aegis.behavior.train", train_behavior=train_behavior)
     assert main(["data", "behavior", "HalfCheetahVel", "--steps", "500", "--seed", "2"]) == 0
-    assert calls == [(TASK, 2, 500, True)]
+    # a stopped training's state lives under $AEGIS_DATA_DIR, named by task and seed
+    state = tmp_path / ".behavior" / "HalfCheetahVel-seed2.state.pt"
+    assert calls == [(TASK, 2, 500, True, state)]
     assert capsys.readouterr().out == "behavior policies written to /weights/x.pt\n"
     assert main(["data", "behavior", TASK, "--steps", "0"]) == 2
     assert capsys.readouterr().err == "aegis data: error: --steps must be >= 1, got 0\n"

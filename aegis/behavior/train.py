@@ -28,11 +28,12 @@ import aegis
 from aegis.behavior.gait import KIND as GAIT_KIND
 from aegis.behavior.gait import search_gaits
 from aegis.behavior.policy import FORMAT, Policy, actor_record, one_torch_thread, policies_from
+from aegis.behavior.resume import agent_state, env_state, restore_agent, restore_env
 from aegis.behavior.sac import SAC, SACConfig
 from aegis.behavior.specs import BehaviorSpec, behavior_spec, speed_of
 from aegis.data.dsrl import atomic_write
 from aegis.envs.tasks import make_env, observation_action_dims
-from aegis.errors import ConfigError, NonFiniteLossError
+from aegis.errors import ConfigError, DataError, NonFiniteLossError
 
 log = logging.getLogger(__name__)
 
@@ -60,6 +61,16 @@ class _Replay:
         self.goal[i], self.speed[i], self.base[i], self.done[i] = goal, speed, base, done
         self.size += 1
 
+    _FIELDS = ("obs", "next_obs", "act", "goal", "speed", "base", "done")
+
+    def state(self) -> dict[str, np.ndarray]:
+        return {f: getattr(self, f)[: self.size].copy() for f in self._FIELDS}
+
+    def load(self, state: dict[str, np.ndarray]) -> None:
+        self.size = len(state["goal"])
+        for f in self._FIELDS:
+            getattr(self, f)[: self.size] = state[f]
+
     def sample(self, n: int, rng: np.random.Generator, spec: BehaviorSpec):
         idx = rng.integers(0, self.size, n)
         goal = self.goal[idx].copy()
@@ -85,7 +96,8 @@ def _base_reward(info: dict) -> float:
 
 
 def train_behavior(task: str, seed: int = 0, steps: int | None = None, progress: bool = True,
-                   out_path: Path | None = None, max_seconds: float | None = None) -> Path:
+                   out_path: Path | None = None, max_seconds: float | None = None,
+                   state_file: Path | None = None) -> Path:
     """Train the task's behavior agent and write its weights file (default: package data).
 
     Returns the path written. The actor is saved at `BehaviorSpec.checkpoints` fractions of
@@ -94,7 +106,9 @@ def train_behavior(task: str, seed: int = 0, steps: int | None = None, progress:
     loaded or paused machine does not cut it short), or at a SIGTERM, whichever comes first:
     the checkpoints are then the
     snapshots (every 1% of the planned steps) nearest the fractions of the steps reached, and
-    the file records the steps reached and the planned ones.
+    the file records the steps reached and the planned ones. With `state_file` (SAC only), such
+    a stop also leaves the training's state there, and the next call with the same task, seed
+    and steps resumes from it (see `_train`).
     """
     if max_seconds is not None and not max_seconds > 0:
         raise ConfigError(f"max_seconds must be > 0, got {max_seconds}")
@@ -111,7 +125,7 @@ def train_behavior(task: str, seed: int = 0, steps: int | None = None, progress:
     else:
         with torch.random.fork_rng(), one_torch_thread():
             torch.manual_seed(seed)
-            weights = _train(spec, seed, progress, max_seconds)
+            weights = _train(spec, seed, progress, max_seconds, state_file)
     out_path.parent.mkdir(parents=True, exist_ok=True)
     atomic_write(out_path, lambda tmp: torch.save(weights, tmp))
     return out_path
@@ -120,10 +134,16 @@ def train_behavior(task: str, seed: int = 0, steps: int | None = None, progress:
 SNAPSHOTS = 100
 """With a time limit, the actor is kept this many times over the planned steps, so the
 checkpoints can be taken at fractions of whatever number of steps was reached."""
+STATE_SAVES = 20
+"""With a state file, the training's state is saved this many times over the planned steps
+(and at a stop), so a killed run resumes from the last."""
 
 
-def _train(spec: BehaviorSpec, seed: int, progress: bool, max_seconds: float | None = None
-           ) -> dict:
+def _train(spec: BehaviorSpec, seed: int, progress: bool, max_seconds: float | None = None,
+           state_file: Path | None = None) -> dict:
+    """SAC on the tracking reward. With `state_file`, a run stopped early (time limit, SIGTERM)
+    leaves its state there (resume.py), and a later call with the same task, seed and steps
+    goes on from it; the file is removed once the planned steps are reached."""
     from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, \
         TimeRemainingColumn
 
@@ -137,25 +157,53 @@ def _train(spec: BehaviorSpec, seed: int, progress: bool, max_seconds: float | N
     gen = torch.Generator().manual_seed(seed)
     replay = _Replay(spec.steps, obs_dim, act_dim)
     save_at = {max(1, round(f * spec.steps)): f for f in spec.checkpoints}
-    records = []
     snapshot_every = max(1, spec.steps // SNAPSHOTS)
-    snapshots: list[dict] = []
+    state_every = max(100, spec.steps // STATE_SAVES)
+    identity = {"task": spec.task.name, "seed": seed, "steps": spec.steps,
+                "start_steps": spec.start_steps, "speed_range": [spec.speed_low, spec.speed_high],
+                "checkpoints": list(spec.checkpoints), "sac": dataclasses.asdict(cfg)}
 
     def new_goal() -> float:
         return float(rng.uniform(spec.speed_low, spec.speed_high))
+
+    saved = _load_state(state_file, identity) if state_file is not None else None
+    if saved is None:
+        records: list[dict] = []
+        snapshots: list[dict] = []
+        done_steps, earlier_seconds, stats = 0, 0.0, {}
+        obs, _ = env.reset(seed=seed)
+        goal, ep_err, ep_len, last_err = new_goal(), 0.0, 0, float("nan")
+    else:
+        restore_agent(agent, saved["agent"])
+        replay.load(saved["replay"])
+        rng.bit_generator.state = saved["rng"]
+        gen.set_state(saved["torch_rng"])
+        restore_env(env, saved["env"])
+        records, snapshots = saved["records"], saved["snapshots"]
+        done_steps, earlier_seconds, stats = saved["steps_done"], saved["seconds"], {}
+        obs, (goal, ep_err, ep_len, last_err) = saved["obs"], saved["episode"]
+        log.info("resuming %s at step %d of %d from %s", spec.task.short, done_steps,
+                 spec.steps, state_file)
+
+    def save_state(steps_done: int) -> None:
+        _save_state(state_file, {
+            **identity, "steps_done": steps_done,
+            "seconds": earlier_seconds + time.perf_counter() - start,
+            "agent": agent_state(agent), "replay": replay.state(), "rng": rng.bit_generator.state,
+            "torch_rng": gen.get_state(), "env": env_state(env), "obs": obs,
+            "episode": (goal, ep_err, ep_len, last_err), "records": records,
+            "snapshots": snapshots})
 
     start = time.perf_counter()
     # The limit counts this process's CPU time: a busy or paused machine does not shorten it.
     deadline = time.process_time() + max_seconds if max_seconds is not None else math.inf
     reached = spec.steps
-    obs, _ = env.reset(seed=seed)
-    goal, ep_err, ep_len, last_err = new_goal(), 0.0, 0, float("nan")
     columns = (TextColumn(f"behavior {spec.task.short}"), BarColumn(), TextColumn("{task.fields[info]}"),
                TimeElapsedColumn(), TimeRemainingColumn())
     with Progress(*columns, disable=not progress, transient=False) as bar, \
-            _StopOnSigterm(max_seconds is not None) as stop:
-        job = bar.add_task("train", total=spec.steps, info="")
-        for t in range(1, spec.steps + 1):
+            _StopOnSigterm(max_seconds is not None or state_file is not None) as stop:
+        job = bar.add_task("train", total=spec.steps, completed=done_steps, info="")
+        for t in range(done_steps + 1, spec.steps + 1):
             if t <= spec.start_steps:
                 a = rng.uniform(-1.0, 1.0, act_dim).astype(np.float32)
             else:
@@ -181,8 +229,10 @@ def _train(spec: BehaviorSpec, seed: int, progress: bool, max_seconds: float | N
                         raise NonFiniteLossError(f"behavior SAC: {name} is {value} at step {t}")
             if t in save_at:
                 records.append(actor_record(f"step{t}", t, agent.actor))
-            if max_seconds is not None and t % snapshot_every == 0:
+            if (max_seconds is not None or state_file is not None) and t % snapshot_every == 0:
                 snapshots.append(actor_record(f"step{t}", t, agent.actor))
+            if state_file is not None and t % state_every == 0 and t < spec.steps:
+                save_state(t)  # a kill (not SIGTERM) loses at most this many steps
             if t % 100 == 0 and t < spec.steps and (time.process_time() > deadline or stop.asked):
                 reached = t
                 log.info("stopped at step %d of %d (%s)", t, spec.steps,
@@ -193,9 +243,14 @@ def _train(spec: BehaviorSpec, seed: int, progress: bool, max_seconds: float | N
             if t % 5000 == 0 and t > spec.start_steps:
                 log.info("step %d: last episode |v-v*| %.3f m/s, %s, %.0f s", t, last_err,
                          ", ".join(f"{k} {v:.3g}" for k, v in stats.items()),
-                         time.perf_counter() - start)
+                         earlier_seconds + time.perf_counter() - start)
         bar.update(job, completed=reached)
-    seconds = time.perf_counter() - start
+    seconds = earlier_seconds + time.perf_counter() - start
+    if state_file is not None:
+        if reached < spec.steps:
+            save_state(reached)
+        else:
+            state_file.unlink(missing_ok=True)
     if reached < spec.steps:
         records = _checkpoints_of(snapshots + [actor_record(f"step{reached}", reached, agent.actor)],
                                   spec.checkpoints, reached)
@@ -216,6 +271,28 @@ def _train(spec: BehaviorSpec, seed: int, progress: bool, max_seconds: float | N
     weights["tracking"] = [measure_tracking(spec, policy, seed)
                            for policy in policies_from(weights)]
     return weights
+
+
+def _load_state(path: Path, identity: dict) -> dict | None:
+    """The saved state at `path` if there is one; one for another run is an error."""
+    if not path.exists():
+        return None
+    try:
+        saved = torch.load(path, map_location="cpu", weights_only=False)
+    except Exception as err:  # a torn or foreign file: say which, do not train over it
+        raise DataError(f"{path}: not a behavior training state ({err}); delete it to start over")
+    for key, value in identity.items():
+        if saved.get(key) != value:
+            raise ConfigError(f"{path}: a stopped training with {key} = {saved.get(key)!r}, "
+                              f"not {value!r}; rerun with its settings or delete it to start over")
+    return saved
+
+
+def _save_state(path: Path, state: dict) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    atomic_write(path, lambda tmp: torch.save(state, tmp))
+    log.info("training state saved to %s; the same command resumes from step %d",
+             path, state["steps_done"])
 
 
 class _StopOnSigterm:

@@ -44,15 +44,19 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     behavior = sub.add_parser("behavior", help="train the behavior policies a built-in dataset uses",
                               description="Train behavior policies for TASK (online RL in the "
                                           "task's environment, or for SwimmerVel a gait search) "
-                                          "and save their weights.")
+                                          "and save their weights. SAC training stopped by "
+                                          "--max-minutes or SIGTERM keeps its state under "
+                                          "$AEGIS_DATA_DIR/.behavior/, and the same command "
+                                          "again resumes it.")
     behavior.add_argument("task", metavar="TASK", help="DSRL task name or the paper's short name")
     behavior.add_argument("--steps", type=int, default=None,
                           help="environment steps per policy, or for a gait search its step "
                                "budget (default: the task's)")
     behavior.add_argument("--seed", type=int, default=0, help="training seed (default: 0)")
     behavior.add_argument("--max-minutes", type=float, default=None,
-                          help="stop SAC training after this many minutes of its CPU time and "
-                               "keep checkpoints at fractions of the steps reached (default: no limit)")
+                          help="stop SAC training after this many minutes of its CPU time (this "
+                               "call's), keep checkpoints at fractions of the steps reached and its "
+                               "state to resume from (default: no limit)")
     behavior.set_defaults(func=_behavior)
 
 
@@ -137,10 +141,15 @@ def _behavior(args: argparse.Namespace) -> int:
     train_behavior = _import_helper("aegis.behavior.train", "train_behavior", "behavior trainer")
     if train_behavior is None:
         return 1
+    from aegis.behavior.resume import state_path
+
     max_seconds = args.max_minutes * 60 if args.max_minutes is not None else None
+    state = state_path(task.short, args.seed)
     path = train_behavior(task.name, seed=args.seed, steps=args.steps, progress=True,
-                          max_seconds=max_seconds)
+                          max_seconds=max_seconds, state_file=state)
     print(f"behavior policies written to {path}")
+    if state.exists():
+        print(f"stopped before its planned steps: the same command resumes from {state}")
     return 0
 
 
