@@ -9,6 +9,7 @@ the same updates as one that never stopped (tests/test_behavior.py checks it on 
 
 from __future__ import annotations
 
+import logging
 from pathlib import Path
 from typing import Any
 
@@ -17,8 +18,12 @@ import mujoco
 import numpy as np
 import torch
 
+from aegis.atomic import atomic_write
 from aegis.behavior.sac import SAC
 from aegis.data.lookup import aegis_data_dir
+from aegis.errors import ConfigError, DataError
+
+log = logging.getLogger(__name__)
 
 _MJ_FIELDS = ("qpos", "qvel", "act", "ctrl", "qacc_warmstart", "time")
 
@@ -27,6 +32,28 @@ def state_path(task_short: str, seed: int) -> Path:
     """Where `aegis data behavior` keeps a stopped training: under $AEGIS_DATA_DIR, not beside
     the weights, which may be the installed package's."""
     return aegis_data_dir() / ".behavior" / f"{task_short}-seed{seed}.state.pt"
+
+
+def load_state(path: Path, identity: dict[str, Any]) -> dict[str, Any] | None:
+    """The saved state at `path` if there is one; one for another run is an error."""
+    if not path.exists():
+        return None
+    try:
+        saved = torch.load(path, map_location="cpu", weights_only=False)
+    except Exception as err:  # a torn or foreign file: say which, do not train over it
+        raise DataError(f"{path}: not a behavior training state ({err}); delete it to start over")
+    for key, value in identity.items():
+        if saved.get(key) != value:
+            raise ConfigError(f"{path}: a stopped training with {key} = {saved.get(key)!r}, "
+                              f"not {value!r}; rerun with its settings or delete it to start over")
+    return saved
+
+
+def save_state(path: Path, state: dict[str, Any]) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    atomic_write(path, lambda tmp: torch.save(state, tmp))
+    log.info("training state saved to %s; the same command resumes from step %d",
+             path, state["steps_done"])
 
 
 def _time_limit(env: gym.Env) -> gym.wrappers.TimeLimit:

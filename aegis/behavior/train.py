@@ -28,12 +28,13 @@ import aegis
 from aegis.behavior.gait import KIND as GAIT_KIND
 from aegis.behavior.gait import search_gaits
 from aegis.behavior.policy import FORMAT, Policy, actor_record, one_torch_thread, policies_from
-from aegis.behavior.resume import agent_state, env_state, restore_agent, restore_env
+from aegis.behavior.resume import (agent_state, env_state, load_state, restore_agent,
+                                   restore_env, save_state)
 from aegis.behavior.sac import SAC, SACConfig
 from aegis.behavior.specs import BehaviorSpec, behavior_spec, speed_of
 from aegis.data.dsrl import atomic_write
 from aegis.envs.tasks import make_env, observation_action_dims
-from aegis.errors import ConfigError, DataError, NonFiniteLossError
+from aegis.errors import ConfigError, NonFiniteLossError
 
 log = logging.getLogger(__name__)
 
@@ -166,11 +167,14 @@ def _train(spec: BehaviorSpec, seed: int, progress: bool, max_seconds: float | N
     def new_goal() -> float:
         return float(rng.uniform(spec.speed_low, spec.speed_high))
 
-    saved = _load_state(state_file, identity) if state_file is not None else None
+    # A run that can stop early keeps snapshots to take its checkpoints from.
+    stoppable = max_seconds is not None or state_file is not None
+    saved = load_state(state_file, identity) if state_file is not None else None
+    stats: dict[str, float] = {}
     if saved is None:
         records: list[dict] = []
         snapshots: list[dict] = []
-        done_steps, earlier_seconds, stats = 0, 0.0, {}
+        done_steps, earlier_seconds = 0, 0.0
         obs, _ = env.reset(seed=seed)
         goal, ep_err, ep_len, last_err = new_goal(), 0.0, 0, float("nan")
     else:
@@ -180,13 +184,13 @@ def _train(spec: BehaviorSpec, seed: int, progress: bool, max_seconds: float | N
         gen.set_state(saved["torch_rng"])
         restore_env(env, saved["env"])
         records, snapshots = saved["records"], saved["snapshots"]
-        done_steps, earlier_seconds, stats = saved["steps_done"], saved["seconds"], {}
+        done_steps, earlier_seconds = saved["steps_done"], saved["seconds"]
         obs, (goal, ep_err, ep_len, last_err) = saved["obs"], saved["episode"]
         log.info("resuming %s at step %d of %d from %s", spec.task.short, done_steps,
                  spec.steps, state_file)
 
-    def save_state(steps_done: int) -> None:
-        _save_state(state_file, {
+    def keep_state(steps_done: int) -> None:
+        save_state(state_file, {
             **identity, "steps_done": steps_done,
             "seconds": earlier_seconds + time.perf_counter() - start,
             "agent": agent_state(agent), "replay": replay.state(), "rng": rng.bit_generator.state,
@@ -201,7 +205,7 @@ def _train(spec: BehaviorSpec, seed: int, progress: bool, max_seconds: float | N
     columns = (TextColumn(f"behavior {spec.task.short}"), BarColumn(), TextColumn("{task.fields[info]}"),
                TimeElapsedColumn(), TimeRemainingColumn())
     with Progress(*columns, disable=not progress, transient=False) as bar, \
-            _StopOnSigterm(max_seconds is not None or state_file is not None) as stop:
+            _StopOnSigterm(stoppable) as stop:
         job = bar.add_task("train", total=spec.steps, completed=done_steps, info="")
         for t in range(done_steps + 1, spec.steps + 1):
             if t <= spec.start_steps:
@@ -229,10 +233,10 @@ def _train(spec: BehaviorSpec, seed: int, progress: bool, max_seconds: float | N
                         raise NonFiniteLossError(f"behavior SAC: {name} is {value} at step {t}")
             if t in save_at:
                 records.append(actor_record(f"step{t}", t, agent.actor))
-            if (max_seconds is not None or state_file is not None) and t % snapshot_every == 0:
+            if stoppable and t % snapshot_every == 0:
                 snapshots.append(actor_record(f"step{t}", t, agent.actor))
             if state_file is not None and t % state_every == 0 and t < spec.steps:
-                save_state(t)  # a kill (not SIGTERM) loses at most this many steps
+                keep_state(t)  # a kill (not SIGTERM) loses at most this many steps
             if t % 100 == 0 and t < spec.steps and (time.process_time() > deadline or stop.asked):
                 reached = t
                 log.info("stopped at step %d of %d (%s)", t, spec.steps,
@@ -248,7 +252,7 @@ def _train(spec: BehaviorSpec, seed: int, progress: bool, max_seconds: float | N
     seconds = earlier_seconds + time.perf_counter() - start
     if state_file is not None:
         if reached < spec.steps:
-            save_state(reached)
+            keep_state(reached)
         else:
             state_file.unlink(missing_ok=True)
     if reached < spec.steps:
@@ -271,28 +275,6 @@ def _train(spec: BehaviorSpec, seed: int, progress: bool, max_seconds: float | N
     weights["tracking"] = [measure_tracking(spec, policy, seed)
                            for policy in policies_from(weights)]
     return weights
-
-
-def _load_state(path: Path, identity: dict) -> dict | None:
-    """The saved state at `path` if there is one; one for another run is an error."""
-    if not path.exists():
-        return None
-    try:
-        saved = torch.load(path, map_location="cpu", weights_only=False)
-    except Exception as err:  # a torn or foreign file: say which, do not train over it
-        raise DataError(f"{path}: not a behavior training state ({err}); delete it to start over")
-    for key, value in identity.items():
-        if saved.get(key) != value:
-            raise ConfigError(f"{path}: a stopped training with {key} = {saved.get(key)!r}, "
-                              f"not {value!r}; rerun with its settings or delete it to start over")
-    return saved
-
-
-def _save_state(path: Path, state: dict) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    atomic_write(path, lambda tmp: torch.save(state, tmp))
-    log.info("training state saved to %s; the same command resumes from step %d",
-             path, state["steps_done"])
 
 
 class _StopOnSigterm:
