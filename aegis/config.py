@@ -172,6 +172,11 @@ class AegisConfig:
     critic_warmup + 1, and evaluations start after it. The critics learn in-sample (eq. 12-22
     read only dataset actions), so they do not need the actor, and at target_tau = 0.005 Q_r
     needs ~30k updates to reach the data's reward-to-go; a critic step costs ~1/3 of a full one."""
+    critic_steps: int = 0
+    """Steps that train the critics (0: every step). Past it Q_f, V_f, Q_r, V_r and their
+    targets stay as they are and the actor alone trains on, so eq. 24's weights and appendix D's
+    selection read fixed critics. Issue 8 (docs/curves/issue8.md): trained on, Q_r's
+    over-estimation of the data's reward-to-go keeps growing while the policy's CRR falls."""
     precision: str = "auto"
     """'fp32', 'bf16' (autocast for the noise model's matmuls and the mask's critic forwards), or
     'auto': bf16 where the device runs it natively (AMX or AVX512-BF16, CUDA), else fp32
@@ -228,7 +233,7 @@ _NOT_IN_DIGEST = ("compile", "keep_checkpoints")
 # value a field stays out of the digest, so adding an option never orphans a stored run.
 _ADDED_LATER = {"budget_sampling": "uniform", "v_r_infeasible": "retain", "q_f_select": "mean",
                 "negative_budget": "extrapolate", "critic_warmup": 0,
-                "candidate_pick": "q_r"}
+                "candidate_pick": "q_r", "critic_steps": 0}
 
 
 def fields_not_in_digest() -> tuple[str, ...]:
@@ -247,7 +252,7 @@ _AT_LEAST_ONE = ("num_candidates", "diffusion_steps", "critic_batch_size", "acto
                  "steps", "critic_hidden", "actor_hidden", "actor_blocks",
                  "time_dim", "critic_ensemble", "eval_episodes", "log_every")
 _NON_NEGATIVE = ("penalty", "beta", "eval_every", "checkpoint_every", "actor_dropout",
-                 "critic_warmup")
+                 "critic_warmup", "critic_steps")
 _CHOICES = {"method": METHODS, "precision": PRECISIONS, "compile": COMPILE_SETTINGS,
             "reward_normalization": REWARD_NORMALIZATIONS, "budget_encoding": BUDGET_ENCODINGS,
             "budget_sampling": BUDGET_SAMPLINGS, "v_r_infeasible": V_R_INFEASIBLE,
@@ -291,6 +296,14 @@ def validate(cfg: AegisConfig) -> None:
     if cfg.critic_warmup and cfg.critic_warmup >= cfg.steps:
         raise ConfigError(f"config field 'critic_warmup' must be below steps ({cfg.steps}), "
                           f"got {cfg.critic_warmup!r}: the actor would never train")
+    if cfg.critic_steps and cfg.critic_steps <= cfg.critic_warmup:
+        raise ConfigError(f"config field 'critic_steps' must be 0 or above critic_warmup "
+                          f"({cfg.critic_warmup}), got {cfg.critic_steps!r}: the actor would "
+                          f"train on critics that never trained with it")
+    if cfg.critic_steps and not cfg.train_actor and cfg.critic_steps < cfg.steps:
+        raise ConfigError(f"config field 'critic_steps' ({cfg.critic_steps}) must not stop the "
+                          f"critics before steps ({cfg.steps}) when train_actor is off: "
+                          f"nothing would train past it")
 
 
 # ---- presets --------------------------------------------------------------------------------

@@ -181,7 +181,7 @@ def test_run_job_finds_the_shorter_sibling_run(tmp_path):
 
 
 class ParamsAt(Hook):
-    """The actor's, its EMA copy's and Q_r's parameters after every step."""
+    """Each network's parameters after every step."""
 
     def __init__(self):
         self.rows = {}
@@ -190,7 +190,9 @@ class ParamsAt(Hook):
         agent = trainer.agent
         self.rows[step] = {name: torch.cat([p.detach().flatten().clone() for p in net.parameters()])
                            for name, net in (("actor", agent.actor), ("ema", agent.actor_ema),
-                                             ("q_r", agent.q_r))}
+                                             ("q_r", agent.q_r), ("v_r", agent.v_r), ("q_f", agent.q_f),
+                                             ("v_f", agent.v_f), ("q_r_target", agent.q_r_target),
+                                             ("q_f_target", agent.q_f_target))}
 
 
 def test_critic_warmup_trains_the_critics_alone_then_the_actor():
@@ -215,6 +217,36 @@ def test_critic_warmup_must_leave_steps_for_the_actor():
         _cfg(critic_warmup=40)
     with pytest.raises(ConfigError, match=r"^config field 'critic_warmup' must be >= 0, got -1$"):
         _cfg(critic_warmup=-1)
+
+
+def test_critic_steps_freezes_the_critics_and_their_targets_and_the_actor_trains_on():
+    data = _data()
+    cfg = _cfg(steps=7, log_every=1, critic_warmup=2, critic_steps=4)
+    trainer = Trainer(cfg, data, make_spec(cfg, data, -1.0, 1.0), [seen := ParamsAt(), rec := Recorder()])
+    trainer.run()
+    critics = ("q_r", "v_r", "q_f", "v_f", "q_r_target", "q_f_target")
+    for name in critics:
+        assert not torch.equal(seen.rows[3][name], seen.rows[4][name]), name  # trained through step 4
+        assert torch.equal(seen.rows[4][name], seen.rows[7][name]), name  # then left as they are
+    assert not torch.equal(seen.rows[5]["actor"], seen.rows[7]["actor"])
+    logged = {step: set(m) for step, m in rec.rows}
+    assert "loss/q_r" in logged[4] and "loss/q_r" not in logged[5] and "loss/actor" in logged[5]
+    # Up to critic_steps it is the run without it, weight for weight.
+    plain = Trainer(_cfg(steps=4, critic_warmup=2), data, make_spec(cfg, data, -1.0, 1.0), [ref := ParamsAt()])
+    plain.run()
+    for name in (*critics, "actor", "ema"):
+        assert torch.equal(ref.rows[4][name], seen.rows[4][name]), name
+    # 0, its default, trains the critics every step and leaves the digest of older runs alone.
+    assert _cfg().critic_steps == 0 and _cfg(critic_steps=0).digest() == _cfg().digest()
+
+
+def test_critic_steps_must_leave_the_warmup_and_the_critics_something():
+    with pytest.raises(ConfigError, match=r"^config field 'critic_steps' must be 0 or above critic_warmup \(3\), got 3"):
+        _cfg(critic_warmup=3, critic_steps=3)
+    with pytest.raises(ConfigError, match=r"^config field 'critic_steps' must be >= 0, got -1$"):
+        _cfg(critic_steps=-1)
+    with pytest.raises(ConfigError, match=r"^config field 'critic_steps' \(5\) must not stop the critics before steps"):
+        _cfg(critic_steps=5, train_actor=False)
 
 
 def test_keep_checkpoints_keeps_each_periodic_one_and_the_last_and_a_resume_adds_on(tmp_path):

@@ -252,8 +252,9 @@ class AegisAgent(nn.Module):
 
     # ---- Algorithm 1 -----------------------------------------------------------------------
 
-    def update(self, critic_batch: Batch, actor_batch: Batch | None = None) -> dict[str, torch.Tensor]:
-        """One iteration of Algorithm 1; returns detached scalar metrics.
+    def update(self, critic_batch: Batch | None, actor_batch: Batch | None = None) -> dict[str, torch.Tensor]:
+        """One iteration of Algorithm 1; returns detached scalar metrics. Without a critic
+        batch (past cfg.critic_steps) the critics and their targets stay as they are.
 
         Each block's losses are pure functions of the networks and the batch (`self.loss_blocks`,
         which `compile_step` may swap for compiled ones); the optimizer steps stay eager. The
@@ -261,18 +262,19 @@ class AegisAgent(nn.Module):
         actor block the stepped Q_r and V_r.
         """
         metrics: dict[str, torch.Tensor] = {}
-        if self.feasibility:
+        if critic_batch is not None and self.feasibility:
             q_loss, v_loss, m = self.loss_blocks["feasibility"](critic_batch)
             self._step(("q_f", "v_f"), q_loss + v_loss)
             metrics |= m
-        q_loss, v_loss, m = self.loss_blocks["reward"](critic_batch)
-        self._step(("q_r", "v_r"), q_loss + v_loss)
-        metrics |= m
+        if critic_batch is not None:
+            q_loss, v_loss, m = self.loss_blocks["reward"](critic_batch)
+            self._step(("q_r", "v_r"), q_loss + v_loss)
+            metrics |= m
         if self.cfg.train_actor and actor_batch is not None:
             loss, m = self.loss_blocks["actor"](actor_batch)
             self._step(("actor",), loss)
             metrics |= m
-        self._update_targets(actor=actor_batch is not None)
+        self._update_targets(critics=critic_batch is not None, actor=actor_batch is not None)
         return metrics
 
     def compile_step(self, compiler=None) -> None:
@@ -348,9 +350,10 @@ class AegisAgent(nn.Module):
                       "actor/feasible_frac": feasible.float().mean(),
                       "actor/advantage": advantage.mean()}
 
-    def _update_targets(self, actor: bool = True) -> None:
-        polyak_update(self.q_r_target, self.q_r, self.cfg.target_tau)
-        if self.feasibility:
+    def _update_targets(self, critics: bool = True, actor: bool = True) -> None:
+        if critics:
+            polyak_update(self.q_r_target, self.q_r, self.cfg.target_tau)
+        if critics and self.feasibility:
             polyak_update(self.q_f_target, self.q_f, self.cfg.target_tau)
         if self.cfg.train_actor and actor:
             polyak_update(self.actor_ema, self.actor, self.cfg.actor_ema_tau)

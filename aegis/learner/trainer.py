@@ -169,7 +169,8 @@ class Trainer:
             while self.step < cfg.steps:
                 plan.before_step()
                 self.step += 1
-                critic = self.data.sample(cfg.critic_batch_size)
+                trains_critics = not cfg.critic_steps or self.step <= cfg.critic_steps
+                critic = self.data.sample(cfg.critic_batch_size) if trains_critics else None
                 trains_actor = cfg.train_actor and self.step > cfg.critic_warmup
                 actor = self.data.sample(cfg.actor_batch_size) if trains_actor else None
                 metrics = self.agent.update(critic, actor)
