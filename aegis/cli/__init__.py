@@ -15,7 +15,7 @@ from aegis.errors import AegisError, NonFiniteLossError
 
 # Module names under aegis.cli, in the order `aegis --help` lists them.
 COMMANDS: tuple[str, ...] = ("train", "evaluate", "data", "oracle", "sweep", "study", "table",
-                             "curves", "report", "ui")
+                             "curves", "report", "runs", "ui")
 
 
 class OneLineParser(argparse.ArgumentParser):
