@@ -132,6 +132,9 @@ def test_a_run_recorded_before_a_field_existed_reads_as_its_value_then():
     assert build_table([old, new], "alpha").warnings == ()
     assert [r.seed for r in select_runs([old, new, other], ["candidate_pick=q_r"])] == ["0", "1"]
     assert "candidate_pick (first_feasible, q_r)" in varying_params([old, new, other], ("seed",))
+    # how a run stores is not what it computes; a param a run lacks reads 'unset', not blank
+    kept = JobRun(**{**new.__dict__, "params": {**new.params, "keep_checkpoints": "True", "tau_x": "1"}})
+    assert varying_params([old, kept], ("seed",)) == "tau_x (1, unset)"
 
 
 def test_levels_are_canonical_numbers():

@@ -15,7 +15,7 @@ from collections import defaultdict
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 
-from aegis.config import fields_added_later
+from aegis.config import fields_added_later, fields_not_in_digest
 from aegis.episodes import Episodes
 from aegis.errors import ConfigError, DataError
 from aegis.intervals import Bootstrap, Interval, Sample, interval
@@ -344,10 +344,13 @@ def _average(tasks, level, cells, with_paper: bool) -> AverageCell:
 
 
 def varying_params(runs: Sequence[JobRun], exclude: Sequence[str]) -> str:
-    keys = sorted({k for r in runs for k in r.params} - set(exclude))
+    """The params whose values differ among `runs`, as 'key (value, value)'; those that say how a
+    run runs or stores (`fields_not_in_digest`) do not count, and a run without a param (one
+    recorded before it existed) shows 'unset'."""
+    keys = sorted({k for r in runs for k in r.params} - set(exclude) - set(fields_not_in_digest()))
     varying = []
     for k in keys:
-        values = sorted({canonical_number(r.param(k)) for r in runs})
+        values = sorted({canonical_number(r.param(k)) or "unset" for r in runs})
         if len(values) > 1:
             varying.append(f"{k} ({', '.join(values)})")
     return "; ".join(varying)
