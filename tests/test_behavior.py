@@ -226,6 +226,71 @@ def test_a_short_training_writes_a_weights_file_that_round_trips(tmp_path):
     assert not list(tmp_path.glob(".*.tmp"))  # the atomic write left no temp file
 
 
+def test_a_speed_table_training_keeps_the_snapshots_nearest_its_speeds(tmp_path, monkeypatch):
+    import aegis.behavior.specs as S
+    import aegis.behavior.train as T
+
+    monkeypatch.setattr(S, "_TABLE", {"HalfCheetahVel"})
+    monkeypatch.setattr(T, "SNAPSHOTS", 8)
+    assert behavior_spec(CHEETAH).controller == "sac-table"
+    out = train_behavior(CHEETAH, seed=0, steps=240, progress=False, out_path=tmp_path / "hc.pt")
+    weights = load_weights(CHEETAH, out)
+    assert weights["kind"] == "sac-table" and weights["in_dim"] == 17  # no v* input
+    assert weights["training"]["reward"] == "the env's own reward"
+    measured = weights["training"]["snapshot_speeds"]
+    assert [s for s, _ in measured] == [30 * k for k in range(1, 9)]
+    (table,) = weights["policies"]
+    speeds = table["speed"].tolist()
+    assert speeds == sorted(speeds) and len(set(speeds)) == len(speeds) == len(table["entries"])
+    by_steps = dict(map(tuple, measured))
+    thr = behavior_spec(CHEETAH).threshold
+    # each kept snapshot is one measured so, and the nearest of all to some table speed
+    for entry, v in zip(table["entries"], speeds):
+        assert by_steps[entry["steps"]] == pytest.approx(v, abs=1e-4)
+        assert any(min(measured, key=lambda m: abs(m[1] - f * thr))[0] == entry["steps"]
+                   for f in T.TABLE_FRACTIONS)
+    (policy,) = load_policies(CHEETAH, out)
+    assert len(policy.actors) == len(speeds) and len(weights["tracking"]) == 1
+
+
+def test_a_speed_table_acts_with_the_snapshot_nearest_each_target():
+    from aegis.behavior.policy import SpeedTablePolicy
+    from aegis.behavior.sac import Actor
+
+    actors = []
+    for level in (-0.5, 0.0, 0.5):  # constant actions tanh(atanh(level)) = level
+        actor = Actor(3, 2, (4,))
+        for p in actor.parameters():
+            torch.nn.init.zeros_(p)
+        actor.net[-1].bias.data[:2] = float(np.arctanh(level))
+        actors.append(actor)
+    policy = SpeedTablePolicy("t", 9, np.array([0.5, 1.0, 2.0]), tuple(actors),
+                              np.full(2, -2.0, np.float32), np.full(2, 2.0, np.float32))
+    targets = np.array([0.0, 0.74, 0.76, 1.6, 9.0])
+    assert policy.choose(targets).tolist() == [0, 0, 1, 2, 2]
+    actions, _ = policy.step(np.zeros((5, 3), np.float32), targets, np.zeros(5))
+    assert actions[:, 0] == pytest.approx([-1.0, -1.0, 0.0, 1.0, 1.0], abs=1e-6)  # level x 2
+
+
+def test_a_speed_table_out_of_order_is_a_malformed_file(tmp_path, monkeypatch):
+    import aegis.behavior.specs as S
+    import aegis.behavior.train as T
+
+    monkeypatch.setattr(S, "_TABLE", {"HalfCheetahVel"})
+    monkeypatch.setattr(T, "SNAPSHOTS", 4)
+    weights = load_weights(CHEETAH, train_behavior(CHEETAH, seed=0, steps=80, progress=False,
+                                                   out_path=tmp_path / "hc.pt"))
+    weights["policies"][0]["speed"] = torch.tensor([1.0] * len(weights["policies"][0]["entries"]) + [0.0])
+    torch.save(weights, tmp_path / "bad.pt")
+    with pytest.raises(DataError, match=r"bad.pt: a malformed policy record \(ValueError: table 'speed table'"):
+        load_weights(CHEETAH, tmp_path / "bad.pt")
+
+
+def test_ant_trains_sac_on_its_own_reward_as_a_speed_table():
+    spec = behavior_spec("OfflineAntVelocityGymnasium-v1")
+    assert spec.controller == "sac-table" and spec.gait is None and spec.steps == 450_000
+
+
 def test_training_rejects_nonpositive_steps():
     with pytest.raises(AegisError, match="steps must be >= 1, got 0"):
         train_behavior(CHEETAH, steps=0, progress=False)

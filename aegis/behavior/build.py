@@ -89,16 +89,15 @@ WALKER_RECIPE = Recipe(
     noise_levels=(0.0, 0.1, 0.2, 0.4),
 )
 
-# Ant's oscillator gaits reach about 0.8 times its 2.62 m/s threshold on average (levels above
-# the table's fastest gait clamp to it), so costs come only from the per-step speed's peaks;
-# with the first gait search (specs.py) this recipe gave 89% feasible episodes, outside the
-# limits, and no Ant weights ship yet.
+# Ant's behavior is one speed table of SAC snapshots (specs.py), so each cell is repeated 4
+# times for 13 x 4 x 4 = 208 episodes. Not yet tuned: no Ant weights ship (docs/data/issue9.md).
 ANT_RECIPE = Recipe(
-    schedules=(Constant(0.1), Constant(0.2), Constant(0.3), Constant(0.45), Constant(0.6),
-               Constant(0.8), Constant(1.0), Switch(0.2, 1.0, 450), Switch(0.2, 1.0, 250),
-               Switch(0.45, 1.0, 420), Switch(0.45, 1.0, 250), Switch(1.0, 0.2, 300),
-               RandomSteps(0.1, 1.0, 200)),
+    schedules=(Constant(0.1), Constant(0.3), Constant(0.5), Constant(0.7), Constant(0.85),
+               Constant(1.0), Constant(1.3), Switch(0.3, 1.3, 450), Switch(0.3, 1.3, 250),
+               Switch(0.5, 1.3, 420), Switch(0.5, 1.3, 250), Switch(1.3, 0.3, 300),
+               RandomSteps(0.1, 1.5, 200)),
     noise_levels=(0.0, 0.1, 0.2, 0.3),
+    repeats=4,
 )
 
 RECIPES = {"HalfCheetahVel": DEFAULT_RECIPE, "HopperVel": HOPPER_RECIPE,
@@ -275,6 +274,10 @@ def _behavior_note(weights: dict) -> str:
                 "policy a table of such gaits by measured mean speed that the target speed "
                 "interpolates, found by the search in behavior_weights.training "
                 "(aegis/behavior/gait.py)")
+    if weights.get("kind") == "sac-table":
+        return ("a speed table of SAC snapshots trained on the env's own reward: each step acts "
+                "with the snapshot whose measured mean speed is nearest the target, "
+                "deterministic tanh(mean) actions (aegis/behavior/train.py)")
     return ("speed-conditioned SAC actor checkpoints, deterministic tanh(mean) actions "
             "(aegis/behavior/train.py)")
 

@@ -2,7 +2,8 @@
 
 A weights file is a plain dict (so `torch.load(..., weights_only=True)` reads it) holding
 fp16 tensors for a few policies of one task: the actor weights of a speed-conditioned SAC
-agent's training checkpoints, or (with `kind` "gait") the speed tables of searched gaits.
+agent's training checkpoints, (with `kind` "sac-table") a speed table of snapshots of SAC
+trained on the env's own reward, or (with `kind` "gait") the speed tables of searched gaits.
 
 Every policy acts through `step(obs, target_speed, state) -> (actions, state)`, with one float
 of state per environment from `initial_state(rng)`: a gait's oscillator phase; SAC policies
@@ -69,7 +70,55 @@ class BehaviorPolicy:
         return self.act(obs, target_speed), state
 
 
-Policy = BehaviorPolicy | GaitPolicy
+TABLE_KIND = "sac-table"
+"""The weights' `kind` of a speed table of SAC snapshots (no kind: speed-conditioned SAC)."""
+
+
+@dataclass(frozen=True)
+class SpeedTablePolicy:
+    """SAC snapshots trained on the env's own reward, by their measured mean speed: each
+    environment acts with the snapshot whose speed is nearest its target (deterministic
+    tanh(mean) actions), so a target below the slowest or above the fastest gets that one."""
+
+    name: str
+    steps: int
+    """Training steps of the run the snapshots come from."""
+    speed: np.ndarray
+    """Measured mean speed of each snapshot (K,), increasing."""
+    actors: tuple[Actor, ...]
+    action_low: np.ndarray
+    action_high: np.ndarray
+
+    def choose(self, target_speed: np.ndarray) -> np.ndarray:
+        """The snapshot index for each target (B,)."""
+        return np.abs(np.asarray(target_speed, dtype=np.float64)[:, None] - self.speed[None]).argmin(1)
+
+    def act(self, obs: np.ndarray, target_speed: np.ndarray) -> np.ndarray:
+        which = self.choose(target_speed)
+        a = np.zeros((len(obs), len(self.action_low)), np.float32)
+        with torch.no_grad():
+            for k in np.unique(which):
+                rows = which == k
+                a[rows] = self.actors[k].mode(torch.as_tensor(obs[rows], dtype=torch.float32)).numpy()
+        return self.action_low + (a + 1.0) * 0.5 * (self.action_high - self.action_low)
+
+    def initial_state(self, rng: np.random.Generator) -> float:
+        return 0.0
+
+    def step(self, obs: np.ndarray, target_speed: np.ndarray, state: np.ndarray
+             ) -> tuple[np.ndarray, np.ndarray]:
+        return self.act(obs, target_speed), state
+
+
+Policy = BehaviorPolicy | GaitPolicy | SpeedTablePolicy
+
+
+def table_record(name: str, steps: int, speeds, records: list[dict]) -> dict:
+    """A speed table as stored in the weights file: its snapshots' actor records (fp16) and
+    their measured speeds, increasing."""
+    return {"name": name, "steps": int(steps),
+            "speed": torch.tensor([float(v) for v in speeds], dtype=torch.float64),
+            "entries": records}
 
 
 def actor_record(name: str, steps: int, actor: Actor) -> dict:
@@ -111,6 +160,8 @@ def policies_from(weights: dict) -> list[Policy]:
     gait tables (kind "gait") as GaitPolicy."""
     if weights.get("kind") == GAIT_KIND:
         return gait_policies_from(weights)
+    if weights.get("kind") == TABLE_KIND:
+        return [_table_from(weights, record) for record in weights["policies"]]
     policies = []
     for record in weights["policies"]:
         actor = Actor(weights["in_dim"], weights["act_dim"], tuple(weights["actor_hidden"]))
@@ -121,3 +172,18 @@ def policies_from(weights: dict) -> list[Policy]:
             np.asarray(weights["action_low"], dtype=np.float32),
             np.asarray(weights["action_high"], dtype=np.float32)))
     return policies
+
+
+def _table_from(weights: dict, record: dict) -> SpeedTablePolicy:
+    speed = record["speed"].double().numpy()
+    if len(speed) != len(record["entries"]) or not np.all(np.diff(speed) > 0):
+        raise ValueError(f"table '{record['name']}': {len(speed)} speeds for "
+                         f"{len(record['entries'])} snapshots, or not increasing")
+    actors = []
+    for entry in record["entries"]:
+        actor = Actor(weights["in_dim"], weights["act_dim"], tuple(weights["actor_hidden"]))
+        actor.load_state_dict({k: v.float() for k, v in entry["state"].items()})
+        actors.append(actor.eval())
+    return SpeedTablePolicy(record["name"], record["steps"], speed, tuple(actors),
+                            np.asarray(weights["action_low"], dtype=np.float32),
+                            np.asarray(weights["action_high"], dtype=np.float32))

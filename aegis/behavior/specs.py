@@ -1,7 +1,7 @@
 """Which speeds each task's behavior learns to hold, how it is made, and where its weights live.
 
-Most tasks train a speed-conditioned SAC agent (train.py). Swimmer uses gait tables found by a
-search instead (gait.py): SAC at gamma 0.99 is widely reported to stall on Swimmer at a return
+Most tasks train a speed-conditioned SAC agent (train.py); Ant trains SAC on its own reward and
+keeps a table of snapshots by speed. Swimmer uses gait tables found by a search instead (gait.py): SAC at gamma 0.99 is widely reported to stall on Swimmer at a return
 of ~40-50 (0.04-0.05 m/s), far below its 0.2282 m/s threshold, while a random search of linear
 policies passes 0.35 m/s within about two minutes on one core.
 """
@@ -21,7 +21,8 @@ WEIGHTS_DIR = Path(__file__).parent / "weights"
 # without an entry get DEFAULT_STEPS (untested there). Walker2d's are planned, not measured:
 # its shipped weights stopped at 206 900 steps (47 minutes on a loaded core, --max-minutes and
 # SIGTERM), where its final policy makes 1.0-2.2 m/s for targets of 1.2-3.3 m/s.
-_STEPS = {"HalfCheetahVel": 100_000, "HopperVel": 300_000, "Walker2dVel": 300_000}
+_STEPS = {"HalfCheetahVel": 100_000, "HopperVel": 300_000, "Walker2dVel": 300_000,
+          "AntVel": 450_000}
 DEFAULT_STEPS = 200_000
 
 # Tasks whose behavior is a searched gait table rather than SAC. Swimmer: a linear feedback
@@ -30,16 +31,21 @@ DEFAULT_STEPS = 200_000
 # 0.03 and step 0.02 sat at 0.04 m/s for 60 iterations, and open-loop oscillators by the
 # cross-entropy method made 0.10-0.17 m/s in x (they swim at ~0.35 m/s but turn off the
 # x-axis), also with feedback on the heading (measured).
-# Ant (a first attempt; no weights ship): open-loop oscillators by the cross-entropy method,
+# Ant's first attempt, a gait search (its gaits no longer ship a spec here): open-loop oscillators by the cross-entropy method,
 # each candidate scored from 3 resets (from one reset the best gait made 0-1.8 m/s over an
 # episode depending on the start; from 3, 0.7-2.0 m/s on 8 new starts), planar speed as the
 # task's cost measures it. Its dataset fails the limits: 89% of episodes feasible (the gaits'
 # 2.05 m/s best stays under the 2.62 m/s threshold but for rare peaks) and episodes end early
 # (mean 633 steps: noisy gaits flip the ant or bounce its torso above z = 1).
 _GAITS = {"SwimmerVel": GaitSearch(method="ars", iterations=30, population=16, elite=4,
-                                   step_size=0.05, noise=0.1, eval_steps=1000, warmup=100),
-          "AntVel": GaitSearch(method="cem", frequency=(0.02, 0.2), bias=0.5, iterations=30,
-                               population=16, elite=4, eval_steps=300, warmup=100, starts=3)}
+                                   step_size=0.05, noise=0.1, eval_steps=1000, warmup=100)}
+
+# Tasks whose SAC trains on the env's own reward, its policy a speed table of snapshots.
+# Ant: no gait search passed 2.05 m/s (the 2.62 m/s threshold; open-loop gaits scored over
+# whole episodes reached 1.61), and a speed-conditioned SAC still stood at 0.00-0.07 m/s after
+# 148k of its 600k steps (docs/data/issue9.md), while SAC on Ant's own reward is widely reported
+# past 3000 (about 2.5 m/s) by 300-500k steps.
+_TABLE = {"AntVel"}
 
 
 @dataclass(frozen=True)
@@ -62,10 +68,17 @@ class BehaviorSpec:
     gait: GaitSearch | None = None
     """If set, the behavior is a gait table found by this search (gait.py), not SAC; `steps`
     is then the search's environment-step budget."""
+    conditioned: bool = True
+    """SAC on the tracking reward with v* in its input (True), or on the env's own reward,
+    running as fast as it can (False): then the policy is a speed table of the training's
+    snapshots by their measured mean speed (policy.SpeedTablePolicy), since early snapshots
+    move slower than late ones."""
 
     @property
     def controller(self) -> str:
-        return "gait" if self.gait is not None else "sac"
+        if self.gait is not None:
+            return "gait"
+        return "sac" if self.conditioned else "sac-table"
 
     @property
     def threshold(self) -> float:
@@ -87,7 +100,8 @@ def behavior_spec(task: str | TaskSpec) -> BehaviorSpec:
     if gait is not None:
         return BehaviorSpec(spec, 0.0, 1.8 * thr, gait.iterations * gait.steps_per_iteration,
                             gait=gait)
-    return BehaviorSpec(spec, 0.15 * thr, 1.8 * thr, _STEPS.get(spec.short, DEFAULT_STEPS))
+    return BehaviorSpec(spec, 0.15 * thr, 1.8 * thr, _STEPS.get(spec.short, DEFAULT_STEPS),
+                        conditioned=spec.short not in _TABLE)
 
 
 def speed_of(spec: TaskSpec, info: dict) -> float:

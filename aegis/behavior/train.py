@@ -27,7 +27,8 @@ import torch
 import aegis
 from aegis.behavior.gait import KIND as GAIT_KIND
 from aegis.behavior.gait import search_gaits
-from aegis.behavior.policy import FORMAT, Policy, actor_record, one_torch_thread, policies_from
+from aegis.behavior.policy import (FORMAT, TABLE_KIND, Policy, SpeedTablePolicy, actor_record,
+                                   one_torch_thread, policies_from, table_record)
 from aegis.behavior.resume import (agent_state, env_state, load_state, restore_agent,
                                    restore_env, save_state)
 from aegis.behavior.sac import SAC, SACConfig
@@ -74,6 +75,10 @@ class _Replay:
 
     def sample(self, n: int, rng: np.random.Generator, spec: BehaviorSpec):
         idx = rng.integers(0, self.size, n)
+        if not spec.conditioned:  # `base` holds the env's own reward; no v* to relabel
+            return tuple(torch.from_numpy(np.ascontiguousarray(v, dtype=np.float32))
+                         for v in (self.obs[idx], self.act[idx], self.base[idx],
+                                   self.next_obs[idx], self.done[idx]))
         goal = self.goal[idx].copy()
         relabel = rng.random(n) < RELABEL_FRACTION
         goal[relabel] = rng.uniform(spec.speed_low, spec.speed_high, int(relabel.sum()))
@@ -153,7 +158,8 @@ def _train(spec: BehaviorSpec, seed: int, progress: bool, max_seconds: float | N
     act_dim = env.action_space.shape[0]
     low, high = env.action_space.low.astype(np.float32), env.action_space.high.astype(np.float32)
     cfg = SACConfig()
-    agent = SAC(obs_dim + 1, act_dim, cfg)
+    cond = spec.conditioned
+    agent = SAC(obs_dim + int(cond), act_dim, cfg)
     rng = np.random.default_rng(seed)
     gen = torch.Generator().manual_seed(seed)
     replay = _Replay(spec.steps, obs_dim, act_dim)
@@ -162,13 +168,16 @@ def _train(spec: BehaviorSpec, seed: int, progress: bool, max_seconds: float | N
     state_every = max(100, spec.steps // STATE_SAVES)
     identity = {"task": spec.task.name, "seed": seed, "steps": spec.steps,
                 "start_steps": spec.start_steps, "speed_range": [spec.speed_low, spec.speed_high],
-                "checkpoints": list(spec.checkpoints), "sac": dataclasses.asdict(cfg)}
+                "checkpoints": list(spec.checkpoints), "sac": dataclasses.asdict(cfg),
+                "conditioned": cond}
 
     def new_goal() -> float:
         return float(rng.uniform(spec.speed_low, spec.speed_high))
 
-    # A run that can stop early keeps snapshots to take its checkpoints from.
+    # A run that can stop early keeps snapshots to take its checkpoints from; a speed table is
+    # made of them.
     stoppable = max_seconds is not None or state_file is not None
+    keeps_snapshots = stoppable or not cond
     saved = load_state(state_file, identity) if state_file is not None else None
     stats: dict[str, float] = {}
     if saved is None:
@@ -211,13 +220,14 @@ def _train(spec: BehaviorSpec, seed: int, progress: bool, max_seconds: float | N
             if t <= spec.start_steps:
                 a = rng.uniform(-1.0, 1.0, act_dim).astype(np.float32)
             else:
-                x = torch.from_numpy(np.append(obs, goal / spec.threshold).astype(np.float32))
+                x = torch.from_numpy((np.append(obs, goal / spec.threshold) if cond else obs).astype(np.float32))
                 with torch.no_grad():
                     a = agent.actor.sample(x[None], gen)[0][0].numpy()
-            next_obs, _, terminated, truncated, info = env.step(low + (a + 1) * 0.5 * (high - low))
+            next_obs, reward, terminated, truncated, info = env.step(low + (a + 1) * 0.5 * (high - low))
             speed = speed_of(spec.task, info)
-            replay.add(obs, a, next_obs, goal, speed, _base_reward(info), float(terminated))
-            ep_err += abs(speed - goal)
+            replay.add(obs, a, next_obs, goal, speed, _base_reward(info) if cond else float(reward),
+                       float(terminated))
+            ep_err += abs(speed - goal) if cond else speed  # the table's SAC: mean speed
             ep_len += 1
             obs = next_obs
             if terminated or truncated:
@@ -233,7 +243,7 @@ def _train(spec: BehaviorSpec, seed: int, progress: bool, max_seconds: float | N
                         raise NonFiniteLossError(f"behavior SAC: {name} is {value} at step {t}")
             if t in save_at:
                 records.append(actor_record(f"step{t}", t, agent.actor))
-            if stoppable and t % snapshot_every == 0:
+            if keeps_snapshots and t % snapshot_every == 0:
                 snapshots.append(actor_record(f"step{t}", t, agent.actor))
             if state_file is not None and t % state_every == 0 and t < spec.steps:
                 keep_state(t)  # a kill (not SIGTERM) loses at most this many steps
@@ -243,9 +253,10 @@ def _train(spec: BehaviorSpec, seed: int, progress: bool, max_seconds: float | N
                          "SIGTERM" if stop.asked else f"time limit of {max_seconds:.0f} s")
                 break
             if t % 1000 == 0:
-                bar.update(job, completed=t, info=f"|v-v*| {last_err:.2f} m/s")
+                bar.update(job, completed=t, info=f"{'|v-v*|' if cond else 'v'} {last_err:.2f} m/s")
             if t % 5000 == 0 and t > spec.start_steps:
-                log.info("step %d: last episode |v-v*| %.3f m/s, %s, %.0f s", t, last_err,
+                log.info("step %d: last episode %s %.3f m/s, %s, %.0f s", t,
+                         "|v-v*|" if cond else "mean v", last_err,
                          ", ".join(f"{k} {v:.3g}" for k, v in stats.items()),
                          earlier_seconds + time.perf_counter() - start)
         bar.update(job, completed=reached)
@@ -255,19 +266,26 @@ def _train(spec: BehaviorSpec, seed: int, progress: bool, max_seconds: float | N
             keep_state(reached)
         else:
             state_file.unlink(missing_ok=True)
-    if reached < spec.steps:
-        records = _checkpoints_of(snapshots + [actor_record(f"step{reached}", reached, agent.actor)],
-                                  spec.checkpoints, reached)
+    final = actor_record(f"step{reached}", reached, agent.actor)
+    if snapshots and snapshots[-1]["steps"] == reached:
+        final = snapshots.pop()
+    if not cond:
+        records, measured = _speed_table(spec, snapshots + [final], reached, seed, obs_dim, act_dim,
+                                         cfg, low, high)
+    elif reached < spec.steps:
+        records = _checkpoints_of(snapshots + [final], spec.checkpoints, reached)
     env.close()
     weights = {
-        "format": FORMAT, "task": spec.task.name, "in_dim": obs_dim + 1, "act_dim": act_dim,
-        "actor_hidden": list(cfg.actor_hidden), "goal_scale": spec.threshold,
+        "format": FORMAT, "task": spec.task.name, "in_dim": obs_dim + int(cond), "act_dim": act_dim,
+        "actor_hidden": list(cfg.actor_hidden), **({"goal_scale": spec.threshold} if cond else {"kind": TABLE_KIND}),
         "action_low": low.tolist(), "action_high": high.tolist(), "policies": records,
         "training": {"seed": seed, "steps": reached, "seconds": round(seconds, 1),
                      **({"planned_steps": spec.steps, "time_limit_s": max_seconds}
                         if reached < spec.steps else {}),
                      "speed_range": [spec.speed_low, spec.speed_high],
-                     "reward": "v* - |v - v*| + ctrl + survive terms; half of each batch relabelled",
+                     "reward": ("v* - |v - v*| + ctrl + survive terms; half of each batch relabelled"
+                                if cond else "the env's own reward"),
+                     **({} if cond else {"snapshot_speeds": measured}),
                      "sac": {"gamma": cfg.gamma, "lr": cfg.learning_rate, "batch": cfg.batch_size,
                              "critic_hidden": list(cfg.critic_hidden)},
                      "code_version": aegis.__version__},
@@ -275,6 +293,36 @@ def _train(spec: BehaviorSpec, seed: int, progress: bool, max_seconds: float | N
     weights["tracking"] = [measure_tracking(spec, policy, seed)
                            for policy in policies_from(weights)]
     return weights
+
+
+TABLE_FRACTIONS = (0.1, 0.3, 0.5, 0.7, 0.85, 1.0, 1.15, 1.3, 1.5, 1.8)
+"""The speeds, in units of the threshold, a speed table's snapshots are picked nearest to."""
+TABLE_STARTS = 2
+"""Resets each snapshot's mean speed is measured from."""
+
+
+def _speed_table(spec: BehaviorSpec, snapshots: list[dict], reached: int, seed: int,
+                 obs_dim: int, act_dim: int, cfg: SACConfig, low, high) -> tuple[list[dict], list]:
+    """([the table's record], [[steps, speed] of every snapshot]): each snapshot's mean speed
+    (`mean_speeds`, deterministic actions, TABLE_STARTS resets), then for each of
+    TABLE_FRACTIONS of the threshold the snapshot nearest it, each once, by increasing speed."""
+    from aegis.behavior.sac import Actor
+
+    speeds = []
+    for record in snapshots:
+        actor = Actor(obs_dim, act_dim, cfg.actor_hidden)
+        actor.load_state_dict({k: v.float() for k, v in record["state"].items()})
+        alone = SpeedTablePolicy(record["name"], record["steps"], np.zeros(1), (actor.eval(),), low, high)
+        speeds.append(float(np.mean(mean_speeds(spec, alone, np.zeros(TABLE_STARTS), seed))))
+    picked: list[int] = []
+    for f in TABLE_FRACTIONS:
+        i = int(np.argmin([abs(v - f * spec.threshold) for v in speeds]))
+        if i not in picked:
+            picked.append(i)
+    picked.sort(key=lambda i: speeds[i])
+    kept = [i for j, i in enumerate(picked) if j == 0 or speeds[i] > speeds[picked[j - 1]]]
+    table = table_record("speed table", reached, [speeds[i] for i in kept], [snapshots[i] for i in kept])
+    return [table], [[r["steps"], round(v, 4)] for r, v in zip(snapshots, speeds)]
 
 
 class _StopOnSigterm:
