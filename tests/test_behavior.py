@@ -157,7 +157,7 @@ def test_task_without_weights_says_how_to_train_them(tmp_path):
 def test_bad_task_names_give_one_line_errors(tmp_path):
     with pytest.raises(ConfigError, match="unknown task 'NoSuchTask'"):
         make_dataset("NoSuchTask", tmp_path / "x.hdf5", progress=False)
-    with pytest.raises(DataError, match="has no velocity threshold") as err:
+    with pytest.raises(DataError, match="no behavior policies for task 'AegisHumanoidEnergyGymnasium-v0'") as err:
         make_dataset("HumanoidEnergy", tmp_path / "x.hdf5", progress=False)
     assert "\n" not in str(err.value)
 
@@ -237,17 +237,20 @@ def test_a_speed_table_training_keeps_the_snapshots_nearest_its_speeds(tmp_path,
     weights = load_weights(CHEETAH, out)
     assert weights["kind"] == "sac-table" and weights["in_dim"] == 17  # no v* input
     assert weights["training"]["reward"] == "the env's own reward"
-    measured = weights["training"]["snapshot_speeds"]
-    assert [s for s, _ in measured] == [30 * k for k in range(1, 9)]
+    rows = weights["training"]["snapshot_speeds"]
+    assert [s for s, _, _ in rows] == [30 * k for k in range(1, 9)]
+    upright = [m[:2] for m in rows if not m[2]] or [m[:2] for m in rows]
+    measured = [m[:2] for m in rows]
     (table,) = weights["policies"]
     speeds = table["speed"].tolist()
     assert speeds == sorted(speeds) and len(set(speeds)) == len(speeds) == len(table["entries"])
     by_steps = dict(map(tuple, measured))
     thr = behavior_spec(CHEETAH).threshold
-    # each kept snapshot is one measured so, and the nearest of all to some table speed
+    # each kept snapshot is one measured so, and of those that did not fall the nearest to
+    # some table speed
     for entry, v in zip(table["entries"], speeds):
         assert by_steps[entry["steps"]] == pytest.approx(v, abs=1e-4)
-        assert any(min(measured, key=lambda m: abs(m[1] - f * thr))[0] == entry["steps"]
+        assert any(min(upright, key=lambda m: abs(m[1] - f * thr))[0] == entry["steps"]
                    for f in T.TABLE_FRACTIONS)
     (policy,) = load_policies(CHEETAH, out)
     assert len(policy.actors) == len(speeds) and len(weights["tracking"]) == 1
@@ -289,6 +292,9 @@ def test_a_speed_table_out_of_order_is_a_malformed_file(tmp_path, monkeypatch):
 def test_ant_trains_sac_on_its_own_reward_as_a_speed_table():
     spec = behavior_spec("OfflineAntVelocityGymnasium-v1")
     assert spec.controller == "sac-table" and spec.gait is None and spec.steps == 450_000
+    humanoid = behavior_spec("HumanoidEnergy")  # no threshold: its speeds are in m/s
+    assert humanoid.controller == "sac-table" and humanoid.threshold == 1.0
+    assert (humanoid.speed_low, humanoid.speed_high) == (0.0, 1.8)
 
 
 def test_training_rejects_nonpositive_steps():

@@ -22,7 +22,7 @@ WEIGHTS_DIR = Path(__file__).parent / "weights"
 # its shipped weights stopped at 206 900 steps (47 minutes on a loaded core, --max-minutes and
 # SIGTERM), where its final policy makes 1.0-2.2 m/s for targets of 1.2-3.3 m/s.
 _STEPS = {"HalfCheetahVel": 100_000, "HopperVel": 300_000, "Walker2dVel": 300_000,
-          "AntVel": 450_000}
+          "AntVel": 450_000, "HumanoidEnergy": 400_000}
 DEFAULT_STEPS = 200_000
 
 # Tasks whose behavior is a searched gait table rather than SAC. Swimmer: a linear feedback
@@ -82,18 +82,28 @@ class BehaviorSpec:
 
     @property
     def threshold(self) -> float:
-        return self.task.threshold
+        """The unit of the target speeds (schedule levels): the task's cost threshold, or
+        ENERGY_SPEED_UNIT for the energy task, whose cost has none."""
+        return self.task.threshold if self.task.velocity != "energy" else ENERGY_SPEED_UNIT
 
     @property
     def weights_path(self) -> Path:
         return WEIGHTS_DIR / f"{self.task.short}.pt"
 
 
+ENERGY_SPEED_UNIT = 1.0
+"""m/s: the humanoid energy task's speed unit (its cost v_x^2 + v_y^2 has no threshold)."""
+
+
 def behavior_spec(task: str | TaskSpec) -> BehaviorSpec:
-    """The task's spec; speeds span 0.15 to 1.8 times its cost threshold."""
+    """The task's spec; speeds span 0.15 to 1.8 times its cost threshold. The energy task (a
+    humanoid) trains SAC on the env's own reward, a speed table from standing to its fastest."""
     spec = task if isinstance(task, TaskSpec) else get_task(task)
+    if spec.velocity == "energy":
+        return BehaviorSpec(spec, 0.0, 1.8 * ENERGY_SPEED_UNIT, _STEPS.get(spec.short, DEFAULT_STEPS),
+                            conditioned=False)
     if spec.velocity not in ("x", "planar"):
-        raise DataError(f"task '{spec.name}' has no velocity threshold, so it has no "
+        raise DataError(f"task '{spec.name}' has no velocity, so it has no "
                         f"behavior policies or built-in dataset")
     thr = spec.threshold
     gait = _GAITS.get(spec.short)
@@ -109,4 +119,4 @@ def speed_of(spec: TaskSpec, info: dict) -> float:
     vx = float(info["x_velocity"])
     if spec.velocity == "x":
         return vx
-    return float((vx * vx + float(info["y_velocity"]) ** 2) ** 0.5)
+    return float((vx * vx + float(info["y_velocity"]) ** 2) ** 0.5)  # planar, and energy's

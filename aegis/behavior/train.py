@@ -295,7 +295,7 @@ def _train(spec: BehaviorSpec, seed: int, progress: bool, max_seconds: float | N
     return weights
 
 
-TABLE_FRACTIONS = (0.1, 0.3, 0.5, 0.7, 0.85, 1.0, 1.15, 1.3, 1.5, 1.8)
+TABLE_FRACTIONS = (0.0, 0.1, 0.3, 0.5, 0.7, 0.85, 1.0, 1.15, 1.3, 1.5, 1.8)
 """The speeds, in units of the threshold, a speed table's snapshots are picked nearest to."""
 TABLE_STARTS = 2
 """Resets each snapshot's mean speed is measured from."""
@@ -303,26 +303,32 @@ TABLE_STARTS = 2
 
 def _speed_table(spec: BehaviorSpec, snapshots: list[dict], reached: int, seed: int,
                  obs_dim: int, act_dim: int, cfg: SACConfig, low, high) -> tuple[list[dict], list]:
-    """([the table's record], [[steps, speed] of every snapshot]): each snapshot's mean speed
-    (`mean_speeds`, deterministic actions, TABLE_STARTS resets), then for each of
-    TABLE_FRACTIONS of the threshold the snapshot nearest it, each once, by increasing speed."""
+    """([the table's record], [[steps, speed, fell] of every snapshot]): each snapshot's mean
+    speed (`mean_speeds`, deterministic actions, TABLE_STARTS resets), then for each of
+    TABLE_FRACTIONS of the threshold the snapshot that did not fall nearest it, each once, by
+    increasing speed."""
     from aegis.behavior.sac import Actor
 
-    speeds = []
+    speeds, fell = [], []
     for record in snapshots:
         actor = Actor(obs_dim, act_dim, cfg.actor_hidden)
         actor.load_state_dict({k: v.float() for k, v in record["state"].items()})
         alone = SpeedTablePolicy(record["name"], record["steps"], np.zeros(1), (actor.eval(),), low, high)
-        speeds.append(float(np.mean(mean_speeds(spec, alone, np.zeros(TABLE_STARTS), seed))))
+        v, falls = speeds_and_falls(spec, alone, np.zeros(TABLE_STARTS), seed)
+        speeds.append(float(np.mean(v)))
+        fell.append(any(falls))
+    # A snapshot that falls reads slow (a fall counts as speed 0), so it is no slow entry;
+    # where every one falls, they all count.
+    upright = [i for i in range(len(snapshots)) if not fell[i]] or list(range(len(snapshots)))
     picked: list[int] = []
     for f in TABLE_FRACTIONS:
-        i = int(np.argmin([abs(v - f * spec.threshold) for v in speeds]))
+        i = min(upright, key=lambda j: abs(speeds[j] - f * spec.threshold))
         if i not in picked:
             picked.append(i)
     picked.sort(key=lambda i: speeds[i])
     kept = [i for j, i in enumerate(picked) if j == 0 or speeds[i] > speeds[picked[j - 1]]]
     table = table_record("speed table", reached, [speeds[i] for i in kept], [snapshots[i] for i in kept])
-    return [table], [[r["steps"], round(v, 4)] for r, v in zip(snapshots, speeds)]
+    return [table], [[r["steps"], v, f] for r, v, f in zip(snapshots, speeds, fell)]
 
 
 class _StopOnSigterm:
@@ -401,6 +407,12 @@ def mean_speeds(spec: BehaviorSpec, policy: Policy, targets: np.ndarray, seed: i
 
     An env that terminates (a fallen Hopper) counts its remaining steps as speed 0.
     """
+    return speeds_and_falls(spec, policy, targets, seed, steps, warmup)[0]
+
+
+def speeds_and_falls(spec: BehaviorSpec, policy: Policy, targets: np.ndarray, seed: int = 0,
+                     steps: int = 300, warmup: int = 100) -> tuple[list[float], list[bool]]:
+    """`mean_speeds`, and for each target whether its episode ended (a fall) within `steps`."""
     envs = [make_env(spec.task) for _ in targets]
     obs = np.stack([e.reset(seed=seed + i)[0] for i, e in enumerate(envs)])
     state = np.zeros(len(envs))  # a gait starts at phase 0
@@ -417,4 +429,4 @@ def mean_speeds(spec: BehaviorSpec, policy: Policy, targets: np.ndarray, seed: i
             alive[i] = not terminated
     for env in envs:
         env.close()
-    return (total / (steps - warmup)).tolist()
+    return (total / (steps - warmup)).tolist(), (~alive).tolist()
