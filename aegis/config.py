@@ -222,7 +222,10 @@ class AegisConfig:
 
     def digest(self) -> str:
         """A short hash of every field: equal digests mean the same experiment."""
-        values = {k: v for k, v in self.to_dict().items() if k not in _NOT_IN_DIGEST
+        values = self.to_dict()
+        if values["critic_steps"] >= values["steps"]:
+            values["critic_steps"] = 0  # the critics train every step either way
+        values = {k: v for k, v in values.items() if k not in _NOT_IN_DIGEST
                   and not (k in _ADDED_LATER and v == _ADDED_LATER[k])}
         blob = json.dumps(values, sort_keys=True, separators=(",", ":"))
         return hashlib.sha256(blob.encode()).hexdigest()[:16]

@@ -236,8 +236,11 @@ def test_critic_steps_freezes_the_critics_and_their_targets_and_the_actor_trains
     plain.run()
     for name in (*critics, "actor", "ema"):
         assert torch.equal(ref.rows[4][name], seen.rows[4][name]), name
-    # 0, its default, trains the critics every step and leaves the digest of older runs alone.
+    # 0, its default, trains the critics every step and leaves the digest of older runs alone;
+    # so does any value from `steps` on, and a run to 30k is the same experiment with either.
     assert _cfg().critic_steps == 0 and _cfg(critic_steps=0).digest() == _cfg().digest()
+    assert _cfg(steps=30, critic_steps=30).digest() == _cfg(steps=30, critic_steps=90).digest() == _cfg(steps=30).digest()
+    assert _cfg(steps=30, critic_steps=29).digest() != _cfg(steps=30).digest()
 
 
 def test_critic_steps_must_leave_the_warmup_and_the_critics_something():
