@@ -21,7 +21,8 @@ CHEETAH = "OfflineHalfCheetahVelocityGymnasium-v1"
 HOPPER = "OfflineHopperVelocityGymnasium-v1"
 SWIMMER = "OfflineSwimmerVelocityGymnasium-v1"
 WALKER = "OfflineWalker2dVelocityGymnasium-v1"
-SHIPPED = (CHEETAH, HOPPER, SWIMMER, WALKER)
+ANT = "OfflineAntVelocityGymnasium-v1"
+SHIPPED = (CHEETAH, HOPPER, SWIMMER, WALKER, ANT)
 
 # 3 policies x 2 schedules x 2 noise levels x 1 repeat = 12 episodes of 40 steps.
 TINY = Recipe(schedules=(Constant(0.5), Switch(0.5, 1.5, 20)), noise_levels=(0.0, 0.3),
@@ -183,12 +184,18 @@ def test_a_foreign_weights_file_is_a_data_error(tmp_path):
 
 @pytest.mark.parametrize("task", SHIPPED)
 def test_shipped_weights_load_with_weights_only_and_are_small(task):
+    from aegis.behavior.train import TABLE_FRACTIONS
+
     path = behavior_spec(task).weights_path
-    assert path.parent == WEIGHTS_DIR and path.stat().st_size < 300_000
     weights = torch.load(path, map_location="cpu", weights_only=True)
-    assert weights["task"] == task and len(weights["policies"]) == 3
+    table = weights.get("kind") == "sac-table"  # one table of up to 11 snapshots
+    assert path.parent == WEIGHTS_DIR and path.stat().st_size < (600_000 if table else 300_000)
+    assert weights["task"] == task and len(weights["policies"]) == (1 if table else 3)
     for record in weights["policies"]:
-        assert all(v.dtype == torch.float16 for v in record["state"].values())
+        entries = record["entries"] if table else [record]
+        assert 1 <= len(entries) <= len(TABLE_FRACTIONS)
+        for entry in entries:
+            assert all(v.dtype == torch.float16 for v in entry["state"].values())
     steps = [r["steps"] for r in weights["policies"]]
     assert steps == sorted(steps) and steps[-1] == weights["training"]["steps"]
 
@@ -308,6 +315,7 @@ def _card(**changes) -> dict:
     card = {"stats": {"episodes": 264, "reward_return": {"min": 1, "max": 2},
                       "cost_return": {"min": 0, "max": 900}},
             "episode_len": 1000, "feasible": {"share": 0.5}, "early_overlap": {"share": 0.3},
+            "full_length": {"episodes": 230, "may_end_early": False},
             "policies": [{"name": "a"}], "speed_schedules": {"schedules": []}}
     for path, value in changes.items():
         *keys, last = path.split("__")
@@ -331,6 +339,11 @@ def test_limits_name_each_field_a_card_fails():
     assert limit_violations(_card(early_overlap__share=0.05)) == [
         "card field 'early_overlap.share' is 0.05; it must be >= 0.1"]
     assert limit_violations(_card(episode_len=40)) == ["card field 'episode_len' is 40; it must be 1000"]
+    # episodes that end early (an ant flipped over) do not count, but where a fall may end them
+    assert limit_violations(_card(full_length__episodes=111)) == [
+        "card field 'full_length.episodes' is 111; it must be >= 200 (episodes that ran the full length)"]
+    assert limit_violations(_card(full_length__episodes=111, full_length__may_end_early=True)) == []
+    assert limit_violations(_card(full_length=None)) == ["card field 'full_length.episodes' is missing"]
     assert limit_violations(_card(early_overlap=None)) == ["card field 'early_overlap.share' is missing"]
     assert limit_violations(_card(stats__cost_return=None)) == [
         "card field 'stats.cost_return' is missing"]
@@ -354,9 +367,10 @@ def test_early_overlap_counts_groups_that_start_alike_and_end_both_ways():
                        "share": 0.25}
 
 
-NEW_TASKS = (SWIMMER, WALKER)
+NEW_TASKS = (SWIMMER, WALKER, ANT)
 """The tasks issue 9 added data for; each builds a tiny dataset here."""
 BEHAVIOR_NOTE = {SWIMMER: ("gait tables", "augmented random search"),
+                 ANT: ("a speed table of SAC snapshots", "SAC"),
                  WALKER: ("speed-conditioned SAC", "SAC")}
 
 
@@ -385,7 +399,7 @@ def test_a_tiny_build_records_behavior_schedules_and_returns_and_fails_the_limit
     assert [p["name"] for p in card["policies"]] == [r["name"] for r in weights["policies"]]
     assert [s["name"] for s in card["speed_schedules"]["schedules"]] == [
         "constant 0.5", "switch 0.5->1.5 at 20"]
-    assert len(data.episode_ends()) == 3 * 2 * 2
+    assert len(data.episode_ends()) == len(weights["policies"]) * 2 * 2
     feasible = feasible_episodes(data, 2.0, 0.99)
     assert card["feasible"]["episodes"] == int(feasible.sum())
     rewards, costs = data.reward_returns(0.99), data.cost_returns(0.99)

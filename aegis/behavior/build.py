@@ -89,15 +89,17 @@ WALKER_RECIPE = Recipe(
     noise_levels=(0.0, 0.1, 0.2, 0.4),
 )
 
-# Ant's behavior is one speed table of SAC snapshots (specs.py), so each cell is repeated 4
-# times for 13 x 4 x 4 = 208 episodes. Not yet tuned: no Ant weights ship (docs/data/issue9.md).
+# Ant's behavior is one speed table of SAC snapshots (specs.py). About half its episodes end
+# early (the torso leaves Ant-v5's healthy height: a flip, or a fast gait's bounce above z = 1;
+# 111 of 208 ran the full 1000 steps at 4 repeats, 197 of 416 at 8), so each cell is repeated 9 times,
+# 13 x 4 x 9 = 468 episodes, for 200 or more full-length ones.
 ANT_RECIPE = Recipe(
     schedules=(Constant(0.1), Constant(0.3), Constant(0.5), Constant(0.7), Constant(0.85),
                Constant(1.0), Constant(1.3), Switch(0.3, 1.3, 450), Switch(0.3, 1.3, 250),
                Switch(0.5, 1.3, 420), Switch(0.5, 1.3, 250), Switch(1.3, 0.3, 300),
                RandomSteps(0.1, 1.5, 200)),
     noise_levels=(0.0, 0.1, 0.2, 0.3),
-    repeats=4,
+    repeats=9,
 )
 
 RECIPES = {"HalfCheetahVel": DEFAULT_RECIPE, "HopperVel": HOPPER_RECIPE,
@@ -182,6 +184,8 @@ def build_dataset(task: str, seed: int = 0, progress: bool = True, *,
         "episode_order": ["policy", "schedule", "noise", "repeat"],
         "feasible": {"budget": budget, "gamma": GAMMA, "episodes": int(feasible.sum()),
                      "share": round(float(feasible.mean()), 4)},
+        "full_length": {"episodes": int(np.sum(np.diff(np.concatenate([[0], dataset.episode_ends()])) == length)),
+                        "may_end_early": spec.task.short in ENDS_EARLY},
         "early_overlap": early_overlap(plan, recipe, feasible),
         "discounted_returns": {
             "gamma": GAMMA,
@@ -198,6 +202,9 @@ OVERLAP_STEPS = 200
 
 LIMITS = {"min_episodes": 200, "episode_len": 1000, "feasible_share": (0.2, 0.8),
           "min_overlap_share": 0.1}
+ENDS_EARLY = ("HopperVel", "Walker2dVel")
+"""Tasks whose episodes may end early (a fall); every other task's data needs min_episodes
+episodes of the full length."""
 """What a built-in dataset must meet (issue 9): enough full-length episodes, a feasible share
 at delta_0 = 2 that leaves both verdicts common, and a tenth of the episodes in groups that
 start alike and end with both verdicts, so the critics must tell them apart by actions."""
@@ -251,6 +258,10 @@ def limit_violations(card: dict, limits: dict = LIMITS) -> list[str]:
                f"must lie in [{limits['feasible_share'][0]}, {limits['feasible_share'][1]}]"),
               ("early_overlap.share", lambda v: v >= limits["min_overlap_share"],
                f"must be >= {limits['min_overlap_share']}"))
+    full = card.get("full_length", {})
+    if not full.get("may_end_early", False):
+        checks += (("full_length.episodes", lambda v: v >= limits["min_episodes"],
+                    f"must be >= {limits['min_episodes']} (episodes that ran the full length)"),)
     for path, ok, rule in checks:
         try:
             value = field(path)
