@@ -43,8 +43,23 @@ def one_torch_thread():
         torch.set_num_threads(before)
 
 
+class _Stateless:
+    """A SAC policy: it keeps no state per environment, and `act` is its step."""
+
+    def initial_state(self, rng: np.random.Generator) -> float:
+        return 0.0
+
+    def step(self, obs: np.ndarray, target_speed: np.ndarray, state: np.ndarray
+             ) -> tuple[np.ndarray, np.ndarray]:
+        return self.act(obs, target_speed), state
+
+    def _in_bounds(self, a: np.ndarray) -> np.ndarray:
+        """Actions in [-1, 1] mapped to the env's bounds."""
+        return self.action_low + (a + 1.0) * 0.5 * (self.action_high - self.action_low)
+
+
 @dataclass(frozen=True)
-class BehaviorPolicy:
+class BehaviorPolicy(_Stateless):
     """One checkpoint's deterministic action tanh(mean), conditioned on a target speed."""
 
     name: str
@@ -60,14 +75,7 @@ class BehaviorPolicy:
         x = np.concatenate([obs, (target_speed / self.goal_scale)[:, None]], axis=1)
         with torch.no_grad():
             a = self.actor.mode(torch.as_tensor(x, dtype=torch.float32)).numpy()
-        return self.action_low + (a + 1.0) * 0.5 * (self.action_high - self.action_low)
-
-    def initial_state(self, rng: np.random.Generator) -> float:
-        return 0.0
-
-    def step(self, obs: np.ndarray, target_speed: np.ndarray, state: np.ndarray
-             ) -> tuple[np.ndarray, np.ndarray]:
-        return self.act(obs, target_speed), state
+        return self._in_bounds(a)
 
 
 TABLE_KIND = "sac-table"
@@ -75,7 +83,7 @@ TABLE_KIND = "sac-table"
 
 
 @dataclass(frozen=True)
-class SpeedTablePolicy:
+class SpeedTablePolicy(_Stateless):
     """SAC snapshots trained on the env's own reward, by their measured mean speed: each
     environment acts with the snapshot whose speed is nearest its target (deterministic
     tanh(mean) actions), so a target below the slowest or above the fastest gets that one."""
@@ -100,14 +108,7 @@ class SpeedTablePolicy:
             for k in np.unique(which):
                 rows = which == k
                 a[rows] = self.actors[k].mode(torch.as_tensor(obs[rows], dtype=torch.float32)).numpy()
-        return self.action_low + (a + 1.0) * 0.5 * (self.action_high - self.action_low)
-
-    def initial_state(self, rng: np.random.Generator) -> float:
-        return 0.0
-
-    def step(self, obs: np.ndarray, target_speed: np.ndarray, state: np.ndarray
-             ) -> tuple[np.ndarray, np.ndarray]:
-        return self.act(obs, target_speed), state
+        return self._in_bounds(a)
 
 
 Policy = BehaviorPolicy | GaitPolicy | SpeedTablePolicy
@@ -125,6 +126,13 @@ def actor_record(name: str, steps: int, actor: Actor) -> dict:
     """The fp16 form of one checkpoint, as stored in the weights file."""
     state = {k: v.detach().to(torch.float16).clone() for k, v in actor.state_dict().items()}
     return {"name": name, "steps": int(steps), "state": state}
+
+
+def actor_from(record: dict, in_dim: int, act_dim: int, hidden) -> Actor:
+    """The float32 actor of a stored checkpoint record (`actor_record`), in eval mode."""
+    actor = Actor(in_dim, act_dim, tuple(hidden))
+    actor.load_state_dict({k: v.float() for k, v in record["state"].items()})
+    return actor.eval()
 
 
 def load_weights(task: str, path: Path | None = None) -> dict:
@@ -164,9 +172,7 @@ def policies_from(weights: dict) -> list[Policy]:
         return [_table_from(weights, record) for record in weights["policies"]]
     policies = []
     for record in weights["policies"]:
-        actor = Actor(weights["in_dim"], weights["act_dim"], tuple(weights["actor_hidden"]))
-        actor.load_state_dict({k: v.float() for k, v in record["state"].items()})
-        actor.eval()
+        actor = actor_from(record, weights["in_dim"], weights["act_dim"], weights["actor_hidden"])
         policies.append(BehaviorPolicy(
             record["name"], record["steps"], actor, float(weights["goal_scale"]),
             np.asarray(weights["action_low"], dtype=np.float32),
@@ -179,11 +185,8 @@ def _table_from(weights: dict, record: dict) -> SpeedTablePolicy:
     if len(speed) != len(record["entries"]) or not np.all(np.diff(speed) > 0):
         raise ValueError(f"table '{record['name']}': {len(speed)} speeds for "
                          f"{len(record['entries'])} snapshots, or not increasing")
-    actors = []
-    for entry in record["entries"]:
-        actor = Actor(weights["in_dim"], weights["act_dim"], tuple(weights["actor_hidden"]))
-        actor.load_state_dict({k: v.float() for k, v in entry["state"].items()})
-        actors.append(actor.eval())
-    return SpeedTablePolicy(record["name"], record["steps"], speed, tuple(actors),
+    actors = tuple(actor_from(entry, weights["in_dim"], weights["act_dim"], weights["actor_hidden"])
+                   for entry in record["entries"])
+    return SpeedTablePolicy(record["name"], record["steps"], speed, actors,
                             np.asarray(weights["action_low"], dtype=np.float32),
                             np.asarray(weights["action_high"], dtype=np.float32))

@@ -27,8 +27,8 @@ import torch
 import aegis
 from aegis.behavior.gait import KIND as GAIT_KIND
 from aegis.behavior.gait import search_gaits
-from aegis.behavior.policy import (FORMAT, TABLE_KIND, Policy, SpeedTablePolicy, actor_record,
-                                   one_torch_thread, policies_from, table_record)
+from aegis.behavior.policy import (FORMAT, TABLE_KIND, Policy, SpeedTablePolicy, actor_from,
+                                   actor_record, one_torch_thread, policies_from, table_record)
 from aegis.behavior.resume import (agent_state, env_state, load_state, restore_agent,
                                    restore_env, save_state)
 from aegis.behavior.sac import SAC, SACConfig
@@ -307,13 +307,10 @@ def _speed_table(spec: BehaviorSpec, snapshots: list[dict], reached: int, seed: 
     speed (`mean_speeds`, deterministic actions, TABLE_STARTS resets), then for each of
     TABLE_FRACTIONS of the threshold the snapshot that did not fall nearest it, each once, by
     increasing speed."""
-    from aegis.behavior.sac import Actor
-
     speeds, fell = [], []
     for record in snapshots:
-        actor = Actor(obs_dim, act_dim, cfg.actor_hidden)
-        actor.load_state_dict({k: v.float() for k, v in record["state"].items()})
-        alone = SpeedTablePolicy(record["name"], record["steps"], np.zeros(1), (actor.eval(),), low, high)
+        actor = actor_from(record, obs_dim, act_dim, cfg.actor_hidden)
+        alone = SpeedTablePolicy(record["name"], record["steps"], np.zeros(1), (actor,), low, high)
         v, falls = speeds_and_falls(spec, alone, np.zeros(TABLE_STARTS), seed)
         speeds.append(float(np.mean(v)))
         fell.append(any(falls))

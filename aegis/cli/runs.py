@@ -54,12 +54,12 @@ def _export(args: argparse.Namespace) -> int:
 
 
 def _import(args: argparse.Namespace) -> int:
-    from aegis.tracking.archive import import_runs, read_archive
+    from aegis.tracking.archive import import_archived, read_archive
     from aegis.tracking.store import open_store, tracking_uri
 
-    read_archive(args.folder)  # a bad folder is an error before any store is opened or made
+    archive = read_archive(args.folder)  # a bad folder is an error before any store is made
     client = open_store(tracking_uri())
-    outcome = import_runs(client, args.folder, on_run=lambda name: print(f"imported {name}", flush=True))
+    outcome = import_archived(client, archive, on_run=lambda name: print(f"imported {name}", flush=True))
     for folder, why in outcome.skipped:
         print(f"left out {folder}: {why}")
     print(f"{len(outcome.done)} runs imported, {len(outcome.skipped)} left out")

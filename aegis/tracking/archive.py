@@ -159,12 +159,19 @@ def read_archive(folder: Path) -> list[ArchivedRun]:
 
 
 def import_runs(client, folder: Path, on_run: Callable[[str], None] = lambda name: None) -> Outcome:
-    """Import every run of the archive `folder` that the store does not hold yet (by
-    aegis.archived_from, and for FINISHED jobs by config digest). A run whose import fails is
-    deleted again, so the store never keeps half of one."""
+    """Import every run of the archive `folder` that the store does not hold yet
+    (`import_archived`)."""
+    return import_archived(client, read_archive(folder), on_run)
+
+
+def import_archived(client, archive: Sequence[ArchivedRun],
+                    on_run: Callable[[str], None] = lambda name: None) -> Outcome:
+    """Import the runs of `archive` (`read_archive`, parents first) that the store does not
+    hold yet (by aegis.archived_from, and for FINISHED jobs by config digest). A run whose
+    import fails is deleted again, so the store never keeps half of one."""
     outcome = Outcome()
     new_ids: dict[str, str] = {}
-    for archived in read_archive(folder):
+    for archived in archive:
         record = archived.record
         experiment_id = ensure_experiment(client, record["experiment"])
         source_id = record["run_id"]
