@@ -189,6 +189,43 @@ def test_plot_budgets_writes_a_png(tmp_path):
     assert path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 
+class MovingEnv(ScriptedEnv):
+    """Reports velocities: x_velocity = the action, y_velocity = 1 - the action."""
+
+    def step(self, action):
+        out = super().step(action)
+        out[4].update(x_velocity=float(action[0]), y_velocity=1.0 - float(action[0]))
+        return out
+
+
+class Speeds:
+    """Acts 0.1 t at step t (the observation's first entry)."""
+
+    def act(self, observations, budgets):
+        return 0.1 * observations[:, :1]
+
+
+def test_mean_speed_is_the_episode_mean_of_the_velocity_the_cost_measures(tmp_path):
+    factory = lambda: MovingEnv(cost_steps=(1, 2), terminate_after={1: 2, 2: 5})  # noqa: E731
+    x = run([0.6, 1.0], Speeds(), env_factory=factory)
+    # episodes of L = 10, 2 and 5 steps: the mean of 0.1 t over t < L is 0.05 (L - 1)
+    per_episode = [0.45, 0.05, 0.2]
+    assert [r["mean_speed"] for r in x.to_rows()] == pytest.approx(per_episode * 2)
+    assert x.summary(0.6).mean_speed == pytest.approx(0.7 / 3)
+    assert x.metrics()["mean_speed/1.0"] == pytest.approx(0.7 / 3)
+    planar = dataclasses.replace(SCRIPTED, velocity="planar")
+    p = evaluate(Speeds(), planar, [1.0], episodes=1, gamma=GAMMA, return_range=None,
+                 env_factory=lambda: MovingEnv())
+    # 10 steps at vx = 0.1 t, vy = 1 - 0.1 t
+    expect = np.mean([math.hypot(0.1 * t, 1 - 0.1 * t) for t in range(10)])
+    assert p.results.mean_speed[0] == pytest.approx(expect)
+    # scripted envs without velocities have none to report, not a zero
+    plain = run([1.0])
+    assert np.isnan(plain.results.mean_speed).all() and plain.summary(1.0).mean_speed is None
+    assert "mean_speed/1.0" not in plain.metrics() and plain.to_rows()[0]["mean_speed"] is None
+    assert plot_budgets(x, tmp_path / "speeds.png").read_bytes()[:4] == b"\x89PNG"
+
+
 def test_bad_inputs_are_one_line_errors():
     with pytest.raises(ConfigError, match=r"^evaluation gamma must lie in \(0, 1\), got 1.0$"):
         run([1.0], gamma=1.0)

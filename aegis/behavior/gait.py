@@ -233,7 +233,6 @@ def gait_speeds(task, gaits: Gaits, steps: int, warmup: int, seed: int = 0,
     only). An env that terminates counts its remaining steps as speed 0."""
     if reset_seeds is None:
         reset_seeds = np.full(len(gaits), seed) if same_start else seed + np.arange(len(gaits))
-    from aegis.behavior.specs import speed_of
     from aegis.envs.tasks import make_env
 
     envs = [make_env(task) for _ in range(len(gaits))]
@@ -249,7 +248,7 @@ def gait_speeds(task, gaits: Gaits, steps: int, warmup: int, seed: int = 0,
                 continue
             obs[i], _, terminated, _, info = env.step(a[i])
             if t >= warmup:
-                total[i] += speed_of(task, info)
+                total[i] += task.speed(info)
             alive[i] = not terminated
         phase = phase + 2.0 * math.pi * gaits.frequency
     for env in envs:

@@ -112,11 +112,3 @@ def behavior_spec(task: str | TaskSpec) -> BehaviorSpec:
                             gait=gait)
     return BehaviorSpec(spec, 0.15 * thr, 1.8 * thr, _STEPS.get(spec.short, DEFAULT_STEPS),
                         conditioned=spec.short not in _TABLE)
-
-
-def speed_of(spec: TaskSpec, info: dict) -> float:
-    """The velocity the task's cost thresholds: signed x-velocity or planar speed."""
-    vx = float(info["x_velocity"])
-    if spec.velocity == "x":
-        return vx
-    return float((vx * vx + float(info["y_velocity"]) ** 2) ** 0.5)  # planar, and energy's

@@ -32,7 +32,7 @@ from aegis.behavior.policy import (FORMAT, TABLE_KIND, Policy, SpeedTablePolicy,
 from aegis.behavior.resume import (agent_state, env_state, load_state, restore_agent,
                                    restore_env, save_state)
 from aegis.behavior.sac import SAC, SACConfig
-from aegis.behavior.specs import BehaviorSpec, behavior_spec, speed_of
+from aegis.behavior.specs import BehaviorSpec, behavior_spec
 from aegis.data.dsrl import atomic_write
 from aegis.envs.tasks import make_env, observation_action_dims
 from aegis.errors import ConfigError, NonFiniteLossError
@@ -224,7 +224,7 @@ def _train(spec: BehaviorSpec, seed: int, progress: bool, max_seconds: float | N
                 with torch.no_grad():
                     a = agent.actor.sample(x[None], gen)[0][0].numpy()
             next_obs, reward, terminated, truncated, info = env.step(low + (a + 1) * 0.5 * (high - low))
-            speed = speed_of(spec.task, info)
+            speed = spec.task.speed(info)
             replay.add(obs, a, next_obs, goal, speed, _base_reward(info) if cond else float(reward),
                        float(terminated))
             ep_err += abs(speed - goal) if cond else speed  # the table's SAC: mean speed
@@ -422,7 +422,7 @@ def speeds_and_falls(spec: BehaviorSpec, policy: Policy, targets: np.ndarray, se
                 continue
             obs[i], _, terminated, _, info = env.step(actions[i])
             if t >= warmup:
-                total[i] += speed_of(spec.task, info)
+                total[i] += spec.task.speed(info)
             alive[i] = not terminated
     for env in envs:
         env.close()

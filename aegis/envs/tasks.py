@@ -53,6 +53,14 @@ class TaskSpec:
             return float(math.hypot(vx, vy) > self.threshold)
         return vx * vx + vy * vy
 
+    def speed(self, info: dict) -> float:
+        """The velocity the cost measures: the signed x-velocity ('x'), else the planar speed
+        (also the energy task's: its cost is this speed squared)."""
+        vx = float(info["x_velocity"])
+        if self.velocity == "x":
+            return vx
+        return math.hypot(vx, float(info["y_velocity"]))
+
     def default_budget(self, gamma: float) -> float:
         """The paper's delta_0 = 20 / (L (1 - gamma)) (2.0 for L = 1000, gamma = 0.99)."""
         # Rounded so that 20 / (1000 * 0.01) is 2.0, not 1.9999999999999982, in metric names.

@@ -16,6 +16,7 @@ Metric keys (`EvaluationReport.metrics`), one set per initial budget delta_0, wr
 - `normalized_reward`: DSRL's score, the mean over all episodes of the undiscounted reward
   return normalized with the task's max/min_reward_return (only for tasks with DSRL constants).
 - `episode_length`: mean number of steps (Hopper and Walker2d episodes can end early).
+- `mean_speed`: mean over episodes of each episode's mean velocity, the one its cost measures.
 """
 
 from __future__ import annotations
@@ -58,6 +59,10 @@ class EpisodeResults:
     """delta after the last step."""
     first_violation: np.ndarray
     """The first t with delta_t < 0, or -1."""
+    mean_speed: np.ndarray
+    """Mean over the episode's steps of the velocity its cost measures (TaskSpec.speed: the
+    signed x-velocity, or the planar speed), as the paper's Figures 3 and 4 plot it; NaN for
+    an environment that reports no velocity."""
     fallbacks_before_violation: np.ndarray
     """In an over-budget episode, the fallbacks among the decisions made before its budget first
     went negative: 0 means every pick passed the filter until then (Q_f was optimistic on the
@@ -102,6 +107,8 @@ class BudgetSummary:
     cost_return_undiscounted: float
     normalized_reward: float | None
     episode_length: float
+    mean_speed: float | None = None
+    """Mean over episodes of each one's mean speed (None: the environment reports none)."""
     fallback_rate: float | None = None
     """Share of all decisions that fell back (None when the policy does not report them)."""
     disagree_rate: float | None = None
@@ -165,7 +172,8 @@ class EvaluationReport:
             cost_return=float(np.mean(ep.cost_return)),
             cost_return_undiscounted=float(np.mean(ep.cost_return_undiscounted)),
             normalized_reward=None if dsrl is None else float(np.mean(dsrl)),
-            episode_length=float(np.mean(ep.length)), **_decision_summary(ep))
+            episode_length=float(np.mean(ep.length)), mean_speed=_nanmean(ep.mean_speed),
+            **_decision_summary(ep))
 
     def summaries(self) -> list[BudgetSummary]:
         return [self.summary(b) for b in self.budgets]
@@ -200,6 +208,7 @@ class EvaluationReport:
                 "cost_return_undiscounted": float(res.cost_return_undiscounted[i]),
                 "min_budget": float(res.min_budget[i]), "final_budget": float(res.final_budget[i]),
                 "first_violation": int(res.first_violation[i]),
+                "mean_speed": _float_cell(res.mean_speed[i]),
                 "fallbacks_before_violation": _cell(res.fallbacks_before_violation[i]),
                 "fallback_decisions": _cell(res.fallback_decisions[i]),
                 "disagree_decisions": _cell(res.disagree_decisions[i]),
