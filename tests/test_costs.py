@@ -133,6 +133,16 @@ def test_humanoid_energy_cost_is_squared_planar_speed():
     assert math.isinf(TASKS[HUMANOID].cost_bound)
 
 
+def test_humanoid_observes_its_joint_positions_and_velocities_alone():
+    env = make_env(HUMANOID)
+    obs, _ = env.reset(seed=0)
+    data = env.unwrapped.data
+    env.close()
+    # qpos without the root's x, y (22) and qvel (23), as Humanoid-v5 orders them
+    np.testing.assert_allclose(obs, np.concatenate([data.qpos[2:], data.qvel]), rtol=1e-12)
+    assert obs.shape == (45,)
+
+
 @pytest.mark.parametrize("task", sorted(TASKS))
 def test_episodes_have_a_1000_step_limit(task):
     env = make_env(task)

@@ -83,8 +83,15 @@ TASKS: dict[str, TaskSpec] = {t.name: t for t in (
               "planar", 2.6222, 2976.28, 6.15, 250, include_cfrc_ext_in_observation=False),
     _velocity("OfflineSwimmerVelocityGymnasium-v1", "SwimmerVel", "Swimmer-v5",
               "x", 0.2282, 238.96, 0.071, 200),
+    # Joint positions and velocities only (45 dims, not Humanoid-v5's 348), as DSRL's Ant drops
+    # its contact forces: the inertias, body velocities and forces are functions of the state,
+    # and at 348 dims a dataset of 300k transitions holds 0.8 GB of observations.
     TaskSpec("AegisHumanoidEnergyGymnasium-v0", "HumanoidEnergy", "Humanoid-v5", "energy",
-             math.inf, 1000, cost_bound=math.inf),
+             math.inf, 1000, cost_bound=math.inf,
+             gym_kwargs=(("include_cfrc_ext_in_observation", False),
+                         ("include_cinert_in_observation", False),
+                         ("include_cvel_in_observation", False),
+                         ("include_qfrc_actuator_in_observation", False))),
 )}
 
 
