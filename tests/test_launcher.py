@@ -127,6 +127,9 @@ def test_smoke_sweep_two_workers_then_a_rerun_skips_everything(mlflow_uri, cheet
         assert json.loads(logged.dataset.source) == {"uri": str(cheetah_dataset.resolve())}
         assert json.loads(logged.dataset.profile)["stats"]["transitions"] == 300
         assert {t.key: t.value for t in logged.tags} == {"mlflow.data.context": "training"}
+        # each worker compiles into its own cache: a shared one races (worker.isolate_compile_cache)
+        log = outcomes[key].log_path
+        assert f"compile cache {log.parent.resolve() / '.inductor'}\n" in log.read_text()
     # Two workers: two jobs overlap in time, never three.
     spans = [(r.info.start_time, r.info.end_time) for r in runs]
     overlap = max(sum(s <= t < e for s, e in spans) for t, _ in spans)
@@ -533,6 +536,7 @@ def test_slurm_backend_runs_a_sweep_through_submitits_local_executor(mlflow_uri,
     assert run.info.status == R.FINISHED and "loss/q_f" in run.data.metrics
     log = outcome.log_path.read_text()
     assert "aegis worker pid" in log and "(submitit)" in log  # the job's output, in job.log
+    assert f"compile cache {outcome.log_path.parent.resolve() / '.inductor'}\n" in log
 
 
 def test_slurm_failures_come_back_as_values(tmp_path, monkeypatch):

@@ -83,6 +83,21 @@ def lock_job_dir(job_dir: Path):
     return f
 
 
+COMPILE_CACHE = ".inductor"
+"""Each job's own torch.compile cache, inside its job directory."""
+
+
+def isolate_compile_cache(job_dir: Path) -> Path:
+    """Point inductor's code cache at the job's own directory. Workers that share the default
+    /tmp/torchinductor_$USER race on it: one loads a kernel's .so while another is still writing
+    it ("ImportError: ... .so: file too short", pytorch/torchdynamo#1347; it failed a HopperVel
+    job here when two resumed at once). A resumed job keeps its cache; a new one compiles
+    afresh (~40 s, COMPILE_SECONDS)."""
+    cache = Path(job_dir).resolve() / COMPILE_CACHE
+    os.environ["TORCHINDUCTOR_CACHE_DIR"] = str(cache)
+    return cache
+
+
 def write_result(path: Path, result: dict[str, Any]) -> None:
     """The job's value, atomically (NaN kept: CRR with no feasible episode)."""
     from aegis.atomic import atomic_write
@@ -151,9 +166,10 @@ class WorkerEntry:
 
         spec = self.read(spec_path)
         announce(spec_path.parent / "events.jsonl")
+        cache = isolate_compile_cache(spec_path.parent)
         print(f"{self.name} pid {os.getpid()}{' ' + where if where else ''}: job {spec.key}, "
-              f"attempt {spec.attempt}, run {spec.token}, threads {spec.threads or 'default'}",
-              flush=True)
+              f"attempt {spec.attempt}, run {spec.token}, threads {spec.threads or 'default'}, "
+              f"compile cache {cache}", flush=True)
 
     def run_redirected(self, spec_path: str) -> dict[str, Any]:
         """Entry point for submitit (Slurm): output goes to the job's job.log like a local worker's."""
