@@ -57,8 +57,9 @@ DEFAULT_RECIPE = Recipe(
 # lower: at a mean of half the threshold the final policy already pays costs (measured).
 HOPPER_RECIPE = Recipe(
     schedules=(Constant(0.3), Constant(0.45), Constant(0.55), Constant(0.65), Constant(0.8),
-               Constant(1.0), Constant(1.3), Switch(0.4, 1.3, 400), Switch(0.5, 1.2, 250),
-               Switch(1.3, 0.4, 300), RandomSteps(0.3, 1.5, 200)),
+               Constant(1.0), Constant(1.3), Switch(0.45, 1.3, 400), Switch(0.55, 1.2, 250),
+               Switch(0.45, 1.3, 250), Switch(0.3, 1.3, 250), Switch(1.3, 0.45, 300),
+               RandomSteps(0.3, 1.5, 200)),
     noise_levels=(0.0, 0.1, 0.2, 0.4),
 )
 
