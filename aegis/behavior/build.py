@@ -54,7 +54,9 @@ DEFAULT_RECIPE = Recipe(
 )
 
 # A hopping gait's per-step speed swings far above its mean, so Hopper's feasible speeds lie
-# lower: at a mean of half the threshold the final policy already pays costs (measured).
+# lower: at a mean of half the threshold the final policy already pays costs (measured). Its
+# slow-then-fast switches start at the constants' levels, so those episodes start alike: with
+# switches from 0.4 and 0.5, levels no constant held, 6% of the episodes were in mixed groups.
 HOPPER_RECIPE = Recipe(
     schedules=(Constant(0.3), Constant(0.45), Constant(0.55), Constant(0.65), Constant(0.8),
                Constant(1.0), Constant(1.3), Switch(0.45, 1.3, 400), Switch(0.55, 1.2, 250),
