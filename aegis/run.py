@@ -176,9 +176,10 @@ def run_job(cfg: AegisConfig, out_dir: str | Path, tracker: Tracker | None = Non
     tracker = tracker or NullTracker()
     device = resolve_device(device)
     data = load_task_data(cfg, progress)
+    inputs = dataset_input(cfg, data)
     log_dataset = getattr(tracker, "log_dataset", None)  # optional: NullTracker records nothing
     if log_dataset is not None:
-        log_dataset(dataset_input(cfg, data))
+        log_dataset(inputs)
     evaluation = _Evaluation(cfg, data, progress)
     all_hooks = [TrackingHook(tracker), PeriodicHook(cfg.eval_every, evaluation), *hooks]
     ckpt = out / "checkpoint.pt"
@@ -186,6 +187,10 @@ def run_job(cfg: AegisConfig, out_dir: str | Path, tracker: Tracker | None = Non
     tracker.log_params(cfg.to_dict())
     found = starting_checkpoint(out, cfg) if resume else None
     start = found[0] if found else None
+    if start is not None:
+        same_data(start, inputs)
+    atomic_write(out / DATASET_FILE, lambda tmp: tmp.write_text(json.dumps(
+        {k: inputs[k] for k in ("name", "digest", "source")}, indent=2)))
     if start == ckpt:
         trainer = Trainer.resume(ckpt, data.dataset, all_hooks, device, progress)
     elif start is not None:
@@ -207,6 +212,26 @@ def run_job(cfg: AegisConfig, out_dir: str | Path, tracker: Tracker | None = Non
     return JobResult(cfg, out, result.step, result.seconds, result.steps_per_second, metrics, ckpt,
                      evaluation=evaluation.report if data.task is not None else None,
                      oracle=evaluation.report if data.mdp is not None else None)
+
+
+DATASET_FILE = "dataset.json"
+"""Beside a job's checkpoint: the name, digest and source of the data it trains on."""
+
+
+def same_data(checkpoint: Path, inputs: dict[str, object]) -> None:
+    """A ConfigError if `checkpoint` was trained on other data than `inputs` (the config digest
+    leaves the data out: a rebuilt built-in dataset keeps the task's name). A directory from
+    before DATASET_FILE existed says nothing, and is trusted."""
+    record = Path(checkpoint).parent / DATASET_FILE
+    try:
+        before = json.loads(record.read_text())
+    except (OSError, ValueError):
+        return
+    if before.get("digest") != inputs["digest"]:
+        raise ConfigError(f"'{checkpoint}' was trained on {before.get('source')} with digest "
+                          f"{before.get('digest')}, and the task's data is now {inputs['source']} "
+                          f"with digest {inputs['digest']} (rebuilt or replaced); restore that "
+                          f"data to resume it, or train into another output directory")
 
 
 def starting_checkpoint(out: Path, cfg: AegisConfig) -> tuple[Path, int] | None:

@@ -110,6 +110,40 @@ def test_builtin_is_reused_without_building(dirs):
     assert resolve_dataset(TASK, build=never_build) == built
 
 
+def test_a_builtin_dataset_of_another_recipe_is_rebuilt(dirs, capsys):
+    import json
+
+    from aegis.behavior.build import card_differences
+    from aegis.data.dsrl import card_path
+
+    built = touch(dirs[0] / f"{TASK}-aegis.hdf5")
+    card = {"made_by": "aegis.behavior.build.make_dataset", "seed": 0, "repeats": 2,
+            "episode_len": 1000, "action_noise_std": [0.0, 0.1, 0.2, 0.4],
+            "speed_schedules": {"schedules": [{"kind": "Constant", "name": "constant 0.5",
+                                               "level": 0.5}]},
+            "behavior_weights": {"sha256": "0" * 64}}
+    card_path(built).write_text(json.dumps(card))
+    assert card_differences(card, TASK) == ["speed_schedules.schedules", "behavior_weights.sha256"]
+    build = FakeBuilder()
+    assert resolve_dataset(TASK, build=build) == built and len(build.calls) == 1
+    assert "was made by another recipe or behavior (card fields speed_schedules.schedules, " \
+           "behavior_weights.sha256 differ); rebuilding it" in capsys.readouterr().err
+    # a card today's recipe and weights would write is used as it is, and so is a hand-made file
+    import hashlib
+
+    from aegis.behavior.build import RECIPES
+    from aegis.behavior.schedules import describe
+    from aegis.behavior.specs import behavior_spec
+
+    spec = behavior_spec(TASK)
+    card["speed_schedules"]["schedules"] = [describe(s) for s in RECIPES[spec.task.short].schedules]
+    card["behavior_weights"]["sha256"] = hashlib.sha256(spec.weights_path.read_bytes()).hexdigest()
+    card_path(built).write_text(json.dumps(card))
+    assert resolve_dataset(TASK, build=never_build) == built
+    card_path(built).write_text(json.dumps(card | {"made_by": "me", "seed": 3}))
+    assert resolve_dataset(TASK, build=never_build) == built
+
+
 def test_builder_runs_only_when_nothing_is_found(dirs, monkeypatch):
     aegis_dir, _ = dirs
     nested = aegis_dir / "deeper" / "still"
@@ -197,6 +231,7 @@ def test_data_make_calls_the_builder_with_the_builtin_path(dirs, monkeypatch, ca
 
 
 def test_data_behavior_calls_the_trainer(monkeypatch, capsys, tmp_path):
+    import aegis.behavior.resume  # noqa: F401 - imported before fake_module hides the package
     from aegis.cli import main
 
     monkeypatch.setenv("AEGIS_DATA_DIR", str(tmp_path))

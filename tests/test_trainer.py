@@ -180,6 +180,28 @@ def test_run_job_finds_the_shorter_sibling_run(tmp_path):
     assert torch.load(job / "a" / "checkpoint.pt", weights_only=True)["step"] == 20
 
 
+def test_a_job_does_not_resume_on_other_data_than_its_checkpoint_was_trained_on(tmp_path):
+    import json
+
+    from aegis.data.dsrl import write_dsrl
+    from aegis.run import run_job
+
+    path = tmp_path / "cheetah.hdf5"
+    write_dsrl(path, OfflineDataset.from_arrays(synthetic_arrays((40, 30))))
+    cfg = make_config("smoke", task="HalfCheetahVel", dataset=str(path), steps=20, eval_every=0,
+                      eval_episodes=1)
+    run_job(cfg, tmp_path / "a", progress=False)
+    record = json.loads((tmp_path / "a" / "dataset.json").read_text())
+    assert record["source"] == str(path.resolve()) and len(record["digest"]) == 16
+    run_job(dataclasses.replace(cfg, steps=30), tmp_path / "b", progress=False)  # the same data: on
+    write_dsrl(path, OfflineDataset.from_arrays(synthetic_arrays((40, 30), seed=1)))  # rebuilt
+    for out, steps in ((tmp_path / "a", 20), (tmp_path / "c", 40)):  # resume; train on from a
+        with pytest.raises(ConfigError, match=r"checkpoint.pt' was trained on .* digest "
+                           rf"{record['digest']}, and the task's data is now .*\(rebuilt or replaced\)"):
+            run_job(dataclasses.replace(cfg, steps=steps), out, progress=False)
+    assert json.loads((tmp_path / "a" / "dataset.json").read_text()) == record  # left as it was
+
+
 class ParamsAt(Hook):
     """Each network's parameters after every step."""
 

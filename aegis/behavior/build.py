@@ -200,6 +200,34 @@ def build_dataset(task: str, seed: int = 0, progress: bool = True, *,
     return dataset, card
 
 
+def card_differences(card: dict, task: str, seed: int = 0) -> list[str]:
+    """The card fields of a built-in dataset that today's recipe and weights would write
+    differently (empty: a rebuild gives the same episodes). A file built before a recipe or
+    behavior change must not stand in for the new data."""
+    from aegis.behavior.specs import behavior_spec
+
+    spec = behavior_spec(task)
+    recipe = RECIPES.get(spec.task.short, DEFAULT_RECIPE)
+    weights = spec.weights_path
+    expected = {
+        "speed_schedules.schedules": [describe(s) for s in recipe.schedules],
+        "action_noise_std": list(recipe.noise_levels),
+        "repeats": recipe.repeats,
+        "episode_len": recipe.max_steps or spec.task.episode_len,
+        "seed": seed,
+        "behavior_weights.sha256": (hashlib.sha256(weights.read_bytes()).hexdigest()
+                                    if weights.is_file() else None),
+    }
+    differ = []
+    for path, want in expected.items():
+        value = card
+        for key in path.split("."):
+            value = value.get(key) if isinstance(value, dict) else None
+        if value != want:
+            differ.append(path)
+    return differ
+
+
 OVERLAP_STEPS = 200
 """Episodes whose schedules hold one level over this many first steps share early states."""
 

@@ -9,7 +9,8 @@
 3. in DSRL's own cache, `$DSRL_DATASET_DIR` (default `~/.dsrl/datasets`): the DSRL-named file,
    chosen the same way;
 4. the built-in dataset `$AEGIS_DATA_DIR/{Task}-aegis.hdf5`, built on first use by
-   `aegis.behavior.build.make_dataset` (rolling out the package's behavior policies).
+   `aegis.behavior.build.make_dataset` (rolling out the package's behavior policies), and
+   rebuilt when its card shows another recipe, seed or behavior weights than today's.
 
 `{Task}` is DSRL's task name (e.g. OfflineHalfCheetahVelocityGymnasium-v1; the paper's short
 name is accepted as `task`). In the DSRL names max_cost is a number and num_trajectories an
@@ -91,7 +92,7 @@ def resolve_dataset(task: str | TaskSpec, dataset: str | os.PathLike = "",
         return path
     spec = _spec(task)
     path = find_dataset(spec)
-    if path is not None:
+    if path is not None and not (path == builtin_path(spec) and _stale(path, spec, seed)):
         return path
     where = searched(spec)
     if build is None:
@@ -117,6 +118,34 @@ def prepare_datasets(configs: Iterable, progress: bool = False) -> None:
     for task, dataset in sorted({(cfg.task, cfg.dataset) for cfg in configs}):
         if not is_toy(task):
             resolve_dataset(task, dataset, progress=progress)
+
+
+def _stale(path: Path, spec: TaskSpec, seed: int) -> bool:
+    """A built-in dataset whose card today's recipe or behavior weights would write otherwise
+    (aegis.behavior.build.card_differences) is rebuilt, and says so: it was made before a
+    change to them, and its episodes are not the ones the task ships now."""
+    import json
+
+    from aegis.data.dsrl import card_path, read_card
+
+    try:  # the sidecar, written with the file, is quicker to read than the HDF5 attribute
+        sidecar = card_path(path)
+        card = json.loads(sidecar.read_text()) if sidecar.is_file() else read_card(path)
+    except (DataError, OSError, ValueError):
+        return False  # unreadable: reading the dataset later says why
+    if not card or card.get("made_by") != "aegis.behavior.build.make_dataset":
+        return False  # a file put there by hand is used as it is
+    try:
+        from aegis.behavior.build import card_differences
+    except ModuleNotFoundError:
+        return False
+    differ = card_differences(card, spec.name, seed)
+    if differ:
+        import sys
+
+        print(f"aegis: the built-in dataset {path} was made by another recipe or behavior "
+              f"(card fields {', '.join(differ)} differ); rebuilding it", file=sys.stderr)
+    return bool(differ)
 
 
 def _default_builder(spec: TaskSpec, where: str) -> Builder:
