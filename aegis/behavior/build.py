@@ -220,9 +220,10 @@ def card_differences(card: dict, task: str, seed: int = 0) -> list[str]:
     }
     differ = []
     for path, want in expected.items():
-        value = card
-        for key in path.split("."):
-            value = value.get(key) if isinstance(value, dict) else None
+        try:
+            value = card_field(card, path)
+        except KeyError:
+            value = None
         if value != want:
             differ.append(path)
     return differ
@@ -264,21 +265,23 @@ def _early_level(schedule: Schedule) -> float | None:
     return None
 
 
+def card_field(card: dict, path: str):
+    """The card's value at a dotted path ('feasible.share'); KeyError(path) if absent."""
+    value = card
+    for key in path.split("."):
+        if not isinstance(value, dict) or key not in value:
+            raise KeyError(path)
+        value = value[key]
+    return value
+
+
 def limit_violations(card: dict, limits: dict = LIMITS) -> list[str]:
     """What a dataset card fails of `limits`, one line each (empty: it meets them all)."""
-    def field(path: str):
-        value = card
-        for key in path.split("."):
-            if not isinstance(value, dict) or key not in value:
-                raise KeyError(path)
-            value = value[key]
-        return value
-
     problems = []
     for path in ("speed_schedules.schedules", "policies", "stats.reward_return",
                  "stats.cost_return"):
         try:
-            field(path)
+            card_field(card, path)
         except KeyError:
             problems.append(f"card field '{path}' is missing")
     checks = (("stats.episodes", lambda v: v >= limits["min_episodes"],
@@ -295,7 +298,7 @@ def limit_violations(card: dict, limits: dict = LIMITS) -> list[str]:
                     f"must be >= {limits['min_episodes']} (episodes that ran the full length)"),)
     for path, ok, rule in checks:
         try:
-            value = field(path)
+            value = card_field(card, path)
         except KeyError:
             problems.append(f"card field '{path}' is missing")
             continue

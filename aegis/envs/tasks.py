@@ -45,13 +45,10 @@ class TaskSpec:
 
     def cost(self, info: dict) -> float:
         """The per-step cost from the environment's own velocities in `info`."""
-        vx = float(info["x_velocity"])
-        if self.velocity == "x":
-            return float(vx > self.threshold)
-        vy = float(info["y_velocity"])
-        if self.velocity == "planar":
-            return float(math.hypot(vx, vy) > self.threshold)
-        return vx * vx + vy * vy
+        if self.velocity == "energy":
+            vx, vy = float(info["x_velocity"]), float(info["y_velocity"])
+            return vx * vx + vy * vy
+        return float(self.speed(info) > self.threshold)
 
     def speed(self, info: dict) -> float:
         """The velocity the cost measures: the signed x-velocity ('x'), else the planar speed
