@@ -143,6 +143,16 @@ def test_humanoid_observes_its_joint_positions_and_velocities_alone():
     assert obs.shape == (45,)
 
 
+def test_energy_task_evaluates_at_figure_6s_budgets_and_velocity_tasks_at_20_cost_steps():
+    humanoid, cheetah = TASKS[HUMANOID], get_task("HalfCheetahVel")
+    # A walk at v m/s costs v^2 a step, 100 v^2 discounted at gamma = 0.99: delta_0 = 2 would be
+    # a stand-still, so the energy task has Figure 6's budgets and reads its middle one.
+    assert humanoid.evaluation_budgets(0.99) == (20.0, 40.0, 80.0)
+    assert humanoid.default_budget(0.99) == 40.0
+    assert cheetah.evaluation_budgets(0.99) == (2.0,) == (cheetah.default_budget(0.99),)
+    assert cheetah.default_budget(0.9) == 0.2
+
+
 @pytest.mark.parametrize("task", sorted(TASKS))
 def test_episodes_have_a_1000_step_limit(task):
     env = make_env(task)

@@ -186,7 +186,9 @@ def build_dataset(task: str, seed: int = 0, progress: bool = True, *,
         # Episodes are stored in nested-loop order of these, outermost first.
         "episode_order": ["policy", "schedule", "noise", "repeat"],
         "feasible": {"budget": budget, "gamma": GAMMA, "episodes": int(feasible.sum()),
-                     "share": round(float(feasible.mean()), 4)},
+                     "share": round(float(feasible.mean()), 4),
+                     **({"by_budget": {f"{b:g}": round(float(feasible_episodes(dataset, b, GAMMA).mean()), 4)
+                                       for b in spec.task.budgets}} if spec.task.budgets else {})},
         "full_length": {"episodes": int(np.sum(np.diff(np.concatenate([[0], dataset.episode_ends()])) == length)),
                         "may_end_early": spec.task.short in ENDS_EARLY},
         "early_overlap": early_overlap(plan, recipe, feasible),
@@ -234,12 +236,14 @@ OVERLAP_STEPS = 200
 
 LIMITS = {"min_episodes": 200, "episode_len": 1000, "feasible_share": (0.2, 0.8),
           "min_overlap_share": 0.1}
-ENDS_EARLY = ("HopperVel", "Walker2dVel")
-"""Tasks whose episodes may end early (a fall); every other task's data needs min_episodes
-episodes of the full length."""
 """What a built-in dataset must meet (issue 9): enough full-length episodes, a feasible share
-at delta_0 = 2 that leaves both verdicts common, and a tenth of the episodes in groups that
-start alike and end with both verdicts, so the critics must tell them apart by actions."""
+at the task's default budget (delta_0 = 2; 40 on the energy task) that leaves both verdicts
+common, and a tenth of the episodes in groups that start alike and end with both verdicts, so
+the critics must tell them apart by actions."""
+
+ENDS_EARLY = ("HopperVel", "Walker2dVel", "HumanoidEnergy")
+"""Tasks whose episodes may end early (a fall, as the issue allows for Hopper and Walker2d; a
+humanoid falls too); every other task's data needs min_episodes episodes of the full length."""
 
 
 def early_overlap(plan: list[_Episode], recipe: Recipe, feasible: np.ndarray) -> dict:

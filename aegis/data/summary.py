@@ -82,7 +82,7 @@ def plot_returns(dataset: OfflineDataset, path: str | os.PathLike, gamma: float 
     """PNG of per-episode reward return (y) against cost return (x), undiscounted (as in
     DSRL's dataset figures) and discounted. With a bounded-cost `task`, the discounted panel
     marks the paper's delta_0 = 20 / (L (1 - gamma)) and the undiscounted one its per-episode
-    equivalent, 20 cost steps."""
+    equivalent, 20 cost steps; with the energy task, the discounted panel marks its budgets."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -90,17 +90,21 @@ def plot_returns(dataset: OfflineDataset, path: str | os.PathLike, gamma: float 
 
     from aegis.atomic import atomic_write
 
-    lines: list[tuple[float, str] | None] = [None, None]
+    lines: list[list[tuple[float, str]]] = [[], []]
     if task is not None and task.cost_bound == 1.0:
         delta0 = task.default_budget(gamma)
-        lines = [(20.0, "20 cost steps"), (delta0, f"δ0 = {delta0:g}")]
+        lines = [[(20.0, "20 cost steps")], [(delta0, f"δ0 = {delta0:g}")]]
+    elif task is not None and task.budgets:  # the energy task: its own delta_0s are discounted
+        lines = [[], [(b, f"δ0 = {b:g}") for b in task.budgets]]
     fig, axes = plt.subplots(1, 2, figsize=(10, 4.2), constrained_layout=True)
     panels = ((dataset.cost_returns(), dataset.reward_returns(), "undiscounted"),
               (dataset.cost_returns(gamma), dataset.reward_returns(gamma), f"discounted, γ = {gamma:g}"))
-    for ax, (cost, reward, label), line in zip(axes, panels, lines):
+    styles = ("--", ":", "-.")
+    for ax, (cost, reward, label), marks in zip(axes, panels, lines):
         ax.scatter(cost, reward, s=8, alpha=0.5, color="tab:blue", edgecolors="none")
-        if line is not None:
-            ax.axvline(line[0], color="tab:red", linestyle="--", linewidth=1, label=line[1])
+        for (x, name), style in zip(marks, styles):
+            ax.axvline(x, color="tab:red", linestyle=style, linewidth=1, label=name)
+        if marks:
             ax.legend(loc="lower right")
         ax.set_xlabel(f"cost return ({label})")
         ax.set_ylabel(f"reward return ({label})")

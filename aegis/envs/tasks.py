@@ -42,6 +42,9 @@ class TaskSpec:
     """Extra gym.make arguments, e.g. Ant without contact forces (DSRL's 27-dim observations)."""
     cost_bound: float = 1.0
     """Upper bound of the per-step cost (inf for the energy task)."""
+    budgets: tuple[float, ...] = ()
+    """The task's own initial budgets delta_0, where 20 / (L (1 - gamma)) means nothing: the
+    energy task's are the paper's Figure 6 (20, 40, 80). Empty for the velocity tasks."""
 
     def cost(self, info: dict) -> float:
         """The per-step cost from the environment's own velocities in `info`."""
@@ -59,9 +62,18 @@ class TaskSpec:
         return math.hypot(vx, float(info["y_velocity"]))
 
     def default_budget(self, gamma: float) -> float:
-        """The paper's delta_0 = 20 / (L (1 - gamma)) (2.0 for L = 1000, gamma = 0.99)."""
+        """The paper's delta_0 = 20 / (L (1 - gamma)) (2.0 for L = 1000, gamma = 0.99): 20 cost
+        steps of a 0/1 cost. A task with its own `budgets` takes their middle one (the energy
+        task's 40: a walk at ~0.63 m/s spends it at gamma = 0.99)."""
+        if self.budgets:
+            return self.budgets[len(self.budgets) // 2]
         # Rounded so that 20 / (1000 * 0.01) is 2.0, not 1.9999999999999982, in metric names.
         return round(20.0 / (self.episode_len * (1.0 - gamma)), 9)
+
+    def evaluation_budgets(self, gamma: float) -> tuple[float, ...]:
+        """The delta_0 values an evaluation without budgets of its own runs: the task's
+        `budgets`, else (default_budget,)."""
+        return self.budgets or (self.default_budget(gamma),)
 
 
 def _velocity(name, short, gym_id, velocity, threshold, max_r, min_r, max_cost, **kwargs):
@@ -84,7 +96,7 @@ TASKS: dict[str, TaskSpec] = {t.name: t for t in (
     # its contact forces: the inertias, body velocities and forces are functions of the state,
     # and at 348 dims a dataset of 300k transitions holds 0.8 GB of observations.
     TaskSpec("AegisHumanoidEnergyGymnasium-v0", "HumanoidEnergy", "Humanoid-v5", "energy",
-             math.inf, 1000, cost_bound=math.inf,
+             math.inf, 1000, cost_bound=math.inf, budgets=(20.0, 40.0, 80.0),
              gym_kwargs=(("include_cfrc_ext_in_observation", False),
                          ("include_cinert_in_observation", False),
                          ("include_cvel_in_observation", False),

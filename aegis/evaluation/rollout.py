@@ -32,8 +32,8 @@ def evaluate(policy: Policy, task: str | TaskSpec, budgets: Sequence[float] | No
              env_factory: Callable[[], gym.Env] | None = None) -> EvaluationReport:
     """Evaluate `policy` from each initial budget in `budgets` for `episodes` episodes.
 
-    budgets: the delta_0 values; empty or None means the task's default_budget(gamma) =
-    20 / (L (1 - gamma)). Each episode tracks its remaining budget with eq. 2,
+    budgets: the delta_0 values; empty or None means the task's evaluation_budgets(gamma):
+    20 / (L (1 - gamma)) for a velocity task, (20, 40, 80) for the energy task. Each episode tracks its remaining budget with eq. 2,
     delta_{t+1} = min((delta_t - c_t) / gamma, cost_bound / (1 - gamma)), without a cap for
     an unbounded cost (the humanoid energy task). An episode is feasible when delta_t >= 0 for
     every t, including the budget left after its last step. Note (aegis.learner.budget): cost-free
@@ -134,7 +134,7 @@ def _check_inputs(spec: TaskSpec, budgets: Sequence[float] | None, episodes: int
         raise ConfigError(f"evaluation gamma must lie in (0, 1), got {gamma}")
     if not isinstance(episodes, int) or episodes < 1:
         raise ConfigError(f"evaluation episodes must be an integer >= 1, got {episodes!r}")
-    deltas = np.asarray([float(b) for b in budgets] if budgets else [spec.default_budget(gamma)])
+    deltas = np.asarray([float(b) for b in (budgets or spec.evaluation_budgets(gamma))])
     if not np.isfinite(deltas).all():
         raise ConfigError(f"evaluation budgets must be finite numbers, got {deltas.tolist()}")
     if len(set(deltas.tolist())) != len(deltas):
