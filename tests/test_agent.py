@@ -332,3 +332,16 @@ def test_every_tensor_the_learner_makes_is_on_the_agent_device(method):
             agent.critic_q_f(obs, act)
     assert {v.device.type for v in metrics.values()} == {"cpu"}
     assert decision.actions.shape == (3, 2)
+
+
+def test_action_scaling_maps_the_unit_box_onto_the_env_box_and_back():
+    from aegis.action_scaling import to_bounds, to_unit
+
+    low, high = np.array([-0.4, 0.0, -2.0]), np.array([0.4, 1.0, 6.0])
+    unit = np.array([[-1.0, -1.0, -1.0], [1.0, 1.0, 1.0], [0.0, 0.5, -0.5]])
+    np.testing.assert_allclose(to_bounds(unit, low, high),
+                               [[-0.4, 0.0, -2.0], [0.4, 1.0, 6.0], [0.0, 0.75, 0.0]])
+    np.testing.assert_allclose(to_unit(to_bounds(unit, low, high), low, high), unit)
+    t = torch.tensor(unit, dtype=torch.float64)  # the learner's tensors take the same path
+    torch.testing.assert_close(to_bounds(t, torch.tensor(low), torch.tensor(high)),
+                               torch.tensor(to_bounds(unit, low, high)))

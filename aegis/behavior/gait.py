@@ -36,6 +36,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from aegis.action_scaling import to_bounds
 from aegis.errors import ConfigError
 
 KIND = "gait"
@@ -198,7 +199,7 @@ class GaitPolicy:
         gaits = self.at(np.asarray(target_speed, dtype=np.float64))
         a = gaits.actions(np.asarray(phase, dtype=np.float64), obs)
         next_phase = np.mod(phase + 2.0 * math.pi * gaits.frequency, 2.0 * math.pi)
-        return self.action_low + (a + 1.0) * 0.5 * (self.action_high - self.action_low), next_phase
+        return to_bounds(a, self.action_low, self.action_high), next_phase
 
 
 def gait_record(name: str, steps: int, speed: np.ndarray, gaits: Gaits) -> dict:
@@ -242,7 +243,7 @@ def gait_speeds(task, gaits: Gaits, steps: int, warmup: int, seed: int = 0,
     alive = np.ones(len(gaits), bool)
     total = np.zeros(len(gaits))
     for t in range(steps):
-        a = (low + (gaits.actions(phase, obs) + 1.0) * 0.5 * (high - low)).astype(np.float32)
+        a = to_bounds(gaits.actions(phase, obs), low, high).astype(np.float32)
         for i, env in enumerate(envs):
             if not alive[i]:
                 continue

@@ -19,6 +19,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from aegis.action_scaling import to_bounds
 from aegis.behavior.gait import KIND as GAIT_KIND
 from aegis.behavior.gait import GaitPolicy, gait_policies_from
 from aegis.behavior.sac import Actor
@@ -55,7 +56,7 @@ class _Stateless:
 
     def _in_bounds(self, a: np.ndarray) -> np.ndarray:
         """Actions in [-1, 1] mapped to the env's bounds."""
-        return self.action_low + (a + 1.0) * 0.5 * (self.action_high - self.action_low)
+        return to_bounds(a, self.action_low, self.action_high)
 
 
 @dataclass(frozen=True)

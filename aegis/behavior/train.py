@@ -24,6 +24,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from aegis.action_scaling import to_bounds
 import aegis
 from aegis.behavior.gait import KIND as GAIT_KIND
 from aegis.behavior.gait import search_gaits
@@ -223,7 +224,7 @@ def _train(spec: BehaviorSpec, seed: int, progress: bool, max_seconds: float | N
                 x = torch.from_numpy((np.append(obs, goal / spec.threshold) if cond else obs).astype(np.float32))
                 with torch.no_grad():
                     a = agent.actor.sample(x[None], gen)[0][0].numpy()
-            next_obs, reward, terminated, truncated, info = env.step(low + (a + 1) * 0.5 * (high - low))
+            next_obs, reward, terminated, truncated, info = env.step(to_bounds(a, low, high))
             speed = spec.task.speed(info)
             replay.add(obs, a, next_obs, goal, speed, _base_reward(info) if cond else float(reward),
                        float(terminated))

@@ -28,6 +28,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from aegis.action_scaling import to_bounds, to_unit
 from aegis.learner import losses
 from aegis.learner.budget import budget_transition
 from aegis.config import AegisConfig
@@ -364,10 +365,10 @@ class AegisAgent(nn.Module):
         return (obs - self._obs_mean) / self._obs_std
 
     def normalize_actions(self, actions: torch.Tensor) -> torch.Tensor:
-        return 2.0 * (actions - self._low) / (self._high - self._low) - 1.0
+        return to_unit(actions, self._low, self._high)
 
     def unnormalize_actions(self, actions: torch.Tensor) -> torch.Tensor:
-        return self._low + (actions + 1.0) * 0.5 * (self._high - self._low)
+        return to_bounds(actions, self._low, self._high)
 
     @torch.no_grad()
     def act(self, observations: np.ndarray, budgets: np.ndarray) -> np.ndarray:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import torch
 
+from aegis.action_scaling import to_unit
 from aegis.learner.agent import AgentSpec, Batch
 from aegis.data.dataset import OfflineDataset
 
@@ -21,7 +22,7 @@ class TransitionTensors:
         std = t(spec.obs_std) if spec.obs_std else torch.ones(data.obs_dim, device=device)
         low, high, reward_scale = t(spec.action_low), t(spec.action_high), spec.reward_scale
         self.obs = (t(data.observations) - mean) / std
-        self.act = (2.0 * (t(data.actions) - low) / (high - low) - 1.0).clamp(-1.0, 1.0)
+        self.act = to_unit(t(data.actions), low, high).clamp(-1.0, 1.0)
         self.reward = t(data.rewards) * reward_scale
         self.cost = t(data.costs)
         self.next_obs = (t(data.next_observations) - mean) / std
