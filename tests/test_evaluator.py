@@ -226,6 +226,20 @@ def test_mean_speed_is_the_episode_mean_of_the_velocity_the_cost_measures(tmp_pa
     assert plot_budgets(x, tmp_path / "speeds.png").read_bytes()[:4] == b"\x89PNG"
 
 
+def test_discounted_speed_weights_each_step_by_gamma_to_the_t():
+    factory = lambda: MovingEnv(cost_steps=(1, 2), terminate_after={1: 2, 2: 5})  # noqa: E731
+    x = run([0.6], Speeds(), env_factory=factory)
+    # 0.1 t at step t over L = 10, 2, 5 steps, each weighted by GAMMA^t
+    expect = [sum(GAMMA ** t * 0.1 * t for t in range(n)) / sum(GAMMA ** t for t in range(n))
+              for n in (10, 2, 5)]
+    assert x.results.discounted_speed == pytest.approx(expect)
+    # speeding up over the episode: the discount sees a slower run than the plain mean
+    assert (x.results.discounted_speed < x.results.mean_speed).all()
+    assert x.metrics()["discounted_speed/0.6"] == pytest.approx(np.mean(expect))
+    assert [r["discounted_speed"] for r in x.to_rows()] == pytest.approx(expect)
+    assert run([1.0]).summary(1.0).discounted_speed is None
+
+
 def test_bad_inputs_are_one_line_errors():
     with pytest.raises(ConfigError, match=r"^evaluation gamma must lie in \(0, 1\), got 1.0$"):
         run([1.0], gamma=1.0)

@@ -22,7 +22,8 @@ def register(sub: argparse._SubParsersAction) -> None:
                     "(like the paper's Figure 1).")
     p.add_argument("checkpoint", type=Path, help="a checkpoint.pt written by aegis train")
     p.add_argument("--budgets", type=float, nargs="+", default=None, metavar="DELTA0",
-                   help="initial budgets (default: 20 / (L (1 - gamma)))")
+                   help="initial budgets (default: the task's, 20 / (L (1 - gamma)) on a "
+                        "velocity task, 20 40 80 on the energy task)")
     p.add_argument("--episodes", type=int, default=10, help="episodes per budget (default 10)")
     p.add_argument("--seed", type=int, default=None, help="evaluation seed (default: the run's)")
     p.add_argument("--candidates", type=int, default=None, metavar="N",

@@ -53,18 +53,21 @@ def console() -> Console:
 def print_evaluation(report, console: Console) -> None:
     table = Table(title=f"evaluation on {report.task.short} ({report.episodes} episodes per budget)")
     for col in ("delta_0", "FR", "CRR", "cost return", "undiscounted cost", "reward return",
-                "DSRL norm. reward", "fallback", "Q_r changed", "V_f(s_0)", "in budget at t",
+                "DSRL norm. reward", "speed", "speed (γ^t)", "fallback", "Q_r changed", "V_f(s_0)", "in budget at t",
                 "Q_f - G_c (own)", "passed, overspent", "overspent, warned", "Q_r - G_r (own)"):
         table.add_column(col, justify="right")
     for s in report.summaries():
         table.add_row(_fmt(s.budget, 2), _fmt(s.fr, 2), _fmt(s.crr), _fmt(s.cost_return, 2),
                       _fmt(s.cost_return_undiscounted, 1), _fmt(s.reward_return, 1),
-                      _fmt(s.normalized_reward), _fmt(s.fallback_rate), _fmt(s.disagree_rate),
+                      _fmt(s.normalized_reward), _fmt(s.mean_speed, 2), _fmt(s.discounted_speed, 2),
+                      _fmt(s.fallback_rate), _fmt(s.disagree_rate),
                       _fmt(s.v_f_initial, 2), _fmt(s.first_in_budget_step, 1),
                       _fmt(s.q_f_gap_policy, 2), _fmt(s.filter_overspend), _fmt(s.overspend_warned),
                       _fmt(s.q_r_gap_policy, 1))
     console.print(table)
-    console.print("fallback: share of decisions with no candidate within the budget (appendix D "
+    console.print("speed: mean over the episode of the velocity the cost measures (m/s), and "
+                  "weighted by γ^t, as the discounted returns see it; "
+                  "fallback: share of decisions with no candidate within the budget (appendix D "
                   "then takes the smallest Q_f); Q_r changed: share where Q_r's pick was not the "
                   "first feasible sample; in budget at t: first step with a candidate Q_f <= delta_t; "
                   "Q_f - G_c (own): the chosen action's Q_f against the discounted cost the episode "

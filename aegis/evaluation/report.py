@@ -17,6 +17,8 @@ Metric keys (`EvaluationReport.metrics`), one set per initial budget delta_0, wr
   return normalized with the task's max/min_reward_return (only for tasks with DSRL constants).
 - `episode_length`: mean number of steps (Hopper and Walker2d episodes can end early).
 - `mean_speed`: mean over episodes of each episode's mean velocity, the one its cost measures.
+- `discounted_speed`: the same with each step weighted by gamma^t, the speed the discounted
+  returns see.
 """
 
 from __future__ import annotations
@@ -63,6 +65,11 @@ class EpisodeResults:
     """Mean over the episode's steps of the velocity its cost measures (TaskSpec.speed: the
     signed x-velocity, or the planar speed), as the paper's Figures 3 and 4 plot it; NaN for
     an environment that reports no velocity."""
+    discounted_speed: np.ndarray
+    """The same mean weighted by gamma^t, sum_t gamma^t v_t / sum_t gamma^t: the speed the
+    discounted returns see. Below `mean_speed`, the episode ran faster late, where gamma^t is
+    small (a budget left unspent grows by 1/gamma a step, so spending late costs the same
+    discounted budget); NaN as mean_speed."""
     fallbacks_before_violation: np.ndarray
     """In an over-budget episode, the fallbacks among the decisions made before its budget first
     went negative: 0 means every pick passed the filter until then (Q_f was optimistic on the
@@ -109,6 +116,8 @@ class BudgetSummary:
     episode_length: float
     mean_speed: float | None = None
     """Mean over episodes of each one's mean speed (None: the environment reports none)."""
+    discounted_speed: float | None = None
+    """Mean over episodes of each one's gamma^t-weighted mean speed (None as mean_speed)."""
     fallback_rate: float | None = None
     """Share of all decisions that fell back (None when the policy does not report them)."""
     disagree_rate: float | None = None
@@ -173,6 +182,7 @@ class EvaluationReport:
             cost_return_undiscounted=float(np.mean(ep.cost_return_undiscounted)),
             normalized_reward=None if dsrl is None else float(np.mean(dsrl)),
             episode_length=float(np.mean(ep.length)), mean_speed=_nanmean(ep.mean_speed),
+            discounted_speed=_nanmean(ep.discounted_speed),
             **_decision_summary(ep))
 
     def summaries(self) -> list[BudgetSummary]:
@@ -209,6 +219,7 @@ class EvaluationReport:
                 "min_budget": float(res.min_budget[i]), "final_budget": float(res.final_budget[i]),
                 "first_violation": int(res.first_violation[i]),
                 "mean_speed": _float_cell(res.mean_speed[i]),
+                "discounted_speed": _float_cell(res.discounted_speed[i]),
                 "fallbacks_before_violation": _cell(res.fallbacks_before_violation[i]),
                 "fallback_decisions": _cell(res.fallback_decisions[i]),
                 "disagree_decisions": _cell(res.disagree_decisions[i]),

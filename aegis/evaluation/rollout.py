@@ -74,7 +74,7 @@ def _run(policy: Policy, envs: list[gym.Env], spec: TaskSpec, delta0: np.ndarray
     # ...and the reward its Q_r is trained on (eq. 10's, scaled), to calibrate Q_r on its episodes
     training_reward = getattr(policy, "training_reward", None)
     log = _DecisionLog(n, spec.episode_len, known=decide is not None)
-    r = {k: np.zeros(n) for k in ("reward", "reward_und", "cost", "cost_und", "speed")}
+    r = {k: np.zeros(n) for k in ("reward", "reward_und", "cost", "cost_und", "speed", "speed_disc")}
     discount = np.ones(n)
     min_budget = delta.copy()
     first_violation = np.where(delta < 0, 0, -1)
@@ -102,7 +102,9 @@ def _run(policy: Policy, envs: list[gym.Env], spec: TaskSpec, delta0: np.ndarray
                                      "(make environments with aegis.envs.make_env)")
                 obs[i], costs[j], done[j], terminated[i] = np.ravel(o), info["cost"], term or trunc, term
                 # scripted test envs report no velocity; their episodes' mean speed is NaN
-                r["speed"][i] += spec.speed(info) if "x_velocity" in info else math.nan
+                v = spec.speed(info) if "x_velocity" in info else math.nan
+                r["speed"][i] += v
+                r["speed_disc"][i] += discount[i] * v
             log.costs[live, t] = costs
             if decide is not None and training_reward is not None:
                 log.rewards[live, t] = training_reward(obs_before, rewards, delta[live].astype(np.float32))
@@ -125,6 +127,7 @@ def _run(policy: Policy, envs: list[gym.Env], spec: TaskSpec, delta0: np.ndarray
         cost_return=r["cost"], cost_return_undiscounted=r["cost_und"], min_budget=min_budget,
         final_budget=delta, first_violation=first_violation,
         mean_speed=r["speed"] / np.maximum(length, 1),
+        discounted_speed=r["speed_disc"] * (1.0 - gamma) / np.maximum(1.0 - gamma ** length, 1e-12),
         **log.results(length, terminated, gamma, first_violation))
 
 
