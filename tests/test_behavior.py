@@ -158,9 +158,19 @@ def test_task_without_weights_says_how_to_train_them(tmp_path):
 def test_bad_task_names_give_one_line_errors(tmp_path):
     with pytest.raises(ConfigError, match="unknown task 'NoSuchTask'"):
         make_dataset("NoSuchTask", tmp_path / "x.hdf5", progress=False)
-    with pytest.raises(DataError, match="no behavior policies for task 'AegisHumanoidEnergyGymnasium-v0'") as err:
-        make_dataset("HumanoidEnergy", tmp_path / "x.hdf5", progress=False)
-    assert "\n" not in str(err.value)
+
+
+def test_the_humanoid_card_reads_figure_6s_budgets_and_the_full_recipe_plans_enough():
+    data, card = build_dataset("HumanoidEnergy", seed=0, progress=False, recipe=TINY)
+    # delta_0 = 2 is a stand-still for an energy cost: the card's verdict is at 40, Figure 6's middle
+    assert card["feasible"]["budget"] == 40.0
+    assert card["feasible"]["share"] == round(float(feasible_episodes(data, 40.0, 0.99).mean()), 4)
+    assert card["feasible"]["by_budget"] == {
+        f"{b:g}": round(float(feasible_episodes(data, b, 0.99).mean()), 4) for b in (20, 40, 80)}
+    assert card["full_length"]["may_end_early"] is True  # a humanoid falls
+    assert card["speed_schedules"]["unit"] == "1 m/s (the energy cost has no threshold)"
+    recipe = RECIPES["HumanoidEnergy"]
+    assert len(recipe.schedules) * len(recipe.noise_levels) * recipe.repeats >= LIMITS["min_episodes"]
 
 
 def test_bad_recipe_fields_are_named():

@@ -105,9 +105,25 @@ ANT_RECIPE = Recipe(
     repeats=9,
 )
 
+# The humanoid energy task's levels are in m/s (its cost v^2 has no threshold). Holding v costs
+# ~100 v^2 discounted at gamma = 0.99, so Figure 6's budgets 20, 40 and 80 allow ~0.45, 0.63
+# and 0.89 m/s; the constants span standing to past the fastest, and slow-then-fast switches
+# at 250 steps (gamma^250 = 0.08 of the fast part still counts) and at 450 (it barely counts)
+# start at the constants' slow levels. A humanoid falls (Humanoid-v5 ends the episode when its
+# torso leaves z in [1, 2]), and action noise makes it fall sooner, so the noise stays small.
+HUMANOID_RECIPE = Recipe(
+    schedules=(Constant(0.0), Constant(0.15), Constant(0.3), Constant(0.45), Constant(0.6),
+               Constant(0.8), Constant(1.0), Switch(0.15, 1.0, 250), Switch(0.3, 1.0, 250),
+               Switch(0.15, 1.0, 450), Switch(0.3, 1.0, 450), Switch(1.0, 0.15, 300),
+               RandomSteps(0.0, 1.2, 200)),
+    noise_levels=(0.0, 0.05, 0.1, 0.2),
+    repeats=4,
+)
+
 RECIPES = {"HalfCheetahVel": DEFAULT_RECIPE, "HopperVel": HOPPER_RECIPE,
-           "SwimmerVel": SWIMMER_RECIPE, "Walker2dVel": WALKER_RECIPE, "AntVel": ANT_RECIPE}
-"""Each task's recipe, tuned so roughly 30-60% of episodes are feasible at delta_0 = 2."""
+           "SwimmerVel": SWIMMER_RECIPE, "Walker2dVel": WALKER_RECIPE, "AntVel": ANT_RECIPE,
+           "HumanoidEnergy": HUMANOID_RECIPE}
+"""Each task's recipe, tuned so roughly 30-60% of episodes are feasible at its default budget."""
 
 
 @dataclass(frozen=True)
@@ -178,7 +194,8 @@ def build_dataset(task: str, seed: int = 0, progress: bool = True, *,
                              "sha256": hashlib.sha256(weights_path.read_bytes()).hexdigest(),
                              "training": weights["training"]},
         "policies": [{"name": pol.name, "train_steps": pol.steps} for pol in policies],
-        "speed_schedules": {"unit": f"threshold {spec.threshold:g} m/s",
+        "speed_schedules": {"unit": (f"threshold {spec.threshold:g} m/s" if spec.task.velocity != "energy"
+                                     else f"{spec.threshold:g} m/s (the energy cost has no threshold)"),
                             "schedules": [describe(s) for s in recipe.schedules]},
         "action_noise_std": list(recipe.noise_levels),
         "repeats": recipe.repeats,
