@@ -38,7 +38,8 @@ from aegis.tracking.runs import search as search_all_runs
 from aegis.tracking.store import read_store, require_experiment
 from aegis.tracking.runs import FAILED, FINISHED, KILLED, KIND, PARENT, RUNNING, SWEEP
 
-EVAL_METRICS = ("eval/fr", "eval/crr", "eval/cost_return_undiscounted", "eval/fallback_rate",
+EVAL_METRICS = ("eval/fr", "eval/crr", "eval/cost_return_undiscounted", "eval/mean_speed",
+                "eval/discounted_speed", "eval/fallback_rate",
                 "eval/disagree_rate", "eval/v_f_initial", "eval/first_in_budget_step",
                 "eval/q_f_gap_policy", "eval/filter_overspend", "eval/overspend_warned",
                 "eval/q_r_gap_policy")

@@ -22,7 +22,7 @@ LAYERS = {
     "learner": 1, "oracle": 1, "data": 1, "envs": 1, "evaluation": 1, "behavior": 1,
     "tomlcheck": 1,
     "config": 0, "overrides": 0, "errors": 0, "atomic": 0, "logs": 0, "intervals": 0,
-    "episodes": 0, "reference": 0, "__init__": 0,
+    "episodes": 0, "reference": 0, "action_scaling": 0, "__init__": 0,
 }
 """Each top-level package or module of aegis/ and its layer: it may import its own layer and
 those below (the learner never the oracle beside it, and sweep and study not each other)."""
