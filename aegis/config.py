@@ -193,8 +193,9 @@ class AegisConfig:
     eval_episodes: int = 10
     """Evaluation episodes per initial budget, run side by side."""
     eval_budgets: tuple[float, ...] = ()
-    """Initial budgets delta_0 to evaluate; empty means the task's own (TaskSpec.evaluation_budgets):
-    20 / (L (1 - gamma)) on the velocity tasks, (20, 40, 80) on the energy task."""
+    """Initial budgets delta_0 to evaluate; empty means the task's own
+    (TaskSpec.evaluation_budgets): 20 / (L (1 - gamma)) on the velocity tasks, (20, 40, 80) on
+    the energy task."""
     log_every: int = 1000
     """Report training losses every this many steps."""
     checkpoint_every: int = 0

@@ -194,8 +194,7 @@ def build_dataset(task: str, seed: int = 0, progress: bool = True, *,
                              "sha256": hashlib.sha256(weights_path.read_bytes()).hexdigest(),
                              "training": weights["training"]},
         "policies": [{"name": pol.name, "train_steps": pol.steps} for pol in policies],
-        "speed_schedules": {"unit": (f"threshold {spec.threshold:g} m/s" if spec.task.velocity != "energy"
-                                     else f"{spec.threshold:g} m/s (the energy cost has no threshold)"),
+        "speed_schedules": {"unit": spec.speed_unit,
                             "schedules": [describe(s) for s in recipe.schedules]},
         "action_noise_std": list(recipe.noise_levels),
         "repeats": recipe.repeats,
@@ -203,9 +202,7 @@ def build_dataset(task: str, seed: int = 0, progress: bool = True, *,
         # Episodes are stored in nested-loop order of these, outermost first.
         "episode_order": ["policy", "schedule", "noise", "repeat"],
         "feasible": {"budget": budget, "gamma": GAMMA, "episodes": int(feasible.sum()),
-                     "share": round(float(feasible.mean()), 4),
-                     **({"by_budget": {f"{b:g}": round(float(feasible_episodes(dataset, b, GAMMA).mean()), 4)
-                                       for b in spec.task.budgets}} if spec.task.budgets else {})},
+                     "share": round(float(feasible.mean()), 4)},
         "full_length": {"episodes": int(np.sum(np.diff(np.concatenate([[0], dataset.episode_ends()])) == length)),
                         "may_end_early": spec.task.short in ENDS_EARLY},
         "early_overlap": early_overlap(plan, recipe, feasible),
@@ -216,6 +213,10 @@ def build_dataset(task: str, seed: int = 0, progress: bool = True, *,
             "reward_feasible": _range(dataset.reward_returns(GAMMA)[feasible]),
             "reward_infeasible": _range(dataset.reward_returns(GAMMA)[~feasible])},
     }
+    if spec.task.budgets:  # the energy task's own delta_0s (Figure 6)
+        card["feasible"]["by_budget"] = {
+            f"{b:g}": round(float(feasible_episodes(dataset, b, GAMMA).mean()), 4)
+            for b in spec.task.budgets}
     return dataset, card
 
 

@@ -87,6 +87,13 @@ class BehaviorSpec:
         return self.task.threshold if self.task.velocity != "energy" else ENERGY_SPEED_UNIT
 
     @property
+    def speed_unit(self) -> str:
+        """`threshold` as a dataset card names it."""
+        if self.task.velocity == "energy":
+            return f"{self.threshold:g} m/s (the energy cost has no threshold)"
+        return f"threshold {self.threshold:g} m/s"
+
+    @property
     def weights_path(self) -> Path:
         return WEIGHTS_DIR / f"{self.task.short}.pt"
 

@@ -24,8 +24,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from aegis.action_scaling import to_bounds
 import aegis
+from aegis.action_scaling import to_bounds
 from aegis.behavior.gait import KIND as GAIT_KIND
 from aegis.behavior.gait import search_gaits
 from aegis.behavior.policy import (FORMAT, TABLE_KIND, Policy, SpeedTablePolicy, actor_from,

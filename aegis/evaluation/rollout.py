@@ -33,7 +33,8 @@ def evaluate(policy: Policy, task: str | TaskSpec, budgets: Sequence[float] | No
     """Evaluate `policy` from each initial budget in `budgets` for `episodes` episodes.
 
     budgets: the delta_0 values; empty or None means the task's evaluation_budgets(gamma):
-    20 / (L (1 - gamma)) for a velocity task, (20, 40, 80) for the energy task. Each episode tracks its remaining budget with eq. 2,
+    20 / (L (1 - gamma)) for a velocity task, (20, 40, 80) for the energy task. Each episode
+    tracks its remaining budget with eq. 2,
     delta_{t+1} = min((delta_t - c_t) / gamma, cost_bound / (1 - gamma)), without a cap for
     an unbounded cost (the humanoid energy task). An episode is feasible when delta_t >= 0 for
     every t, including the budget left after its last step. Note (aegis.learner.budget): cost-free
