@@ -101,6 +101,10 @@ def test_missing_dataset_and_bad_checkpoint_are_one_line_errors(tmp_path):
     res = _aegis("eval", str(junk), env=env)
     assert res.returncode == 2 and "is not an aegis checkpoint" in res.stderr
     assert len(res.stderr.strip().splitlines()) == 1
+    for command in (("eval", str(junk)), ("train", "--task", TASK, "--preset", "smoke")):
+        res = _aegis(*command, "--threads", "-1", env=env)
+        assert res.returncode == 2
+        assert res.stderr.strip() == f"aegis {command[0]}: error: --threads must be >= 0, got -1"
 
 
 def test_a_piped_console_is_wide_enough_for_the_evaluation_table(monkeypatch, capsys):

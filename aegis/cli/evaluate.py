@@ -6,6 +6,7 @@ import argparse
 import sys
 from pathlib import Path
 
+from aegis.cli.options import add_threads_argument, apply_threads
 from aegis.config import CANDIDATE_PICKS
 
 
@@ -41,6 +42,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--out", type=Path, default=None,
                    help="where eval.csv and budgets.png go (default: beside the checkpoint)")
     p.add_argument("--device", default="auto", help="cpu, cuda, cuda:N or auto (default)")
+    add_threads_argument(p)
     p.add_argument("--compile", choices=("auto", "on", "off"), default="auto",
                    help="compile the sampler's noise model; auto: when episodes x N >= "
                         f"{COMPILE_ROWS} candidate rows a step, where it pays for its ~20 s")
@@ -55,6 +57,7 @@ def handle(args: argparse.Namespace) -> int:
     from aegis.run import load_agent, load_task_data
     from aegis.oracle.toy import is_toy
 
+    apply_threads(args)
     if args.episodes < 1:
         raise ConfigError(f"--episodes must be >= 1, got {args.episodes}")
     if args.candidates is not None and args.candidates < 1:

@@ -26,3 +26,21 @@ def config_from_args(args: argparse.Namespace) -> AegisConfig:
                  for f in dataclasses.fields(AegisConfig)
                  if getattr(args, f"cfg_{f.name}", None) is not None}
     return make_config(args.preset, **overrides)
+
+
+def add_threads_argument(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--threads", type=int, default=0,
+                        help="torch threads (default: torch's choice); use 1 per process when "
+                             "running several")
+
+
+def apply_threads(args: argparse.Namespace) -> None:
+    """Set torch's thread count from --threads (0 leaves torch's choice)."""
+    if args.threads < 0:
+        from aegis.errors import ConfigError
+
+        raise ConfigError(f"--threads must be >= 0, got {args.threads}")
+    if args.threads:
+        import torch
+
+        torch.set_num_threads(args.threads)

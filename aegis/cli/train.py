@@ -6,7 +6,8 @@ import argparse
 import sys
 from pathlib import Path
 
-from aegis.cli.options import add_config_arguments, config_from_args
+from aegis.cli.options import (add_config_arguments, add_threads_argument, apply_threads,
+                               config_from_args)
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -19,8 +20,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--out", type=Path, default=None,
                    help="job directory (default: runs/<task>-<config digest>)")
     p.add_argument("--device", default="auto", help="cpu, cuda, cuda:N or auto (default)")
-    p.add_argument("--threads", type=int, default=0,
-                   help="torch threads (default: torch's choice); use 1 per job when running several")
+    add_threads_argument(p)
     p.add_argument("--no-progress", action="store_true", help="hide the progress bars")
     p.set_defaults(func=handle)
 
@@ -31,14 +31,7 @@ def default_out(cfg) -> Path:
 
 def handle(args: argparse.Namespace) -> int:
     cfg = config_from_args(args)
-    if args.threads < 0:
-        from aegis.errors import ConfigError
-
-        raise ConfigError(f"--threads must be >= 0, got {args.threads}")
-    if args.threads:
-        import torch
-
-        torch.set_num_threads(args.threads)
+    apply_threads(args)
     from aegis.cli.show import print_job_result
     from aegis.run import run_job
 
