@@ -74,6 +74,17 @@ DIGEST_CHARS = 16
 """Hex digits of a dataset's sha256 kept as its digest (MLflow stores up to 36)."""
 
 
+def file_digest(path: str | Path) -> str:
+    """A dataset file's digest as its runs record it: the first DIGEST_CHARS of its sha256."""
+    import hashlib
+
+    sha = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            sha.update(block)
+    return sha.hexdigest()[:DIGEST_CHARS]
+
+
 def dataset_input(cfg: AegisConfig, data: TaskData) -> dict[str, object]:
     """What the job learned from, for the tracker's dataset input: name, digest (of the file's
     bytes, or of how a toy task's data was sampled), source, and the card's summary (its stats
@@ -88,15 +99,11 @@ def dataset_input(cfg: AegisConfig, data: TaskData) -> dict[str, object]:
     from aegis.data.dsrl import read_card
 
     path = Path(data.source)
-    sha = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            sha.update(block)
     card = read_card(path) or {}
     summary = {k: v for k, v in card.items() if isinstance(v, (str, int, float, bool))}
     summary["stats"] = card.get("stats") or {"transitions": len(data.dataset),
                                              "episodes": len(data.dataset.episode_ends())}
-    return {"name": path.stem, "digest": sha.hexdigest()[:DIGEST_CHARS], "source_type": "local",
+    return {"name": path.stem, "digest": file_digest(path), "source_type": "local",
             "source": str(path.resolve()), "summary": summary}
 
 

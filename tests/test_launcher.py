@@ -312,6 +312,41 @@ def test_dry_run_lists_jobs_and_which_are_finished(mlflow_uri, tmp_path, capsys)
     assert client.get_experiment_by_name("elsewhere") is None
 
 
+def test_a_finished_run_on_other_data_is_skipped_and_said_to_be(mlflow_uri, cheetah_dataset,
+                                                                 tmp_path, monkeypatch, capsys):
+    from aegis.cli import main
+    from aegis.tracking.store import ensure_experiment
+    from aegis.tracking.tracker import dataset_entity
+
+    monkeypatch.setenv("AEGIS_DATA_DIR", str(cheetah_dataset.parent))
+    sweep_file = tmp_path / "data.toml"
+    sweep_file.write_text(f'name = "data"\n[base]\npreset = "smoke"\ntask = "{CHEETAH}"\n'
+                          f'[axes]\nseed = [0, 1]\n')
+    sweep = load_sweep(sweep_file)
+    today = hashlib.sha256(cheetah_dataset.read_bytes()).hexdigest()[:16]
+    client = client_of(mlflow_uri)
+    exp = ensure_experiment(client, "data")
+    runs = {}
+    for job, digest in zip(sweep.jobs, (today, "0123456789abcdef")):
+        runs[job.key] = client.create_run(exp, tags={R.KIND: "job", R.DIGEST: job.digest}).info.run_id
+        client.log_inputs(runs[job.key], datasets=[dataset_entity(
+            {"name": cheetah_dataset.stem, "digest": digest, "source": str(cheetah_dataset)})])
+        client.set_terminated(runs[job.key], R.FINISHED)
+    same, other = (j.key for j in sweep.jobs)
+
+    assert main(["sweep", str(sweep_file), "--dry-run"]) == 0
+    out = capsys.readouterr().out
+    note = (f"on other data: its FINISHED run {runs[other]} learned from data with digest "
+            f"0123456789abcdef; {cheetah_dataset} now has digest {today} (rebuilt or replaced)")
+    assert out.count("on other data:") == 1 and note in out
+    assert "0 to run, 2 skipped as FINISHED (1 of them on other data than today's" in out
+
+    report = run_sweep(sweep, LaunchOptions.from_sweep(sweep, out=tmp_path / "runs"), live=False)
+    assert [o.outcome for o in report.outcomes] == [Outcome.SKIPPED] * 2  # kept, not rerun
+    assert list(report.data_changed) == [other] and same not in report.data_changed
+    assert len(job_runs(mlflow_uri, "data")[1]) == 2
+
+
 def test_dry_run_says_where_each_job_would_start(mlflow_uri, tmp_path, capsys):
     import torch
 

@@ -104,7 +104,15 @@ def print_plan(the_plan, sweep, opts) -> None:
         action = (f"skip (FINISHED run {run_id})" if run_id
                   else "run" + _start(opts.out_of(sweep) / job.key / job.digest, job.config))
         print(f"  {job.key:<{width}}  {job.digest}  {action}")
-    print(f"{len(the_plan.to_run())} to run, {len(the_plan.skipped())} skipped as FINISHED")
+        if job.key in the_plan.data_changed:
+            print(f"  {'':<{width}}  on other data: {the_plan.data_changed[job.key]}")
+    print(f"{len(the_plan.to_run())} to run, {len(the_plan.skipped())} skipped as FINISHED"
+          + _changed_note(the_plan.data_changed))
+
+
+def _changed_note(changed: dict[str, str]) -> str:
+    return (f" ({len(changed)} of them on other data than today's: to run them on it, give "
+            f"another --experiment)") if changed else ""
 
 
 def _start(job_dir: Path, cfg) -> str:
@@ -134,5 +142,10 @@ def print_report(report) -> None:
           f"in {report.seconds:.0f} s; parent run {report.parent_run_id or '-'}")
     if report.reaped:
         print(f"marked KILLED {len(report.reaped)} runs left RUNNING by a launcher that is gone")
+    for key, note in report.data_changed.items():
+        print(f"  skipped {key} on other data: {note}", file=sys.stderr)
+    if report.data_changed:
+        print(f"{len(report.data_changed)} skipped runs learned from other data than today's: to "
+              f"run them on it, give another --experiment", file=sys.stderr)
     for o in failed + killed:
         print(f"  {o.outcome.value} {o.job.key}: {o.error}  log: {o.log_path}", file=sys.stderr)

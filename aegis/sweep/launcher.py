@@ -4,7 +4,8 @@ scheduler on a Backend.
 One launch:
 1. opens the store and creates the experiment, before any worker starts (the schema race);
 2. marks KILLED the sweep's runs left RUNNING by a launcher that is gone;
-3. skips jobs whose config digest has a FINISHED run in the experiment;
+3. skips jobs whose config digest has a FINISHED run in the experiment, and says which of those
+   runs learned from other data than the task's file holds now (`aegis.sweep.datacheck`);
 4. runs the rest, `workers` at a time, under a parent run; each attempt is a new child run.
    Workers report through their events file, which the launcher relays to MLflow (one writer);
    a job's final metrics come back in its result.json;
@@ -35,6 +36,7 @@ from aegis.jobs.liveness import Owner, ProcessIdentity, owner_state
 from aegis.jobs.logtail import failure_note
 from aegis.jobs.scheduler import (Attempt, End, Ending, SchedulerOptions, drive,
                                   exit_code)
+from aegis.sweep.datacheck import data_changes
 from aegis.sweep.sweepfile import Job, Sweep, select
 from aegis.sweep.worker import JobSpec
 from aegis.tracking import runs as R
@@ -115,6 +117,8 @@ class SweepReport:
     outcomes: list[JobOutcome]
     reaped: list[str] = field(default_factory=list)
     """Run ids marked KILLED because their launcher was gone."""
+    data_changed: dict[str, str] = field(default_factory=dict)
+    """Skipped job key -> how its FINISHED run's data differs from today's (aegis.sweep.datacheck)."""
     signal: int | None = None
     seconds: float = 0.0
 
@@ -133,6 +137,8 @@ class Plan:
     jobs: tuple[Job, ...]
     finished: dict[str, str]
     """config digest -> FINISHED run id."""
+    data_changed: dict[str, str] = field(default_factory=dict)
+    """Skipped job key -> how its FINISHED run's data differs from today's (aegis.sweep.datacheck)."""
 
     def to_run(self) -> list[Job]:
         return [j for j in self.jobs if j.digest not in self.finished]
@@ -148,7 +154,7 @@ def plan(sweep: Sweep, opts: LaunchOptions, uri: str | None = None) -> Plan:
     jobs = tuple(select(sweep.jobs, opts.only))
     client, experiment_id = existing_experiment(uri or tracking_uri(), opts.experiment_of(sweep))
     finished = R.finished_jobs(client, experiment_id) if experiment_id else {}
-    return Plan(jobs, finished)
+    return Plan(jobs, finished, data_changes(client, jobs, finished))
 
 
 def run_sweep(sweep: Sweep, opts: LaunchOptions, backend: Backend | None = None,
@@ -174,7 +180,8 @@ def run_sweep(sweep: Sweep, opts: LaunchOptions, backend: Backend | None = None,
                          progress=sys.stderr.isatty() if live is None else live)
         outcomes = {j.key: JobOutcome(j, Outcome.SKIPPED, run_id=finished[j.digest])
                     for j in jobs if j.digest in finished}
-        report = SweepReport(sweep.name, experiment_id, "", [], reaped)
+        report = SweepReport(sweep.name, experiment_id, "", [], reaped,
+                             data_changes(client, jobs, finished))
         if todo:
             if backend is None:
                 from aegis.jobs.local import LocalBackend

@@ -1,0 +1,58 @@
+"""Which jobs a launch skips as FINISHED although their run learned from other data than the
+task's file holds now.
+
+A job is skipped by its config digest, which names the task but not the file's bytes: a built-in
+dataset rebuilt by a newer recipe, or a user's DSRL file replaced, leaves the old run standing
+for the new data. Such a skip is kept (a fresh machine may rebuild the built-in data with other
+floating-point rounding, and rerunning every imported run for it would be wrong) but said out
+loud, so that a table never mixes data silently. Only files already on disk are read: checking
+never builds a dataset.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable, Mapping
+from pathlib import Path
+
+from aegis.sweep.sweepfile import Job
+
+
+def current_file(cfg) -> Path | None:
+    """The dataset file a job of `cfg` would learn from today, if it is on disk (None for a toy
+    task, or where the file would first have to be built)."""
+    from aegis.data.lookup import find_dataset
+    from aegis.oracle.toy import is_toy
+
+    if is_toy(cfg.task):
+        return None
+    if cfg.dataset:
+        path = Path(cfg.dataset).expanduser()
+        return path if path.is_file() else None
+    return find_dataset(cfg.task)
+
+
+def logged_digest(run) -> str | None:
+    """The digest of the dataset input a job run logged (None if it logged none)."""
+    inputs = run.inputs.dataset_inputs if run.inputs else []
+    return inputs[0].dataset.digest if inputs else None
+
+
+def data_changes(client, jobs: Iterable[Job], finished: Mapping[str, str]) -> dict[str, str]:
+    """job key -> why its FINISHED run's data differs from today's file, for each job of `jobs`
+    that `finished` (config digest -> run id) skips."""
+    from aegis.run import file_digest
+
+    digests: dict[Path, str] = {}
+    changes = {}
+    for job in jobs:
+        run_id = finished.get(job.digest)
+        path = current_file(job.config) if run_id else None
+        if path is None:
+            continue
+        then = logged_digest(client.get_run(run_id))
+        if path not in digests:
+            digests[path] = file_digest(path)
+        if then and then != digests[path]:
+            changes[job.key] = (f"its FINISHED run {run_id} learned from data with digest {then}; "
+                                f"{path} now has digest {digests[path]} (rebuilt or replaced)")
+    return changes
