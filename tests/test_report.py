@@ -94,6 +94,18 @@ def test_one_case_for_each_verdict_from_hand_made_cells():
     assert verdicts["d"].comparisons[0].missing == "no Figure 1 runs"
 
 
+def test_the_compute_section_says_when_a_tasks_runs_learned_from_two_datasets():
+    from aegis.report.render import render_md
+
+    rows = "".join(f"{run},repro,t4,{task},FINISHED,0,3600000,box,1,,{digest}\n" for run, task, digest in (
+        ("r1", SW, "aaaa"), ("r2", SW, "aaaa"), ("r3", SW, "bbbb"), ("r4", HC, "cccc"), ("r5", HC, "")))
+    data = hand_made(**{"jobs.csv": "run,experiment,sweep,task,status,start_ms,end_ms,host,threads,"
+                                    "wall_seconds,data\n" + rows})
+    text = render_md(data, judge(data), [], "reproduction", "aegis report --from-csv x")
+    assert (f"- Data (dataset digests): {HC} cccc (1 run), not recorded (1 run); {SW} aaaa (2 runs), "
+            f"bbbb (1 run): **its runs learned from 2 different datasets**.") in text
+
+
 def test_rise_with_budget_from_hand_made_points():
     rise = figure1_csv([(SW, 1, (1.0, 0.8, 1.2), (0.1, 0.0, 0.2)),
                         (SW, 4, (2.0, 1.5, 2.5), (0.2, 0.1, 0.3)),
@@ -306,6 +318,8 @@ def test_report_figures_compute_and_parent_artifacts(report, store):
             "12 run(s) without a count, or with torch's default (0), counted as one core.") in text
     assert "- Elapsed: 2026-09-21 14:13 to 2026-09-22 00:43 UTC, 10.50 hours." in text
     assert "- Machine: box-a (21 job runs) (tag aegis.host)." in text
+    assert (f"- Data (dataset digests): {HC} not recorded (6 runs); {SW} not recorded (15 runs)."
+            in text)
     uri, parents = store
     client = MlflowClient(tracking_uri=uri)
     for parent in parents.values():

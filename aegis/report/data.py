@@ -139,7 +139,7 @@ def parse(sources: Sources) -> ReportData:
     jobs = tuple(_parsed(JOBS, lambda r=r: JobRow(
         r["run"], r["experiment"], r["sweep"], r["task"], r["status"], int(r["start_ms"]),
         int(r["end_ms"]) if r["end_ms"] else None, r["host"],
-        threads_of(r["threads"]), _float(r.get("wall_seconds") or "")))
+        threads_of(r["threads"]), _float(r.get("wall_seconds") or ""), r.get("data") or ""))
         for r in _rows(sources, JOBS, ("run", "experiment", "sweep", "task", "status",
                                         "start_ms", "end_ms", "host", "threads")))
     notes = tuple(Note(r["section"], r["kind"], r["text"])

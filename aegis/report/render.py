@@ -211,8 +211,22 @@ def _compute_section(data: ReportData) -> list[str]:
         f"- Elapsed: {_utc(first)} to {_utc(last)} UTC, {(last - first) / 3.6e6:.2f} hours.",
         "- Machine: " + ", ".join(f"{h} ({n} job run{'s' * (n != 1)})"
                                   for h, n in sorted(hosts.items())) + " (tag aegis.host).",
+        _data_line(jobs),
         ""]
     return out
+
+
+def _data_line(jobs) -> str:
+    """Which dataset files (by digest) each task's runs learned from: a table that mixes two
+    builds of one task's data says so here."""
+    parts = []
+    for task in sorted({j.task for j in jobs}):
+        digests = Counter(j.data or "not recorded" for j in jobs if j.task == task)
+        text = ", ".join(f"{d} ({n} run{'s' * (n != 1)})" for d, n in sorted(digests.items()))
+        recorded = sum(d != "not recorded" for d in digests)
+        parts.append(f"{task} {text}" + (f": **its runs learned from {recorded} different "
+                                         "datasets**" if recorded > 1 else ""))
+    return "- Data (dataset digests): " + "; ".join(parts) + "."
 
 
 def _timed(timed: int, ended: int) -> str:

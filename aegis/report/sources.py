@@ -81,6 +81,8 @@ class JobRow:
     """The tag aegis.threads; None where not recorded; 0 is torch's default (all cores)."""
     wall_seconds: float | None = None
     """Its metric train/wall_seconds (training time summed over resumes); None where not logged."""
+    data: str = ""
+    """The digest of the dataset it learned from (its MLflow dataset input); "" where none."""
 
     @property
     def cores(self) -> int:
@@ -136,11 +138,11 @@ def build_sources(runs: Sequence[JobRun], jobs: Sequence[JobRow], meta: Mapping[
                                     "episodes", "reward_normalized"], summary)
     files[NOTES] = _rows_csv(["section", "kind", "text"], notes)
     files[JOBS] = _rows_csv(["run", "experiment", "sweep", "task", "status", "start_ms",
-                             "end_ms", "host", "threads", "wall_seconds"],
+                             "end_ms", "host", "threads", "wall_seconds", "data"],
                             [(j.run, j.experiment, j.sweep, j.task, j.status, j.start_ms,
                               "" if j.end_ms is None else j.end_ms, j.host,
                               "" if j.threads is None else j.threads,
-                              "" if j.wall_seconds is None else j.wall_seconds)
+                              "" if j.wall_seconds is None else j.wall_seconds, j.data)
                              for j in jobs])
     return Sources(files)
 

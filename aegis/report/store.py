@@ -9,6 +9,7 @@ from pathlib import Path
 from aegis.report.sources import JobRow, threads_of
 from aegis.tables.build import FINISHED, WALL_SECONDS, JobRun
 from aegis.tables.read import job_run, read_episodes, search_job_runs
+from aegis.tracking.runs import logged_digest
 from aegis.tracking.store import read_store
 from aegis.tracking import names as N
 
@@ -30,7 +31,7 @@ def read_runs(experiments: Sequence[str], uri: str | None = None,
                                        job.status, r.info.start_time or 0, r.info.end_time,
                                        job.tags.get(N.HOST, ""),
                                        threads_of(job.tags.get(N.THREADS, "")),
-                                       job.metrics.get(WALL_SECONDS))
+                                       job.metrics.get(WALL_SECONDS), logged_digest(r))
     return runs, times, uri
 
 

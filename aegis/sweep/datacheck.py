@@ -31,16 +31,11 @@ def current_file(cfg) -> Path | None:
     return find_dataset(cfg.task)
 
 
-def logged_digest(run) -> str | None:
-    """The digest of the dataset input a job run logged (None if it logged none)."""
-    inputs = run.inputs.dataset_inputs if run.inputs else []
-    return inputs[0].dataset.digest if inputs else None
-
-
 def data_changes(client, jobs: Iterable[Job], finished: Mapping[str, str]) -> dict[str, str]:
     """job key -> why its FINISHED run's data differs from today's file, for each job of `jobs`
     that `finished` (config digest -> run id) skips."""
     from aegis.run import file_digest
+    from aegis.tracking.runs import logged_digest
 
     digests: dict[Path, str] = {}
     changes = {}

@@ -93,6 +93,12 @@ def finished_jobs(client, experiment_id: str) -> dict[str, str]:
     return {run.data.tags[DIGEST]: run.info.run_id for run in runs if DIGEST in run.data.tags}
 
 
+def logged_digest(run) -> str:
+    """The digest of the dataset input a job run logged (the data it learned from); "" if none."""
+    inputs = run.inputs.dataset_inputs if run.inputs else []
+    return inputs[0].dataset.digest if inputs else ""
+
+
 def running_runs(client, experiment_id: str, sweep: str) -> list[Any]:
     """The sweep's runs (parent and jobs) that are RUNNING."""
     return search(client, experiment_id, f"{status_is(RunStatus.RUNNING)} and {tag_is(SWEEP, sweep)}")
