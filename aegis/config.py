@@ -317,19 +317,28 @@ def validate(cfg: AegisConfig) -> None:
 _CPU_SHAPES = dict(actor_batch_size=512, critic_batch_size=256, num_candidates=32, eval_every=2_500,
                    eval_episodes=10, log_every=250, checkpoint_every=2_500)
 
+# Issue 8's choices for the learner at CPU scale (docs/curves/issue8.md, sections 7-13).
+_ISSUE8_CHOICES = dict(tau_f=0.99, critic_ensemble=5, reward_normalization="dsrl",
+                       v_r_infeasible="drop", candidate_pick="weighted", compile="on")
+
 PRESETS: dict[str, dict[str, Any]] = {
     # Exactly Table 2 (../shared/reference/hyperparameters.csv).
     "paper": {},
-    # Issue 8's settled CPU config (docs/curves/issue8.md): the critics train alone for 20k
-    # steps, then everything for S = 10k more, with eq. 20's V_r over feasible data actions only
-    # ("drop"), V_f the 0.01-expectile (tau_f 0.99), five critic members, DSRL's reward scale and
-    # eq. 24's weight drawing the acting candidate ("weighted"). On HalfCheetahVel and HopperVel,
-    # alpha in {0.5, 0.9}, the mean CRR over 3 seeds at S is at least its value at S/2 less 0.03
-    # (docs/curves/curves-cpu/summary.md). About an hour a job on one AVX2 core, 40% of it the
-    # evaluations every 2.5k (2 minutes each on HalfCheetahVel).
-    "cpu": dict(_CPU_SHAPES, steps=30_000, critic_warmup=20_000, tau_f=0.99, critic_ensemble=5,
-                reward_normalization="dsrl", v_r_infeasible="drop", candidate_pick="weighted",
-                compile="on"),
+    # Issue 8's CPU config (docs/curves/issue8.md, sections 17-18): the critics train alone for
+    # 80k steps, to near their fixed point (Q_r's gap to the data's reward-to-go rises under 3.5
+    # per 10k by then on HalfCheetahVel and HopperVel), then everything for S = 10k more, with
+    # eq. 20's V_r over feasible data actions only ("drop"), V_f the 0.01-expectile (tau_f 0.99),
+    # five critic members, DSRL's reward scale and eq. 24's weight drawing the acting candidate
+    # ("weighted"). On the critics of a 20k warmup (`cpu-30k`) CRR fell past S as they went on
+    # converging; on these, seed 0 of HalfCheetahVel and HopperVel at alpha in {0.5, 0.9} holds
+    # or rises from S/2 to S, and to 3S on the two cells checked (seeds 1-2 to come). The paper's
+    # 1e6 steps, too, train the actor mostly on critics past their convergence. About 1.2-1.5 h a job on one AVX2 core, ~55 minutes
+    # of it the critics' 80k steps.
+    "cpu": dict(_CPU_SHAPES, **_ISSUE8_CHOICES, steps=90_000, critic_warmup=80_000),
+    # The `cpu` preset of the ninth to thirteenth sessions: the critics alone for 20k steps, then
+    # S = 10k of everything. Its CRR falls past S on HalfCheetahVel (docs/curves/issue8.md,
+    # section 14). Kept so that curves-cpu, curves-cpu-long and issue8-freeze rebuild the record.
+    "cpu-30k": dict(_CPU_SHAPES, **_ISSUE8_CHOICES, steps=30_000, critic_warmup=20_000),
     # The `cpu` preset before issue 8 settled it: 5000 steps of the paper's learner at CPU
     # shapes, a stopping point that dodged a decline in CRR. Kept so that the sweep files of
     # issue 8's record (sweeps/issue8-*-cpu.toml) rebuild the runs the record reports.

@@ -128,17 +128,23 @@ def test_an_option_added_later_keeps_the_digests_of_runs_recorded_before_it():
     assert make_config("cpu-5k", budget_sampling="mixed").digest() != "3928bc02ed264d3c"
 
 
-def test_the_cpu_preset_is_the_config_issue_8s_curves_measured():
+def test_the_cpu_presets_are_the_configs_issue_8s_curves_measured():
     from aegis.config import make_config
 
+    # docs/curves/issue8-critics-long-cpu/ was recorded under this digest (HalfCheetahVel,
+    # alpha 0.5, seed 0) with the long warmup spelled out in its sweep file: today's `cpu`.
+    long = dict(task="OfflineHalfCheetahVelocityGymnasium-v1", alpha=0.5, penalty=8, seed=0)
+    assert make_config("cpu-30k", steps=90_000, critic_warmup=80_000, **long).digest() \
+        == "77d702fb0b7e4ada"
+    assert make_config("cpu", **long).digest() == "77d702fb0b7e4ada"
     # docs/curves/curves-cpu/ was recorded under this digest (HalfCheetahVel, alpha 0.9, seed 0),
-    # with the fields the sweep file then spelled out; the preset must still give it.
+    # with the fields the sweep file then spelled out; `cpu-30k` (then `cpu`) must still give it.
     measured = dict(steps=30_000, critic_warmup=20_000, tau_f=0.99, critic_ensemble=5,
                     reward_normalization="dsrl", v_r_infeasible="drop",
                     candidate_pick="weighted", eval_every=1250, checkpoint_every=1250)
     cheetah = dict(task="OfflineHalfCheetahVelocityGymnasium-v1", alpha=0.9, penalty=8, seed=0)
     assert make_config("cpu-5k", **measured, **cheetah).digest() == "5b4d1565486c89d8"
-    assert make_config("cpu", eval_every=1250, checkpoint_every=1250, **cheetah).digest() \
+    assert make_config("cpu-30k", eval_every=1250, checkpoint_every=1250, **cheetah).digest() \
         == "5b4d1565486c89d8"
     # the superseded preset is the 5k-step learner without any of issue 8's choices
     old = make_config("cpu-5k")

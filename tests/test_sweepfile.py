@@ -214,9 +214,11 @@ def test_smoke_and_demo():
     assert {j.config.task for j in demo.jobs} == {CHEETAH}
     assert len(demo.jobs) == 2 and demo.run.workers == 2 and demo.run.threads == 1
     assert all(j.config.dataset == "" for j in demo.jobs)  # the built-in dataset
-    # the demo's runs are curves-cpu's seed-0 HalfCheetahVel ones, so its README figures are theirs
-    curves = {j.config.digest() for j in load_sweep(SWEEPS / "curves-cpu.toml").jobs}
-    assert {j.config.digest() for j in demo.jobs} <= curves
+    # the demo's runs are issue8-critics-long's seed-0 HalfCheetahVel ones, so its README
+    # figures are theirs
+    long = load_sweep(SWEEPS / "issue8-critics-long-cpu.toml").jobs
+    assert {j.config.digest() for j in demo.jobs} == {
+        j.config.digest() for j in long if j.config.seed == 0 and j.config.task == CHEETAH}
 
 
 # ---- bad files ------------------------------------------------------------------------------
@@ -238,7 +240,7 @@ BASE = '[base]\npreset = "toy"\ntask = "toy-two-state"\n'
     ('name = 3\n' + BASE, "'name' must be a string of letters"),
     ('name = "t"\n', "missing table [base]"),
     ('name = "t"\nbase = 3\n', "'base' must be a table ([base]), got 3"),
-    ('name = "t"\n[base]\npreset = "fast"\n', "'base.preset' must be one of paper, cpu, cpu-5k, smoke, toy"),
+    ('name = "t"\n[base]\npreset = "fast"\n', "'base.preset' must be one of paper, cpu, cpu-30k, cpu-5k, smoke, toy"),
     ('name = "t"\n' + BASE + '[axes]\nalpha = 0.5\n', "'axes.alpha' must be a list of values, got 0.5"),
     ('name = "t"\n' + BASE + '[axes]\nalpha = []\n', "'axes.alpha' is an empty list"),
     ('name = "t"\n' + BASE + '[axes]\nseed = [1, 2, 1]\n', "'axes.seed' lists 1 twice"),
@@ -324,7 +326,7 @@ def test_uniform_weight_control_pairs_the_same_job_with_and_without_weights():
         a, b = sorted((c for c in configs if c.seed == seed), key=lambda c: c.uniform_weights)
         assert (a.uniform_weights, b.uniform_weights) == (False, True)
         assert a.to_dict() | {"uniform_weights": True} == b.to_dict()
-        assert a.steps == 30_000 and a.seed == seed  # the cpu preset
+        assert a.steps == 90_000 and a.seed == seed  # the cpu preset
 
 
 # ---- overrides on the command line --------------------------------------------------------------
