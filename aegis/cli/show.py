@@ -54,8 +54,8 @@ def print_evaluation(report, console: Console) -> None:
     table = Table(title=f"evaluation on {report.task.short} ({report.episodes} episodes per budget)")
     for col in ("delta_0", "FR", "CRR", "cost return", "undiscounted cost", "reward return",
                 "DSRL norm. reward", "speed", "speed (γ^t)", "fallback", "Q_r changed", "V_f(s_0)",
-                "in budget at t",
-                "Q_f - G_c (own)", "passed, overspent", "overspent, warned", "Q_r - G_r (own)"):
+                "in budget at t", "Q_f - G_c (own)", "passed, overspent", "overspent, warned",
+                "Q_r - G_r (own)"):
         table.add_column(col, justify="right")
     for s in report.summaries():
         table.add_row(_fmt(s.budget, 2), _fmt(s.fr, 2), _fmt(s.crr), _fmt(s.cost_return, 2),

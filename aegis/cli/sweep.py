@@ -110,9 +110,12 @@ def print_plan(the_plan, sweep, opts) -> None:
           + _changed_note(the_plan.data_changed))
 
 
+RERUN_HINT = "to run them on it, give another --experiment"
+"""How to train again a job skipped as FINISHED on other data than today's."""
+
+
 def _changed_note(changed: dict[str, str]) -> str:
-    return (f" ({len(changed)} of them on other data than today's: to run them on it, give "
-            f"another --experiment)") if changed else ""
+    return f" ({len(changed)} of them on other data than today's: {RERUN_HINT})" if changed else ""
 
 
 def _start(job_dir: Path, cfg) -> str:
@@ -145,7 +148,7 @@ def print_report(report) -> None:
     for key, note in report.data_changed.items():
         print(f"  skipped {key} on other data: {note}", file=sys.stderr)
     if report.data_changed:
-        print(f"{len(report.data_changed)} skipped runs learned from other data than today's: to "
-              f"run them on it, give another --experiment", file=sys.stderr)
+        print(f"{len(report.data_changed)} skipped runs learned from other data than today's: "
+              f"{RERUN_HINT}", file=sys.stderr)
     for o in failed + killed:
         print(f"  {o.outcome.value} {o.job.key}: {o.error}  log: {o.log_path}", file=sys.stderr)

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 from collections.abc import Iterable, Mapping
 from pathlib import Path
+from typing import Any
 
 from aegis.sweep.sweepfile import Job
 
@@ -31,23 +32,23 @@ def current_file(cfg) -> Path | None:
     return find_dataset(cfg.task)
 
 
-def data_changes(client, jobs: Iterable[Job], finished: Mapping[str, str]) -> dict[str, str]:
+def data_changes(jobs: Iterable[Job], finished: Mapping[str, Any]) -> dict[str, str]:
     """job key -> why its FINISHED run's data differs from today's file, for each job of `jobs`
-    that `finished` (config digest -> run id) skips."""
+    that `finished` (config digest -> run, `aegis.tracking.runs.finished_job_runs`) skips."""
     from aegis.run import file_digest
     from aegis.tracking.runs import logged_digest
 
     digests: dict[Path, str] = {}
     changes = {}
     for job in jobs:
-        run_id = finished.get(job.digest)
-        path = current_file(job.config) if run_id else None
+        run = finished.get(job.digest)
+        path = current_file(job.config) if run is not None else None
         if path is None:
             continue
-        then = logged_digest(client.get_run(run_id))
+        then = logged_digest(run)
         if path not in digests:
             digests[path] = file_digest(path)
         if then and then != digests[path]:
-            changes[job.key] = (f"its FINISHED run {run_id} learned from data with digest {then}; "
+            changes[job.key] = (f"its FINISHED run {run.info.run_id} learned from data with digest {then}; "
                                 f"{path} now has digest {digests[path]} (rebuilt or replaced)")
     return changes

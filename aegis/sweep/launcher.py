@@ -153,8 +153,8 @@ def plan(sweep: Sweep, opts: LaunchOptions, uri: str | None = None) -> Plan:
 
     jobs = tuple(select(sweep.jobs, opts.only))
     client, experiment_id = existing_experiment(uri or tracking_uri(), opts.experiment_of(sweep))
-    finished = R.finished_jobs(client, experiment_id) if experiment_id else {}
-    return Plan(jobs, finished, data_changes(client, jobs, finished))
+    done = R.finished_job_runs(client, experiment_id) if experiment_id else {}
+    return Plan(jobs, R.run_ids(done), data_changes(jobs, done))
 
 
 def run_sweep(sweep: Sweep, opts: LaunchOptions, backend: Backend | None = None,
@@ -174,14 +174,15 @@ def run_sweep(sweep: Sweep, opts: LaunchOptions, backend: Backend | None = None,
         experiment_id = ensure_experiment(client, opts.experiment_of(sweep))
         me = ProcessIdentity.current()
         reaped = reap_stale_runs(client, experiment_id, sweep.name, me)
-        finished = R.finished_jobs(client, experiment_id)
+        done = R.finished_job_runs(client, experiment_id)
+        finished = R.run_ids(done)
         todo = [j for j in jobs if j.digest not in finished]
         prepare_datasets([j.config for j in todo],
                          progress=sys.stderr.isatty() if live is None else live)
         outcomes = {j.key: JobOutcome(j, Outcome.SKIPPED, run_id=finished[j.digest])
                     for j in jobs if j.digest in finished}
         report = SweepReport(sweep.name, experiment_id, "", [], reaped,
-                             data_changes(client, jobs, finished))
+                             data_changes(jobs, done))
         if todo:
             if backend is None:
                 from aegis.jobs.local import LocalBackend

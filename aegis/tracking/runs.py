@@ -87,10 +87,20 @@ def search(client, experiment_ids: str | Sequence[str], filter_string: str) -> l
             return runs
 
 
+def finished_job_runs(client, experiment_id: str) -> dict[str, Any]:
+    """config digest -> every FINISHED job run in the experiment (with its inputs)."""
+    runs = search(client, experiment_id, f"{status_is(RunStatus.FINISHED)} and {tag_is(KIND, Kind.JOB)}")
+    return {run.data.tags[DIGEST]: run for run in runs if DIGEST in run.data.tags}
+
+
 def finished_jobs(client, experiment_id: str) -> dict[str, str]:
     """config digest -> run id of every FINISHED job run in the experiment."""
-    runs = search(client, experiment_id, f"{status_is(RunStatus.FINISHED)} and {tag_is(KIND, Kind.JOB)}")
-    return {run.data.tags[DIGEST]: run.info.run_id for run in runs if DIGEST in run.data.tags}
+    return run_ids(finished_job_runs(client, experiment_id))
+
+
+def run_ids(runs: Mapping[str, Any]) -> dict[str, str]:
+    """The same keys -> the runs' ids."""
+    return {key: run.info.run_id for key, run in runs.items()}
 
 
 def logged_digest(run) -> str:
