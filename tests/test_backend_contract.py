@@ -111,6 +111,11 @@ def _real_slurm_backend(request, tmp_path, minutes):
         unfinished = [str(j.job_id) for j in submitted if not j.paths.result_pickle.exists()]
         if unfinished:
             subprocess.run(["scancel", *unfinished], check=False)
+        # A cancelled job's step takes seconds to end (its srun is gone), and Slurm starts no job
+        # on the node until it has: the next test's job would wait behind this one's.
+        ids = [str(j.job_id) for j in submitted]
+        if ids:
+            _until("this test's jobs leaving the queue", lambda: not _squeue(ids), 120)
 
     backend.submit = submit_and_remember
     request.addfinalizer(cancel_the_unfinished)
@@ -163,8 +168,22 @@ def test_a_result_of_another_attempt_is_not_a_success(backend, worker_module, tm
 
 def _started(item, seconds=60):
     """Wait for the job's first log line."""
-    _until("the job's start", lambda: f"contract worker: {item.key}" in
-           (item.log_path.read_text() if item.log_path.exists() else ""), seconds, every=0.1)
+    try:
+        _until("the job's start", lambda: f"contract worker: {item.key}" in
+               (item.log_path.read_text() if item.log_path.exists() else ""), seconds, every=0.1)
+    except AssertionError as error:
+        raise AssertionError(f"{error}; the queue: {_squeue() or 'empty'}") from None
+
+
+def _squeue(job_ids=()) -> list[str]:
+    """'ID STATE REASON' per job not yet ended (all of them, or those of `job_ids`)."""
+    if not os.environ.get("SLURM_CONF"):
+        return []
+    select = ["-j", ",".join(job_ids)] if job_ids else []
+    out = subprocess.run(["squeue", "-h", "-o", "%i %T %r", "-t", "PD,CF,R,S,CG,RQ,RS",
+                          *select], capture_output=True,
+                         text=True, check=False).stdout
+    return out.split("\n")[:-1] if out else []
 
 
 def _until(what, condition, seconds, every=0.2):
