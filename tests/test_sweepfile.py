@@ -214,11 +214,19 @@ def test_smoke_and_demo():
     assert {j.config.task for j in demo.jobs} == {CHEETAH}
     assert len(demo.jobs) == 2 and demo.run.workers == 2 and demo.run.threads == 1
     assert all(j.config.dataset == "" for j in demo.jobs)  # the built-in dataset
-    # the demo's runs are issue8-critics-long's seed-0 HalfCheetahVel ones, so its README
-    # figures are theirs
+    # the demo's runs are the seed-0 HalfCheetahVel ones of docs/curves/issue8.md's section 18
+    # (docs/runs/issue8-critics-long/), so its README figures are theirs; the acceptance sweep
+    # is the same config evaluated twice as often
+    assert {j.config.digest() for j in demo.jobs} == {"77d702fb0b7e4ada", "01f3aa0cbe168a5c"}
     long = load_sweep(SWEEPS / "issue8-critics-long-cpu.toml").jobs
-    assert {j.config.digest() for j in demo.jobs} == {
-        j.config.digest() for j in long if j.config.seed == 0 and j.config.task == CHEETAH}
+    assert {j.config.replace(eval_every=2500).digest() for j in long
+            if j.config.seed == 0 and j.config.task == CHEETAH} == {j.config.digest()
+                                                                     for j in demo.jobs}
+    assert {j.config.eval_every for j in long} == {1250}
+    # the plateau check trains on from the acceptance sweep's seed-1 jobs: `steps` is all
+    plateau = load_sweep(SWEEPS / "issue8-critics-long-3s-cpu.toml").jobs
+    assert {j.config.replace(steps=90_000).digest() for j in plateau} == {
+        j.config.digest() for j in long if j.config.seed == 1}
 
 
 # ---- bad files ------------------------------------------------------------------------------
