@@ -144,3 +144,36 @@ def test_evaluations_during_the_critic_warmup_report_the_critics_alone(tmp_path,
     assert "calib/transitions" in evaluated[30] and not any(k.startswith("eval/") for k in evaluated[30])
     assert "eval/fr/2.0" in evaluated[60] and "calib/transitions" in evaluated[60]
     assert "eval/fr/2.0" in evaluated[90]
+
+
+def test_how_often_a_job_evaluates_does_not_change_what_it_learns(tmp_path, data_dir, monkeypatch):
+    # Evaluations draw from the agent's own generators, never the training RNG: so a sweep may
+    # evaluate a config more densely (issue8-critics-long-cpu: every 1,250 against the preset's
+    # 2,500) and still train the very same weights.
+    import torch
+
+    from aegis.config import make_config
+    from aegis.learner.checkpoint import load_checkpoint
+    from aegis.run import run_job
+
+    monkeypatch.setenv("AEGIS_DATA_DIR", str(data_dir))
+    monkeypatch.setenv("DSRL_DATASET_DIR", str(tmp_path / "none"))
+    weights = {}
+    for every in (15, 90):
+        cfg = make_config("smoke", task=TASK, steps=90, eval_every=every, critic_warmup=45,
+                          eval_episodes=1)
+        job = run_job(cfg, tmp_path / f"every-{every}", _Logged(), device="cpu")
+        weights[every] = load_checkpoint(job.checkpoint)["agent"]
+    dense, sparse = (_tensors(weights[k]) for k in (15, 90))
+    assert dense.keys() == sparse.keys() and len(dense) > 10
+    # only the evaluations' own generator has moved on (four evaluations against one)
+    assert [k for k in dense if not torch.equal(dense[k], sparse[k])] == [".sample_generator"]
+
+
+def _tensors(state, prefix=""):
+    """Every tensor of a nested state dict, by its dotted path."""
+    if hasattr(state, "dtype"):
+        return {prefix: state}
+    items = state.items() if isinstance(state, dict) else enumerate(state) \
+        if isinstance(state, (list, tuple)) else ()
+    return {k: v for key, value in items for k, v in _tensors(value, f"{prefix}.{key}").items()}
