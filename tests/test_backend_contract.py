@@ -115,7 +115,10 @@ def _real_slurm_backend(request, tmp_path, minutes):
         # on the node until it has: the next test's job would wait behind this one's.
         ids = [str(j.job_id) for j in submitted]
         if ids:
-            _until("this test's jobs leaving the queue", lambda: not _squeue(ids), 120)
+            try:
+                _until("this test's jobs leaving the queue", lambda: not _squeue(ids), 120)
+            except AssertionError as error:
+                raise AssertionError(f"{error}: {_squeue(ids)}") from None
 
     backend.submit = submit_and_remember
     request.addfinalizer(cancel_the_unfinished)
