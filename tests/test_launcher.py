@@ -365,6 +365,13 @@ def test_dry_run_says_where_each_job_would_start(mlflow_uri, tmp_path, capsys):
         return next(line for line in capsys.readouterr().out.splitlines() if longer.digest in line)
 
     assert plan_line().endswith(f"run (trains on from step 30 of {short_dir})")
+    # A shorter run that has not finished yet (running, or stopped) is named as such: training
+    # on from it now would repeat the steps it is still to take.
+    config = json.loads((short_dir / "config.json").read_text())
+    (short_dir / "config.json").write_text(json.dumps({**config, "steps": 45}))
+    assert plan_line().endswith(f"run (trains on from step 30 of {short_dir}, which has not "
+                                "finished its 45 steps)")
+    (short_dir / "config.json").write_text(json.dumps(config))
     # Its own checkpoint, once it has one, comes first.
     state = torch.load(short_dir / "checkpoint.pt", weights_only=True)
     long_dir.mkdir(parents=True)

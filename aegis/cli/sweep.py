@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import json
 import sys
 from pathlib import Path
 
@@ -132,7 +133,17 @@ def _start(job_dir: Path, cfg) -> str:
     start, step = found
     if start.parent == job_dir:
         return f" (resumes at step {step})"
-    return f" (trains on from step {step} of {start.parent})"
+    return f" (trains on from step {step} of {start.parent}{_unfinished(start.parent, step)})"
+
+
+def _unfinished(run_dir: Path, step: int) -> str:
+    """', which has not finished its N steps' where the shorter run is still short of them
+    (running, or stopped): training on from it now repeats the steps it has yet to take."""
+    try:
+        steps = int(json.loads((run_dir / "config.json").read_text())["steps"])
+    except (OSError, ValueError, KeyError, TypeError):
+        return ""
+    return f", which has not finished its {steps} steps" if step < steps else ""
 
 
 def print_report(report) -> None:
