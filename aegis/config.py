@@ -332,8 +332,8 @@ PRESETS: dict[str, dict[str, Any]] = {
     # ("weighted"). On the critics of a 20k warmup (`cpu-30k`) CRR fell past S as they went on
     # converging; on these, seed 0 of HalfCheetahVel and HopperVel at alpha in {0.5, 0.9} holds
     # or rises from S/2 to S, and to 3S on the two cells checked (seeds 1-2 to come). The paper's
-    # 1e6 steps, too, train the actor mostly on critics past their convergence. About 1.2-1.5 h a job on one AVX2 core, ~55 minutes
-    # of it the critics' 80k steps.
+    # 1e6 steps, too, train the actor mostly on critics past their convergence. About 1.2-1.5 h a
+    # job on one AVX2 core, ~55 minutes of it the critics' 80k steps.
     "cpu": dict(_CPU_SHAPES, **_ISSUE8_CHOICES, steps=90_000, critic_warmup=80_000),
     # The `cpu` preset of the ninth to thirteenth sessions: the critics alone for 20k steps, then
     # S = 10k of everything. Its CRR falls past S on HalfCheetahVel (docs/curves/issue8.md,

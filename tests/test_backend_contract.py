@@ -183,10 +183,9 @@ def _squeue(job_ids=()) -> list[str]:
     if not os.environ.get("SLURM_CONF"):
         return []
     select = ["-j", ",".join(job_ids)] if job_ids else []
-    out = subprocess.run(["squeue", "-h", "-o", "%i %T %r", "-t", "PD,CF,R,S,CG,RQ,RS",
-                          *select], capture_output=True,
-                         text=True, check=False).stdout
-    return out.split("\n")[:-1] if out else []
+    out = subprocess.run(["squeue", "-h", "-o", "%i %T %r", "-t", "PD,CF,R,S,CG,RQ,RS", *select],
+                         capture_output=True, text=True, check=False).stdout
+    return out.splitlines()
 
 
 def _until(what, condition, seconds, every=0.2):
@@ -333,19 +332,22 @@ def test_a_job_scancelled_from_outside_fails_with_slurms_state(real_slurm, worke
 
 
 @pytest.fixture
-def real_slurm_one_minute(request, tmp_path):
-    return _real_slurm_backend(request, tmp_path, minutes=1)
+def real_slurm_three_minutes(request, tmp_path):
+    return _real_slurm_backend(request, tmp_path, minutes=3)
 
 
-def test_a_job_past_its_time_limit_fails_as_timed_out(real_slurm_one_minute, worker_module, tmp_path):
-    # A 1-minute limit is within submitit's 90-s warning, so its USR2 comes at Slurm's next
-    # time check (every 30 s): the job ends itself, not checkpointable, before Slurm kills it.
+def test_a_job_past_its_time_limit_fails_as_timed_out(real_slurm_three_minutes, worker_module,
+                                                      tmp_path):
+    # submitit asks for USR2 90 s before the limit, and Slurm may send it up to 60 s earlier (its
+    # time checks): 30-90 s into a 3-minute job, which then ends itself, not checkpointable,
+    # before Slurm kills it. With a 1-minute limit USR2 could come within a second of the start,
+    # before submitit's handler was set, and kill the job unlogged (exit 140).
     item = _item(tmp_path, worker_module, "sleep")
-    handle = real_slurm_one_minute.submit(item)
+    handle = real_slurm_three_minutes.submit(item)
     _started(item)
-    status = _wait(real_slurm_one_minute, handle, 90)
+    status = _wait(real_slurm_three_minutes, handle, 150)
     assert status.state is JobState.FAILED and status.result is None
-    assert status.failure.error == (f"Slurm job {handle.job.job_id} timed out (time limit 1 min; "
+    assert status.failure.error == (f"Slurm job {handle.job.job_id} timed out (time limit 3 min; "
                                     "submitit stopped it: not checkpointable)")
     assert _until("the job's end in sacct", lambda: (s := _sacct_states(str(handle.job.job_id)))
                   and s[-1] not in ("RUNNING", "COMPLETING") and s, 30)

@@ -49,6 +49,7 @@ def data_changes(jobs: Iterable[Job], finished: Mapping[str, Any]) -> dict[str, 
         if path not in digests:
             digests[path] = file_digest(path)
         if then and then != digests[path]:
-            changes[job.key] = (f"its FINISHED run {run.info.run_id} learned from data with digest {then}; "
-                                f"{path} now has digest {digests[path]} (rebuilt or replaced)")
+            changes[job.key] = (f"its FINISHED run {run.info.run_id} learned from data with "
+                                f"digest {then}; {path} now has digest {digests[path]} (rebuilt "
+                                f"or replaced)")
     return changes
