@@ -151,6 +151,20 @@ def test_grouping_drops_only_the_seed_and_how_a_run_ran():
     assert cells(curves, f"{HC} tau_f=0.9", FR) == {1: (0.5, 0.0, 1.0, 2)}
 
 
+def test_precision_auto_groups_with_the_precision_it_took():
+    # seed 0 asked for auto on an AVX2 CPU (fp32), seed 1 for fp32; seed 2's auto took bf16
+    bf16 = "train/bf16"
+    runs = [run(0, {FR: [(1, 1.0)], bf16: [(1, 0.0)]}, precision="auto"),
+            run(1, {FR: [(1, 0.0)], bf16: [(1, 0.0)]}, precision="fp32"),
+            run(2, {FR: [(1, 0.5)], bf16: [(1, 1.0)]}, precision="auto")]
+    groups, _ = group_runs(runs)
+    assert [(g.label, [r.seed for r in g.runs]) for g in groups] == [
+        (f"{HC} precision=bf16", ["2"]), (f"{HC} precision=fp32", ["0", "1"])]
+    # a run that never logged what it took keeps its 'auto'
+    [alone] = group_runs([run(0, {FR: [(1, 1.0)]}, precision="auto")])[0]
+    assert dict(alone.params)["precision"] == "auto"
+
+
 def test_a_run_recorded_before_a_field_existed_groups_with_its_config():
     # seed 0 predates candidate_pick and critic_warmup; seed 1 logs their defaults, seed 2 not
     runs = [run(0, {FR: [(1, 1.0)]}), run(1, {FR: [(1, 0.0)]}, candidate_pick="q_r", critic_warmup=0),

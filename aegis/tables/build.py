@@ -37,6 +37,8 @@ OVER_EPISODES, OVER_SEEDS = "seeds and episodes", "seeds"
 
 WALL_SECONDS = "train/wall_seconds"
 """A run's training time summed over resumes (`aegis.learner.trainer.Trainer.wall_seconds`)."""
+BF16 = "train/bf16"
+"""1.0 where the run trained in bf16, 0.0 in fp32 (what its `precision` resolved to)."""
 
 
 def wall_hours(wall_seconds: float | None, start_ms: int, end_ms: int | None) -> float | None:
@@ -75,7 +77,11 @@ class JobRun:
 
     def param(self, key: str, missing: str = "") -> str:
         """The run's param `key`; a config field added after the run was recorded reads as the
-        value the run had (`aegis.config.fields_added_later`)."""
+        value the run had (`aegis.config.fields_added_later`), and `precision = 'auto'` reads as
+        the precision it took (`train/bf16`): fp32 on an AVX2 CPU, bf16 where AVX512-BF16 is, so
+        runs of one precision group together however they asked for it."""
+        if key == "precision" and self.params.get(key) == "auto" and BF16 in self.metrics:
+            return "bf16" if self.metrics[BF16] else "fp32"
         if key in self.params:
             return self.params[key]
         later = fields_added_later()
