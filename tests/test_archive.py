@@ -199,3 +199,38 @@ def test_bad_input_is_one_line(carried, tmp_path, monkeypatch, capsys, argv, mes
     assert main(argv) != 0
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and message in err
+
+
+def test_a_resumed_job_s_killed_attempt_travels_with_it_and_its_curve_is_whole(tmp_path):
+    # A job killed after step 50 and resumed: the FINISHED run logs from its checkpoint on
+    # (50, 75, 100), the KILLED attempt 25 and 50. Another config only ever got KILLED.
+    from mlflow.entities import Metric
+
+    from aegis.curves import build_curves, read_curve_runs
+    from aegis.tracking.store import open_store
+
+    source = f"sqlite:///{tmp_path / 'a.db'}"
+    client = _client(source)
+    eid = client.create_experiment("long", artifact_location=(tmp_path / "art").as_uri())
+    parent = client.create_run(eid, run_name="sweep", tags={"aegis.kind": "sweep"}).info.run_id
+    crr = "eval/crr/2.0"
+    for start, digest, status, points in [(1, "d1", "KILLED", [(25, 0.1), (50, 0.2)]),
+                                          (2, "d1", "FINISHED", [(50, 0.25), (75, 0.3), (100, 0.4)]),
+                                          (3, "d2", "KILLED", [(25, 0.9)])]:
+        seed = "0" if digest == "d1" else "1"
+        rid = client.create_run(eid, run_name=f"HalfCheetahVel-a0.5-n8-s{seed}", start_time=start, tags={
+            "aegis.kind": "job", "aegis.config_digest": digest, "mlflow.parentRunId": parent}).info.run_id
+        client.log_batch(rid, metrics=[Metric(crr, v, start, step) for step, v in points])
+        for k, v in {"task": "OfflineHalfCheetahVelocityGymnasium-v1", "alpha": "0.5", "seed": seed}.items():
+            client.log_param(rid, k, v)
+        client.set_terminated(rid, status)
+    client.set_terminated(parent)
+    folder = tmp_path / "archive"
+    out = A.export_runs(client, ["long"], folder, source)
+    statuses = sorted(json.loads((folder / "long" / d.rsplit("/", 1)[1] / "run.json").read_text())["status"]
+                      for d in out.done)
+    assert statuses == ["FINISHED", "FINISHED", "KILLED"]  # the parent, the job and its attempt, not d2
+    target = f"sqlite:///{tmp_path / 'b.db'}"
+    A.import_runs(open_store(target), folder)
+    curve = {p.step: p.mean for p in build_curves(read_curve_runs("long", [crr], uri=target), ["eval/crr"]).points}
+    assert curve == {25: 0.1, 50: 0.25, 75: 0.3, 100: 0.4}

@@ -1,7 +1,8 @@
 """Finished runs out of an MLflow store into a folder, and back into another store.
 
 A machine and its store may not outlive a session, while a reproduction takes many: each
-session's FINISHED job runs (and their sweeps' parent runs) are exported into a folder that is
+session's FINISHED job runs (with their configs' KILLED or FAILED earlier attempts, and their
+sweeps' parent runs) are exported into a folder that is
 committed, and imported into the next session's store, where the launcher sees the jobs as done
 (`runs.finished_jobs`) and tables, curves and reports read them like any other run.
 
@@ -52,14 +53,19 @@ class Outcome:
 def export_runs(client, experiments: Sequence[str], folder: Path, uri: str,
                 max_artifact_bytes: int = MAX_ARTIFACT_BYTES,
                 on_run: Callable[[str], None] = lambda name: None) -> Outcome:
-    """Export every FINISHED job run of `experiments` and the parent runs of their sweeps.
-    A run already in `folder` is left as it is (runs are exported once they are FINISHED, and a
-    FINISHED run does not change)."""
+    """Export every FINISHED job run of `experiments`, the KILLED and FAILED earlier attempts
+    of its config (a resumed job's run logs only the steps after its checkpoint, so its curve's
+    start is in those: `aegis.curves.stitch`), and the parent runs of their sweeps. A run
+    already in `folder` is left as it is (runs are exported once they have ended, and an ended
+    run does not change)."""
     outcome = Outcome()
     for name in dict.fromkeys(experiments):
         experiment = require_experiment(client, name, uri)
-        jobs = search(client, experiment.experiment_id,
-                      f"{N.status_is(N.RunStatus.FINISHED)} and {N.tag_is(N.KIND, N.Kind.JOB)}")
+        runs = search(client, experiment.experiment_id, N.tag_is(N.KIND, N.Kind.JOB))
+        done = {r.data.tags.get(N.DIGEST) for r in runs if r.info.status == N.RunStatus.FINISHED}
+        jobs = [r for r in runs if r.info.status == N.RunStatus.FINISHED
+                or (r.info.status in (N.RunStatus.KILLED, N.RunStatus.FAILED)
+                    and r.data.tags.get(N.DIGEST) in done - {None})]
         parent_ids = {r.data.tags[N.PARENT] for r in jobs if N.PARENT in r.data.tags}
         parents = [r for r in search(client, experiment.experiment_id, N.tag_is(N.KIND, N.Kind.SWEEP))
                    if r.info.run_id in parent_ids]
