@@ -234,3 +234,23 @@ def test_a_resumed_job_s_killed_attempt_travels_with_it_and_its_curve_is_whole(t
     A.import_runs(open_store(target), folder)
     curve = {p.step: p.mean for p in build_curves(read_curve_runs("long", [crr], uri=target), ["eval/crr"]).points}
     assert curve == {25: 0.1, 50: 0.25, 75: 0.3, 100: 0.4}
+
+
+def test_exporting_an_imported_store_adds_only_its_new_runs(carried, tmp_path):
+    # The session's workflow: import the committed folder, run more, export into that folder.
+    from aegis.tracking.store import open_store
+
+    _, _, folder, _ = carried
+    shutil.copytree(folder, tmp_path / "archive")
+    folder = tmp_path / "archive"
+    uri = f"sqlite:///{tmp_path / 'c.db'}"
+    client = open_store(uri)
+    A.import_runs(client, folder)
+    eid = client.get_experiment_by_name("repro").experiment_id
+    new = client.create_run(eid, run_name="new-job", tags={"aegis.kind": "job", "aegis.config_digest": "new"})
+    client.set_terminated(new.info.run_id, "FINISHED")
+    before = sorted(p.name for p in (folder / "repro").iterdir())
+    out = A.export_runs(client, ["repro"], folder, uri)
+    assert out.done == [str(folder / "repro" / new.info.run_id)]
+    assert {why for _, why in out.skipped} == {"imported from here"}
+    assert sorted(p.name for p in (folder / "repro").iterdir()) == sorted(before + [new.info.run_id])

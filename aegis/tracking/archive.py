@@ -12,7 +12,8 @@ dataset inputs), `metrics.csv` (every metric's full history) and `artifacts/` (e
 written last, so a folder without it is an export that did not finish. Imported runs keep their
 times, their provenance tags and their parent (mapped to the parent's imported copy), and carry
 `aegis.archived_from` = the run id they came from, so importing twice adds nothing; nor does
-importing a FINISHED job whose config already has a FINISHED run there.
+importing a FINISHED job whose config already has a FINISHED run there, nor exporting an imported
+copy back into the folder that holds its original.
 """
 
 from __future__ import annotations
@@ -73,6 +74,11 @@ def export_runs(client, experiments: Sequence[str], folder: Path, uri: str,
             target = folder / name / run.info.run_id
             if (target / RUN_FILE).is_file():
                 outcome.skipped.append((str(target), "already exported"))
+                continue
+            origin = run.data.tags.get(ARCHIVED_FROM)
+            if origin and (folder / name / origin / RUN_FILE).is_file():
+                # imported from this folder: exporting the copy would add it twice
+                outcome.skipped.append((str(folder / name / origin), "imported from here"))
                 continue
             _export_run(client, run, name, target, max_artifact_bytes)
             outcome.done.append(str(target))
