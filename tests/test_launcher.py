@@ -640,3 +640,35 @@ def test_a_launcher_error_still_stops_the_workers_and_records_them_killed(mlflow
     assert run.info.status == R.KILLED and run.data.tags[R.ERROR] == "the launcher failed"
     assert client.get_run(run.data.tags[R.PARENT]).info.status == R.KILLED
     assert run.data.tags[R.THREADS] == "3"  # what aegis report's CPU-hours count
+
+
+def test_a_finished_run_at_another_precision_than_auto_takes_here_is_named(mlflow_uri, tmp_path, capsys):
+    # precision = "auto" is one digest everywhere: an fp32 run from an AVX2 machine is skipped on
+    # one where auto takes bf16, and the dry run says so; an fp32 job asked for by name is not named.
+    from aegis.cli import main
+    from aegis.sweep.datacheck import precision_changes
+    from aegis.tracking.store import ensure_experiment
+
+    sweep_file = tmp_path / "prec.toml"
+    sweep_file.write_text('name = "prec"\n[base]\npreset = "smoke"\ntask = "toy-random-mdp"\n'
+                          '[axes]\nseed = [0, 1]\n')
+    sweep = load_sweep(sweep_file)
+    client = client_of(mlflow_uri)
+    exp = ensure_experiment(client, "prec")
+    ids = []
+    for job, bf16 in zip(sweep.jobs, (0.0, 1.0)):
+        rid = client.create_run(exp, tags={R.KIND: "job", R.DIGEST: job.digest}).info.run_id
+        client.log_metric(rid, "train/bf16", bf16)
+        client.set_terminated(rid, R.FINISHED)
+        ids.append(rid)
+    done = R.finished_job_runs(client, exp)
+    fp32_job, bf16_job = (j.key for j in sweep.jobs)
+    here = precision_changes(sweep.jobs, done, "cpu", frozenset({"avx2"}))
+    assert list(here) == [bf16_job]
+    assert here[bf16_job].startswith(f"its FINISHED run {ids[1]} trained in bf16; here precision = 'auto': fp32")
+    there = precision_changes(sweep.jobs, done, "cpu", frozenset({"avx512_bf16"}))
+    assert list(there) == [fp32_job] and there[fp32_job].startswith(f"its FINISHED run {ids[0]} trained in fp32; here precision = 'auto': bf16")
+    fixed = load_sweep(sweep_file, overrides=["precision=fp32"])
+    assert precision_changes(fixed.jobs, R.finished_job_runs(client, exp), "cpu", frozenset({"avx2"})) == {}
+    assert main(["sweep", str(sweep_file), "--dry-run"]) == 0
+    assert capsys.readouterr().out.count("at another precision: its FINISHED run") == 1

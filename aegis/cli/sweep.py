@@ -107,6 +107,8 @@ def print_plan(the_plan, sweep, opts) -> None:
         print(f"  {job.key:<{width}}  {job.digest}  {action}")
         if job.key in the_plan.data_changed:
             print(f"  {'':<{width}}  on other data: {the_plan.data_changed[job.key]}")
+        if job.key in the_plan.precision_changed:
+            print(f"  {'':<{width}}  at another precision: {the_plan.precision_changed[job.key]}")
     print(f"{len(the_plan.to_run())} to run, {len(the_plan.skipped())} skipped as FINISHED"
           + _changed_note(the_plan.data_changed))
 
@@ -161,5 +163,7 @@ def print_report(report) -> None:
     if report.data_changed:
         print(f"{len(report.data_changed)} skipped runs learned from other data than today's: "
               f"{RERUN_HINT}", file=sys.stderr)
+    for key, note in report.precision_changed.items():
+        print(f"  skipped {key} at another precision: {note}", file=sys.stderr)
     for o in failed + killed:
         print(f"  {o.outcome.value} {o.job.key}: {o.error}  log: {o.log_path}", file=sys.stderr)

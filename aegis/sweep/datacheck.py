@@ -7,6 +7,10 @@ for the new data. Such a skip is kept (a fresh machine may rebuild the built-in 
 floating-point rounding, and rerunning every imported run for it would be wrong) but said out
 loud, so that a table never mixes data silently. Only files already on disk are read: checking
 never builds a dataset.
+
+The same holds for `precision = "auto"`: one digest on every machine, fp32 on an AVX2 CPU and
+bf16 where bf16 is native. A run imported from another machine may have trained in the other
+one, and that is said too (`precision_changes`).
 """
 
 from __future__ import annotations
@@ -52,4 +56,31 @@ def data_changes(jobs: Iterable[Job], finished: Mapping[str, Any]) -> dict[str, 
             changes[job.key] = (f"its FINISHED run {run.info.run_id} learned from data with "
                                 f"digest {then}; {path} now has digest {digests[path]} (rebuilt "
                                 f"or replaced)")
+    return changes
+
+
+BF16 = "train/bf16"
+"""What a run logs of its precision: 1.0 in bf16, 0.0 in fp32 (`aegis.learner.trainer`)."""
+
+
+def precision_changes(jobs: Iterable[Job], finished: Mapping[str, Any], device: str = "auto",
+                      flags: frozenset[str] | None = None) -> dict[str, str]:
+    """job key -> how its FINISHED run's precision differs from what `precision = "auto"` takes
+    on `device` here, for each job asking for auto that `finished` skips."""
+    import torch
+
+    from aegis.learner.hardware import resolve_precision
+    from aegis.run import resolve_device
+
+    here = None
+    changes = {}
+    for job in jobs:
+        run = finished.get(job.digest)
+        if run is None or job.config.precision != "auto" or BF16 not in run.data.metrics:
+            continue
+        if here is None:
+            here, why = resolve_precision("auto", torch.device(resolve_device(device)), flags)
+        then = "bf16" if run.data.metrics[BF16] else "fp32"
+        if then != here:
+            changes[job.key] = f"its FINISHED run {run.info.run_id} trained in {then}; here {why}"
     return changes

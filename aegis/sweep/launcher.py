@@ -36,7 +36,7 @@ from aegis.jobs.liveness import Owner, ProcessIdentity, owner_state
 from aegis.jobs.logtail import failure_note
 from aegis.jobs.scheduler import (Attempt, End, Ending, SchedulerOptions, drive,
                                   exit_code)
-from aegis.sweep.datacheck import data_changes
+from aegis.sweep.datacheck import data_changes, precision_changes
 from aegis.sweep.sweepfile import Job, Sweep, select
 from aegis.sweep.worker import JobSpec
 from aegis.tracking import runs as R
@@ -119,6 +119,8 @@ class SweepReport:
     """Run ids marked KILLED because their launcher was gone."""
     data_changed: dict[str, str] = field(default_factory=dict)
     """Skipped job key -> how its FINISHED run's data differs from today's (aegis.sweep.datacheck)."""
+    precision_changed: dict[str, str] = field(default_factory=dict)
+    """Skipped job key -> how its FINISHED run's precision differs from auto's here."""
     signal: int | None = None
     seconds: float = 0.0
 
@@ -139,6 +141,8 @@ class Plan:
     """config digest -> FINISHED run id."""
     data_changed: dict[str, str] = field(default_factory=dict)
     """Skipped job key -> how its FINISHED run's data differs from today's (aegis.sweep.datacheck)."""
+    precision_changed: dict[str, str] = field(default_factory=dict)
+    """Skipped job key -> how its FINISHED run's precision differs from auto's here."""
 
     def to_run(self) -> list[Job]:
         return [j for j in self.jobs if j.digest not in self.finished]
@@ -154,7 +158,8 @@ def plan(sweep: Sweep, opts: LaunchOptions, uri: str | None = None) -> Plan:
     jobs = tuple(select(sweep.jobs, opts.only))
     client, experiment_id = existing_experiment(uri or tracking_uri(), opts.experiment_of(sweep))
     done = R.finished_job_runs(client, experiment_id) if experiment_id else {}
-    return Plan(jobs, R.run_ids(done), data_changes(jobs, done))
+    return Plan(jobs, R.run_ids(done), data_changes(jobs, done),
+                precision_changes(jobs, done, opts.device))
 
 
 def run_sweep(sweep: Sweep, opts: LaunchOptions, backend: Backend | None = None,
@@ -182,7 +187,7 @@ def run_sweep(sweep: Sweep, opts: LaunchOptions, backend: Backend | None = None,
         outcomes = {j.key: JobOutcome(j, Outcome.SKIPPED, run_id=finished[j.digest])
                     for j in jobs if j.digest in finished}
         report = SweepReport(sweep.name, experiment_id, "", [], reaped,
-                             data_changes(jobs, done))
+                             data_changes(jobs, done), precision_changes(jobs, done, opts.device))
         if todo:
             if backend is None:
                 from aegis.jobs.local import LocalBackend
