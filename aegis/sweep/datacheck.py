@@ -59,10 +59,6 @@ def data_changes(jobs: Iterable[Job], finished: Mapping[str, Any]) -> dict[str, 
     return changes
 
 
-BF16 = "train/bf16"
-"""What a run logs of its precision: 1.0 in bf16, 0.0 in fp32 (`aegis.learner.trainer`)."""
-
-
 def precision_changes(jobs: Iterable[Job], finished: Mapping[str, Any], device: str = "auto",
                       flags: frozenset[str] | None = None) -> dict[str, str]:
     """job key -> how its FINISHED run's precision differs from what `precision = "auto"` takes
@@ -71,16 +67,17 @@ def precision_changes(jobs: Iterable[Job], finished: Mapping[str, Any], device: 
 
     from aegis.learner.hardware import resolve_precision
     from aegis.run import resolve_device
+    from aegis.tracking.names import precision_taken
 
     here = None
     changes = {}
     for job in jobs:
         run = finished.get(job.digest)
-        if run is None or job.config.precision != "auto" or BF16 not in run.data.metrics:
+        then = precision_taken(run.data.metrics) if run is not None else None
+        if then is None or job.config.precision != "auto":
             continue
         if here is None:
             here, why = resolve_precision("auto", torch.device(resolve_device(device)), flags)
-        then = "bf16" if run.data.metrics[BF16] else "fp32"
         if then != here:
             changes[job.key] = f"its FINISHED run {run.info.run_id} trained in {then}; here {why}"
     return changes

@@ -37,8 +37,6 @@ OVER_EPISODES, OVER_SEEDS = "seeds and episodes", "seeds"
 
 WALL_SECONDS = "train/wall_seconds"
 """A run's training time summed over resumes (`aegis.learner.trainer.Trainer.wall_seconds`)."""
-BF16 = "train/bf16"
-"""1.0 where the run trained in bf16, 0.0 in fp32 (what its `precision` resolved to)."""
 
 
 def wall_hours(wall_seconds: float | None, start_ms: int, end_ms: int | None) -> float | None:
@@ -80,8 +78,9 @@ class JobRun:
         value the run had (`aegis.config.fields_added_later`), and `precision = 'auto'` reads as
         the precision it took (`train/bf16`): fp32 on an AVX2 CPU, bf16 where AVX512-BF16 is, so
         runs of one precision group together however they asked for it."""
-        if key == "precision" and self.params.get(key) == "auto" and BF16 in self.metrics:
-            return "bf16" if self.metrics[BF16] else "fp32"
+        took = N.precision_taken(self.metrics) if key == "precision" else None
+        if took and self.params.get(key) == "auto":
+            return took
         if key in self.params:
             return self.params[key]
         later = fields_added_later()

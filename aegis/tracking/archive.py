@@ -63,10 +63,10 @@ def export_runs(client, experiments: Sequence[str], folder: Path, uri: str,
     for name in dict.fromkeys(experiments):
         experiment = require_experiment(client, name, uri)
         runs = search(client, experiment.experiment_id, N.tag_is(N.KIND, N.Kind.JOB))
-        done = {r.data.tags.get(N.DIGEST) for r in runs if r.info.status == N.RunStatus.FINISHED}
+        done = {r.data.tags.get(N.DIGEST) for r in runs if r.info.status == N.RunStatus.FINISHED} - {None}
         jobs = [r for r in runs if r.info.status == N.RunStatus.FINISHED
                 or (r.info.status in (N.RunStatus.KILLED, N.RunStatus.FAILED)
-                    and r.data.tags.get(N.DIGEST) in done - {None})]
+                    and r.data.tags.get(N.DIGEST) in done)]
         parent_ids = {r.data.tags[N.PARENT] for r in jobs if N.PARENT in r.data.tags}
         parents = [r for r in search(client, experiment.experiment_id, N.tag_is(N.KIND, N.Kind.SWEEP))
                    if r.info.run_id in parent_ids]

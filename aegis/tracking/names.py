@@ -86,6 +86,14 @@ def _literal(value: str) -> str:
 EVAL_PREFIX, CALIB_PREFIX = "eval/", "calib/"
 OBJECTIVE_FR, OBJECTIVE_CRR = "objective/fr", "objective/crr"
 """A trial's objective values (the mean over its seeds)."""
+BF16 = "train/bf16"
+"""What a run logs of its precision: 1.0 in bf16, 0.0 in fp32 (aegis.learner.trainer)."""
+
+
+def precision_taken(metrics) -> str | None:
+    """'bf16' or 'fp32', the precision a run trained in by its latest metrics; None where it
+    logged none (`precision = "auto"` resolves per machine, so its param alone does not say)."""
+    return None if BF16 not in metrics else ("bf16" if metrics[BF16] else "fp32")
 
 
 def metric_key(kind: str, budget: float) -> str:
