@@ -343,12 +343,14 @@ PRESETS: dict[str, dict[str, Any]] = {
     # shapes, a stopping point that dodged a decline in CRR. Kept so that the sweep files of
     # issue 8's record (sweeps/issue8-*-cpu.toml) rebuild the runs the record reports.
     "cpu-5k": dict(_CPU_SHAPES, steps=5_000),
-    # Wiring only: runs in seconds, proves nothing about learning.
-    "smoke": dict(steps=100, critic_batch_size=64, actor_batch_size=64, num_candidates=4,
+    # Wiring only: runs in seconds, proves nothing about learning. It and `toy` pin fp32: at
+    # their tiny widths bf16's casts cost more than its matmuls save, and the checks built on
+    # them must compute the same numbers on every CPU (`auto` would take bf16 on AVX512-BF16).
+    "smoke": dict(precision="fp32", steps=100, critic_batch_size=64, actor_batch_size=64, num_candidates=4,
                   critic_hidden=32, critic_layers=2, actor_hidden=32, actor_blocks=1,
                   time_dim=8, eval_episodes=2, log_every=20, eval_every=50),
     # The toy MDPs: critics only, short horizon so the exact fixed point is learned quickly.
-    "toy": dict(gamma=0.9, steps=6_000, critic_batch_size=256, critic_hidden=64,
+    "toy": dict(precision="fp32", gamma=0.9, steps=6_000, critic_batch_size=256, critic_hidden=64,
                 critic_layers=3, learning_rate=1e-3, train_actor=False,
                 reward_normalization="none", normalize_observations=False, log_every=500,
                 eval_episodes=1),

@@ -108,7 +108,9 @@ def test_a_bad_compile_setting_names_the_field():
 def test_compiled_acting_gives_the_eager_actions_and_keeps_the_checkpoint_keys():
     import numpy as np
 
-    agent = _trainer(compile="on").agent.eval()
+    # fp32 by name: in bf16 the compiled graph rounds at other points than eager does, and a
+    # candidate pick can flip on the difference (seen on an AVX512-BF16 CI machine)
+    agent = _trainer(compile="on", precision="fp32").agent.eval()
     keys = set(agent.state_dict())
     obs = np.random.default_rng(0).normal(size=(6, 5)).astype(np.float32)
     budgets = np.full(6, 2.0, np.float32)

@@ -43,6 +43,7 @@ def test_presets_default_to_auto_and_the_agent_follows_this_machine():
     assert make_config("cpu").precision == "auto" and make_config("paper").precision == "auto"
     spec = AgentSpec(obs_dim=3, act_dim=2, action_low=(-1.0, -1.0), action_high=(1.0, 1.0),
                      budget_cap=100.0, reward_low=0.0, reward_high=1.0)
-    agent = AegisAgent(make_config("smoke"), spec)
+    assert make_config("smoke").precision == "fp32" and make_config("toy").precision == "fp32"
+    agent = AegisAgent(make_config("cpu", critic_ensemble=1), spec)
     assert agent.bf16 == native_bf16(CPU)[0]
     assert agent.precision == ("bf16" if agent.bf16 else "fp32")

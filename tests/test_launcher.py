@@ -651,7 +651,7 @@ def test_a_finished_run_at_another_precision_than_auto_takes_here_is_named(mlflo
 
     sweep_file = tmp_path / "prec.toml"
     sweep_file.write_text('name = "prec"\n[base]\npreset = "smoke"\ntask = "toy-random-mdp"\n'
-                          '[axes]\nseed = [0, 1]\n')
+                          'precision = "auto"\n[axes]\nseed = [0, 1]\n')
     sweep = load_sweep(sweep_file)
     client = client_of(mlflow_uri)
     exp = ensure_experiment(client, "prec")
