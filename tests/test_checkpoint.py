@@ -23,9 +23,9 @@ def _data():
     return OfflineDataset.from_arrays(synthetic_arrays(lengths=(40, 30, 50), obs_dim=5, act_dim=2, seed=0))
 
 
-def _cfg(steps):
+def _cfg(steps, **kw):
     return make_config("smoke", steps=steps, log_every=2, eval_every=0, critic_hidden=8,
-                       actor_hidden=8, time_dim=4, critic_layers=2, actor_blocks=1, seed=3)
+                       actor_hidden=8, time_dim=4, critic_layers=2, actor_blocks=1, seed=3, **kw)
 
 
 def pickled_globals(path: Path) -> set[str]:
@@ -50,7 +50,8 @@ def test_a_checkpoint_written_before_the_learner_moved_resumes(tmp_path):
     shutil.copyfile(OLD, old)  # training on saves to it: keep the fixture as written
     state = load_checkpoint(old)
     assert state["step"] == 4 and state["config"]["seed"] == 3
-    trainer = Trainer.resume(old, _data(), cfg=_cfg(6))
+    # written when the smoke preset left precision at 'auto'
+    trainer = Trainer.resume(old, _data(), cfg=_cfg(6, precision="auto"))
     assert trainer.step == 4
     trainer.run()
     assert trainer.step == 6 and load_checkpoint(old)["step"] == 6
