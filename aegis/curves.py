@@ -8,7 +8,9 @@ and two parts that talk to MLflow: `read_curve_runs` (runs with each metric's fu
 `log_on_parent` (the files as artifacts of the sweep's parent run).
 
 A group is every run whose params are equal once the seed is dropped; a config digest apart from
-the seed. The interval at one step is over the seeds' values there: with 3 or more, scipy's
+the seed. `pool` drops more fields: `eval_every`, say, which sets when a policy is read but not
+how it trains, so a seed evaluated every 2,500 steps and one every 1,250 share a curve, each
+step's mean over the seeds that evaluated there (its n). The interval at one step is over the seeds' values there: with 3 or more, scipy's
 percentile bootstrap of their mean (fixed random_state, so a rerun gives the same numbers); with 2,
 their min and max; with 1, none. A NaN value (CRR with no feasible episode) is left out and n
 counts the values that entered the mean. RUNNING runs count too, flagged, so a sweep can be watched
@@ -126,15 +128,16 @@ def metric_keys(names: Sequence[str], budget: float = DEFAULT_BUDGET) -> dict[st
     return keys
 
 
-def group_runs(runs: Iterable[CurveRun]) -> tuple[list[Group], list[str]]:
-    """(groups, warnings): runs whose params are equal apart from the seed, one run per seed
-    (a FINISHED run over a RUNNING one, then the latest; two FINISHED ones are a warning).
+def group_runs(runs: Iterable[CurveRun], pool: Sequence[str] = ()) -> tuple[list[Group], list[str]]:
+    """(groups, warnings): runs whose params are equal apart from the seed and the `pool`
+    fields, one run per seed (a FINISHED run over a RUNNING one, then the latest; two FINISHED
+    ones are a warning).
     A KILLED or FAILED run is an earlier attempt of its seed's job: the launcher gives a resumed
     job a new run, which logs only the steps after its checkpoint, so the chosen run's curve is
     stitched onto the earlier attempts' (`stitch`). Alone, such runs make no curve."""
     by_seed: dict[tuple, dict[str, list[CurveRun]]] = defaultdict(lambda: defaultdict(list))
     for r in runs:
-        by_seed[_config(r)][r.seed].append(r)
+        by_seed[_config(r, pool)][r.seed].append(r)
     warnings, grouped = [], {}
     for config, seeds in by_seed.items():
         chosen = []
@@ -145,7 +148,8 @@ def group_runs(runs: Iterable[CurveRun]) -> tuple[list[Group], list[str]]:
             pick = max(live, key=lambda r: (r.status == FINISHED, r.start_time))
             done = [r for r in same if r.status == FINISHED]
             if len(done) > 1:
-                warnings.append(f"{len(done)} FINISHED runs of one job ({pick.task}, seed {seed}): "
+                what = "one job" if not pool else f"one config but {', '.join(pool)}"
+                warnings.append(f"{len(done)} FINISHED runs of {what} ({pick.task}, seed {seed}): "
                                 + ", ".join(r.run_id for r in done)
                                 + f"; counted once (latest, {pick.run_id})")
             chosen.append(stitch(pick, [r for r in same if r.status not in (FINISHED, RUNNING)
@@ -172,11 +176,11 @@ def stitch(run: CurveRun, earlier: Sequence[CurveRun]) -> CurveRun:
     return dataclasses.replace(run, history=history)
 
 
-def _config(run: CurveRun) -> tuple[tuple[str, str], ...]:
-    """The run's params minus the seed and the fields outside the digest (how it ran, such as
-    `compile`); a field added after the run was recorded reads as the value the run had, so the
-    run groups with later runs of its config."""
-    keys = (set(run.params) | set(fields_added_later())) - {"seed", *fields_not_in_digest()}
+def _config(run: CurveRun, pool: Sequence[str] = ()) -> tuple[tuple[str, str], ...]:
+    """The run's params minus the seed, the `pool` fields and the fields outside the digest (how
+    it ran, such as `compile`); a field added after the run was recorded reads as the value the
+    run had, so the run groups with later runs of its config."""
+    keys = (set(run.params) | set(fields_added_later())) - {"seed", *pool, *fields_not_in_digest()}
     return tuple(sorted((k, canonical_number(run.param(k))) for k in keys))
 
 
@@ -207,14 +211,16 @@ def seed_interval(values: Sequence[float]) -> tuple[float | None, float | None]:
 
 def build_curves(runs: Iterable[CurveRun], names: Sequence[str] = METRICS,
                  budget: float = DEFAULT_BUDGET, required: bool = False,
-                 title: str = "") -> Curves:
+                 title: str = "", pool: Sequence[str] = ()) -> Curves:
     """Points per group, metric and step. A metric no run logged is left out; with `required`
-    (metrics the user named) that is a DataError."""
+    (metrics the user named) that is a DataError. `pool`: config fields that do not split
+    groups (`group_runs`, `check_pool`)."""
     runs = list(runs)
     if not runs:
         raise DataError("no job runs to draw")
     keys = metric_keys(names, budget)
-    groups, warnings = group_runs(runs)
+    check_pool(pool)
+    groups, warnings = group_runs(runs, pool)
     points: list[Point] = []
     for group in groups:
         for key in keys.values():
@@ -231,6 +237,9 @@ def build_curves(runs: Iterable[CurveRun], names: Sequence[str] = METRICS,
         raise DataError(f"no {_counted(runs)} job run logged {which}{', '.join(absent)}"
                         + _budgets_logged(runs, absent))
     notes = []
+    if pool:
+        notes.append(f"pooled over {', '.join(pool)}: runs that differ only in it and the seed are "
+                     "one group, each step's mean over the seeds logged there (n)")
     if absent:
         notes.append(f"not logged by any run (left out): {', '.join(absent)}")
     running = [r.name for g in groups for r in g.running]
@@ -238,6 +247,19 @@ def build_curves(runs: Iterable[CurveRun], names: Sequence[str] = METRICS,
         notes.append(f"RUNNING, so partial: {', '.join(running)}")
     return Curves(float(budget), present, tuple(groups), tuple(points), tuple(notes),
                   tuple(warnings), title)
+
+
+def check_pool(pool: Sequence[str]) -> None:
+    """Each field to pool over is a config field other than the task and the seed (ConfigError)."""
+    from aegis.config import AegisConfig
+
+    known = [f.name for f in dataclasses.fields(AegisConfig)]
+    for name in pool:
+        if name not in known:
+            raise ConfigError(f"--pool: unknown config field '{name}'")
+        if name in ("task", "seed"):
+            why = "a curve is of one task" if name == "task" else "seeds are pooled always"
+            raise ConfigError(f"--pool: '{name}' cannot be pooled over ({why})")
 
 
 def _by_step(history: Sequence[tuple[int, float]]) -> dict[int, float]:

@@ -334,6 +334,8 @@ def test_finished_only_no_log_and_no_parent(store, tmp_path, monkeypatch, capsys
      "calib/q_f_gap_p90, calib/q_r_gap_mean, calib/q_r_gap_p90"),
     (["--experiment", "grid", "--metric", "eval/crr"],
      "aegis curves: error: no FINISHED or RUNNING job run logged eval/crr/2.0"),
+    (["--experiment", "grid", "--pool", "evalevery"],
+     "aegis curves: error: --pool: unknown config field 'evalevery'"),
 ])
 def test_cli_errors_are_one_line_exit_2(store, tmp_path, monkeypatch, capsys, argv, message):
     uri, _ = store
@@ -347,3 +349,31 @@ def test_step_tick_labels_are_short():
     from aegis.curves import _step_label
 
     assert [_step_label(x) for x in (500, 2500, 12500, 1_000_000, 0)] == ["500", "2.5k", "12.5k", "1M", "0"]
+
+
+def test_pooling_eval_every_joins_seeds_read_at_different_steps_and_averages_what_each_step_has():
+    # Seed 0 evaluated every 10 steps, seeds 1-2 every 5: unpooled they are two groups.
+    runs = [run(0, {CRR: [(30, 0.30), (40, 0.40)]}, steps=40, critic_warmup=20, eval_every=10),
+            run(1, {CRR: [(25, 0.0), (30, 0.10), (35, 0.2), (40, 0.25)]}, steps=40, critic_warmup=20,
+                eval_every=5),
+            run(2, {CRR: [(25, 0.1), (30, 0.20), (35, 0.3), (40, 0.55)]}, steps=40, critic_warmup=20,
+                eval_every=5),
+            run(0, {CRR: [(40, 0.9)]}, alpha=0.9, steps=40, critic_warmup=20, eval_every=10)]
+    assert len(build_curves(runs[:3], ["eval/crr"]).groups) == 2
+    curves = build_curves(runs, ["eval/crr"], pool=("eval_every",))
+    assert [g.label for g in curves.groups] == [f"{HC} a=0.5", f"{HC} a=0.9"]
+    at = cells(curves, f"{HC} a=0.5", CRR)
+    assert at[30][0] == pytest.approx(0.2) and at[30][3] == 3
+    assert at[35] == (pytest.approx(0.25), 0.2, 0.3, 2)  # seed 0 was not read there
+    (row, _) = halfway_rows(curves)
+    assert row[2].startswith("0.20") and row[3].startswith("0.40") and row[4] == "+0.200"
+    assert any(n.startswith("pooled over eval_every") for n in curves.notes)
+
+
+@pytest.mark.parametrize("field, message", [
+    ("eval_evry", "--pool: unknown config field 'eval_evry'"),
+    ("task", "--pool: 'task' cannot be pooled over (a curve is of one task)"),
+    ("seed", "--pool: 'seed' cannot be pooled over (seeds are pooled always)")])
+def test_a_bad_pool_field_is_named(field, message):
+    with pytest.raises(ConfigError, match=re.escape(message)):
+        build_curves([run(0, {CRR: [(1, 0.1)]})], ["eval/crr"], pool=(field,))

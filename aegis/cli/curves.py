@@ -35,6 +35,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                              f"{DEFAULT_BUDGET}); calib/ metrics have none")
     parser.add_argument("--sweep", default="", metavar="NAME",
                         help="only the runs of this sweep (tag aegis.sweep)")
+    parser.add_argument("--pool", action="append", default=[], metavar="FIELD",
+                        help="a config field whose values share a curve (repeatable), such as "
+                             "eval_every: it sets when the policy is read, not how it trains; each "
+                             "step's mean is then over the seeds that logged it")
     parser.add_argument("--finished-only", action="store_true",
                         help="leave out RUNNING runs (by default they count, flagged)")
     parser.add_argument("--out", type=Path, default=None, metavar="DIR",
@@ -46,7 +50,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 def _curves(args: argparse.Namespace) -> int:
     from aegis.atomic import atomic_write
-    from aegis.curves import (ARTIFACT_DIR, METRICS, build_curves, log_on_parent, metric_keys,
+    from aegis.curves import (ARTIFACT_DIR, METRICS, build_curves, check_pool, log_on_parent, metric_keys,
                               plot_curves, read_curve_runs, render_csv, render_md)
     from aegis.errors import ConfigError
 
@@ -54,10 +58,12 @@ def _curves(args: argparse.Namespace) -> int:
         raise ConfigError(f"--budget must be a positive number, got {args.budget}")
     names = list(dict.fromkeys(args.metric)) or list(METRICS)
     keys = metric_keys(names, args.budget)  # an unknown name fails here, before MLflow loads
+    check_pool(args.pool)
     runs = read_curve_runs(args.experiment, keys.values(), args.sweep, args.finished_only)
     title = (f"Experiment {args.experiment}" + (f", sweep {args.sweep}" if args.sweep else "")
              + f", δ0 = {float(args.budget)!r}")
-    curves = build_curves(runs, names, args.budget, required=bool(args.metric), title=title)
+    curves = build_curves(runs, names, args.budget, required=bool(args.metric), title=title,
+                          pool=tuple(dict.fromkeys(args.pool)))
     # An experiment name may hold '/' (MLflow allows it); the default folder is one level.
     out = args.out or Path("curves") / re.sub(r"[^A-Za-z0-9_.=-]", "_", args.experiment)
     csv_path = atomic_write(out / "curves.csv", lambda tmp: tmp.write_text(render_csv(curves)))
