@@ -46,6 +46,7 @@ bench: setup
 	$(BIN)/python benchmarks/train_step.py
 	$(BIN)/python benchmarks/evaluate.py
 	$(BIN)/python benchmarks/sweep.py
+	$(BIN)/python benchmarks/job_time.py
 
 clean:
 	rm -rf $(VENV) .pytest_cache
