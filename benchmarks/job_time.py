@@ -8,11 +8,11 @@ hits every setting alike, and prints medians, the 2-thread speedup and what they
   S job    `sweeps/issue8-critics-long-cpu.toml`: 80k critic steps, 10k full, 8 evaluations
   3S job   `sweeps/issue8-critics-long-3s-cpu.toml` from scratch: 80k, 30k full, 24 evaluations
 
-Each is measured alone. Two jobs side by side share the memory bus and run slower than that:
-on a 2-core AMD EPYC (AVX2) the 1-thread critic rate fell from 23 to 20 steps/s with a second
-job beside it. An evaluation here is 10 HalfCheetah episodes of an untrained agent at the
-preset's shapes, cut at --horizon steps and scaled to 1000; training's evaluations also
-compute the calibration figures, which this leaves out. The data is synthetic (obs 17, act 6).
+Each is measured alone. Two jobs side by side share the memory bus and run slower than that,
+and a real job also computes calibration figures every 2,500 steps: on a 2-core AMD EPYC (AVX2),
+where this projected 1.20 h for the S job at 1 thread, two side by side took 1.52-1.53 h (1.27x).
+An evaluation here is 10 HalfCheetah episodes of an untrained agent at the preset's shapes,
+cut at --horizon steps and scaled to 1000. The data is synthetic (obs 17, act 6).
 The step and the acting are compiled, as the preset's `compile = "on"` has a job do (`--eager`
 for eager), and fp32, as issue 8's record is.
 
@@ -102,7 +102,7 @@ def main() -> None:
         ratio = one / two if kind.endswith(" s") else two / one  # as a speedup either way
         spread = " ".join(f"{x:.2f}" for x in found[(kind, 1)])
         print(f"{kind:22} {one:10.2f} {two:10.2f} {ratio:6.2f}x   {spread}")
-    print("\nprojected hours, each job alone (side by side, add ~15%):")
+    print("\nprojected hours, each job alone (two side by side took 1.27x this on one machine):")
     for name, (critic, full, evals) in JOBS.items():
         hours = {t: (critic / med[("critic-only steps/s", t)] + full / med[("full steps/s", t)]
                      + evals * med[("evaluation s", t)]) / 3600 for t in (1, 2)}
