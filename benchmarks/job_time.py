@@ -34,15 +34,11 @@ from aegis.envs.tasks import get_task, make_env
 from aegis.evaluation import evaluate
 from aegis.learner.trainer import Trainer, make_spec
 
-from train_step import synthetic_dataset
+from train_step import _load, synthetic_dataset
 
 TASK = "OfflineHalfCheetahVelocityGymnasium-v1"
 JOBS = {"S job (90k: 80k critic, 10k full, 8 evaluations)": (80_000, 10_000, 8),
         "3S job (110k: 80k critic, 30k full, 24 evaluations)": (80_000, 30_000, 24)}
-
-
-def _load() -> str:
-    return " ".join(f"{x:.2f}" for x in os.getloadavg())
 
 
 def steps_per_second(trainer: Trainer, full: bool, steps: int) -> float:
