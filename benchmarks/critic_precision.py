@@ -10,7 +10,6 @@ Also the time of those forwards in fp32 and bf16 (median of the batches), with t
 from __future__ import annotations
 
 import argparse
-import os
 import statistics
 import time
 
@@ -23,6 +22,8 @@ from aegis.learner.precision_check import denoising_weight_flips
 from aegis.learner.replay import TransitionTensors
 from aegis.run import load_agent
 
+from machine import load_average
+
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -34,7 +35,7 @@ def main() -> None:
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)
     print(f"{args.batches} batches of {args.rows} rows, {args.threads} thread(s); load average "
-          + " ".join(f"{x:.2f}" for x in os.getloadavg()))
+          + load_average())
     keys = ("mask_flip", "sign_flip", "clip_flip", "weight_moved", "weight_rel_p50", "weight_rel_p99")
     paths = {"fp32": {}, "bf16 mask": {"bf16_mask": True}, "bf16 adv.": {"bf16_advantage": True}}
     print(f"{'checkpoint':50} " + " ".join(f"{k:>14}" for k in keys) + "  ms: "

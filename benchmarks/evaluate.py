@@ -13,7 +13,6 @@ HalfCheetah; episodes are cut at --horizon steps so the run stays short.
 from __future__ import annotations
 
 import argparse
-import os
 import statistics
 import time
 
@@ -26,6 +25,8 @@ from aegis.learner.agent import AegisAgent, AgentSpec
 from aegis.config import make_config
 from aegis.envs.tasks import get_task, make_env
 from aegis.evaluation import evaluate
+
+from machine import load_average
 
 TASK = "OfflineHalfCheetahVelocityGymnasium-v1"
 
@@ -75,17 +76,13 @@ def matmul_flops(rows: int, dtype: torch.dtype, repeats: int) -> float:
     return statistics.median(rates)
 
 
-def _load() -> str:
-    return " ".join(f"{x:.2f}" for x in os.getloadavg())
-
-
 def measure(n: int, args) -> None:
     paths = {"1 episode, fp32": ("fp32", 1, False), "E=10, fp32": ("fp32", 10, False),
              "E=10, bf16": ("bf16", 10, False), "E=10, bf16 compiled": ("bf16", 10, True)}
     peak = {"fp32": matmul_flops(10 * n, torch.float32, args.repeats),
             "bf16": matmul_flops(10 * n, torch.bfloat16, args.repeats)}
     print(f"\nN = {n} candidates, T = 5, HalfCheetah, {args.horizon}-step episodes, median of "
-          f"{args.repeats}; load average {_load()}")
+          f"{args.repeats}; load average {load_average()}")
     print(f"{'path':20} {'env-steps/s':>12} {'vs E=10 fp32':>13} {'vs 1 ep.':>9} {'GFLOP/act':>10} "
           f"{'GFLOP/s':>8} {'matmul GFLOP/s':>15} {'fraction':>9}")
     agents = {name: make_agent(precision, n, compiled) for name, (precision, _, compiled) in paths.items()}
@@ -116,10 +113,10 @@ def main() -> None:
     if args.threads:
         torch.set_num_threads(args.threads)
     torch.manual_seed(0)
-    print(f"torch {torch.__version__}, {torch.get_num_threads()} threads; load average {_load()}")
+    print(f"torch {torch.__version__}, {torch.get_num_threads()} threads; load average {load_average()}")
     for n in args.candidates:
         measure(n, args)
-    print(f"\nload average at the end {_load()}")
+    print(f"\nload average at the end {load_average()}")
 
 
 if __name__ == "__main__":

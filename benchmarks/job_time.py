@@ -34,7 +34,8 @@ from aegis.envs.tasks import get_task, make_env
 from aegis.evaluation import evaluate
 from aegis.learner.trainer import Trainer, make_spec
 
-from train_step import _load, synthetic_dataset
+from machine import load_average
+from train_step import synthetic_dataset
 
 TASK = "OfflineHalfCheetahVelocityGymnasium-v1"
 JOBS = {"S job (90k: 80k critic, 10k full, 8 evaluations)": (80_000, 10_000, 8),
@@ -66,7 +67,7 @@ def main() -> None:
     parser.add_argument("--horizon", type=int, default=100, help="steps per evaluation episode timed")
     parser.add_argument("--eager", action="store_true", help="time the eager step and acting")
     args = parser.parse_args()
-    print(f"torch {torch.__version__}; {os.cpu_count()} CPUs; load average {_load()}")
+    print(f"torch {torch.__version__}; {os.cpu_count()} CPUs; load average {load_average()}")
     data = synthetic_dataset()
     cfg = make_config("cpu", precision="fp32", steps=10**9, log_every=10**9, critic_warmup=0,
                       compile="off" if args.eager else "on")
@@ -103,7 +104,7 @@ def main() -> None:
         hours = {t: (critic / med[("critic-only steps/s", t)] + full / med[("full steps/s", t)]
                      + evals * med[("evaluation s", t)]) / 3600 for t in (1, 2)}
         print(f"  {name}: {hours[1]:.2f} h at 1 thread, {hours[2]:.2f} h at 2 threads")
-    print(f"\nload average at the end {_load()}")
+    print(f"\nload average at the end {load_average()}")
 
 
 if __name__ == "__main__":

@@ -11,13 +11,14 @@ average. Estimates a training's length as steps x (update + one env step).
 from __future__ import annotations
 
 import argparse
-import os
 import statistics
 import time
 
 import torch
 
 from aegis.behavior.sac import SAC, SACConfig
+
+from machine import load_average
 
 
 def _batch(in_dim: int, act_dim: int, n: int) -> tuple[torch.Tensor, ...]:
@@ -55,7 +56,7 @@ def main() -> None:
             times[d].append((time.perf_counter() - start) / args.updates * 1e3)
     print(f"SAC update, batch {cfg.batch_size}, actor {cfg.actor_hidden}, critics "
           f"{cfg.critic_hidden}, {args.threads} thread(s), {args.rounds} rounds of "
-          f"{args.updates}; load average " + " ".join(f"{x:.2f}" for x in os.getloadavg()))
+          f"{args.updates}; load average " + load_average())
     base = statistics.median(times[args.dims[0]])
     for d in args.dims:
         ms = statistics.median(times[d])

@@ -30,6 +30,8 @@ from aegis.config import make_config
 from aegis.data.dataset import OfflineDataset
 from aegis.learner.trainer import Trainer, make_spec
 
+from machine import load_average
+
 OBS, ACT, N = 17, 6, 20_000
 PATHS = {"fp32 eager": ("fp32", False), "bf16 eager": ("bf16", False),
          "fp32 compiled": ("fp32", True), "bf16 compiled": ("bf16", True)}
@@ -150,7 +152,7 @@ def measure(preset: str, threads: int, repeats: int, steps: int, data: OfflineDa
     print(f"\n== {label}: `{preset}` shapes (critic batch {cfg.critic_batch_size}, actor batch "
           f"{cfg.actor_batch_size}, {cfg.critic_ensemble} critic members, T {cfg.diffusion_steps}), "
           f"{threads} thread(s), median of "
-          f"{repeats} x {steps} steps; load average {_load()}")
+          f"{repeats} x {steps} steps; load average {load_average()}")
     trainers, first = {}, {}
     for name, (precision, compiled) in PATHS.items():
         trainers[name], first[name] = make_trainer(preset, precision, compiled, data)
@@ -179,10 +181,6 @@ def measure(preset: str, threads: int, repeats: int, steps: int, data: OfflineDa
     print("  by kernel: " + ", ".join(f"{k} {v:.1f} ms" for k, v in sorted(kinds.items(), key=lambda kv: -kv[1])))
 
 
-def _load() -> str:
-    return " ".join(f"{x:.2f}" for x in os.getloadavg())
-
-
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--threads", type=int, default=2, help="torch threads at paper shapes")
@@ -192,11 +190,11 @@ def main() -> None:
     args = parser.parse_args()
     torch.manual_seed(0)
     data = synthetic_dataset()
-    print(f"torch {torch.__version__}; {os.cpu_count()} CPUs; load average {_load()}")
+    print(f"torch {torch.__version__}; {os.cpu_count()} CPUs; load average {load_average()}")
     measure("paper", args.threads, args.repeats, args.steps, data, "paper")
     if not args.skip_cpu_shapes:
         measure("cpu", 1, args.repeats, args.steps * 2, data, "cpu preset")
-    print(f"\nload average at the end {_load()}")
+    print(f"\nload average at the end {load_average()}")
 
 
 if __name__ == "__main__":
