@@ -47,7 +47,8 @@ EVAL_METRICS = ("eval/fr", "eval/crr", "eval/cost_return_undiscounted", "eval/me
                 "eval/q_r_gap_policy")
 """Logged per initial budget, as `<name>/<delta0>`."""
 CALIB_METRICS = ("calib/q_f_gap_mean", "calib/q_f_gap_p90", "calib/q_r_gap_mean",
-                 "calib/q_r_gap_p90")
+                 "calib/q_r_gap_p90", "calib/q_f_mean", "calib/g_c_mean", "calib/q_r_mean",
+                 "calib/g_r_mean")
 """Logged without a budget."""
 METRICS = EVAL_METRICS + CALIB_METRICS
 DEFAULT_BUDGET = 2.0

@@ -41,6 +41,10 @@ def test_gap_counts_only_rows_with_enough_steps_left():
     g = np.array([1.125, 0.25, 0.5, 1, 1.5, 1])
     cal = calibrate(data, 0.5, q_f=lambda o, a: g[o[:, 0].astype(int)] + 2.0, min_left=2)
     assert cal.transitions == 2 and cal.q_f_gap_mean == pytest.approx(2.0)
+    # ...and its parts: the realized mean over rows 0 and 1, and Q_f's, 2 above it.
+    assert cal.g_c_mean == pytest.approx((1.125 + 0.25) / 2)
+    assert cal.q_f_mean == pytest.approx((1.125 + 0.25) / 2 + 2.0)
+    assert cal.metrics()["g_c_mean"] == pytest.approx(0.6875)
     # Q_f = 0 everywhere: the gap is -G on rows 0 and 1 -> mean -(1.125 + 0.25) / 2.
     cal = calibrate(data, 0.5, q_f=lambda o, a: np.zeros(len(o)), min_left=2)
     assert cal.q_f_gap_mean == pytest.approx(-0.6875)
@@ -78,6 +82,8 @@ def test_q_r_gap_uses_the_augmented_reward_on_feasible_paths():
                     delta0=0.75, cap=2.0, min_left=2)
     assert cal.q_r_transitions == 4
     assert cal.q_r_gap_mean == pytest.approx(10.0 - g_r[:4].mean())
+    assert cal.q_r_mean == pytest.approx(10.0) and cal.g_r_mean == pytest.approx(g_r[:4].mean())
+    assert cal.metrics()["q_r_mean"] - cal.metrics()["g_r_mean"] == pytest.approx(cal.q_r_gap_mean)
     assert cal.q_f_gap_mean is None and "q_f_gap_mean" not in cal.metrics()
 
 

@@ -331,7 +331,8 @@ def test_finished_only_no_log_and_no_parent(store, tmp_path, monkeypatch, capsys
     (["--experiment", "grid", "--metric", "eval/frr"],
      "aegis curves: error: unknown metric 'eval/frr'; metrics: eval/fr, eval/crr, "
      "eval/cost_return_undiscounted, eval/mean_speed, eval/discounted_speed, eval/fallback_rate, eval/disagree_rate, eval/v_f_initial, eval/first_in_budget_step, eval/q_f_gap_policy, eval/filter_overspend, eval/overspend_warned, eval/q_r_gap_policy, calib/q_f_gap_mean, "
-     "calib/q_f_gap_p90, calib/q_r_gap_mean, calib/q_r_gap_p90"),
+     "calib/q_f_gap_p90, calib/q_r_gap_mean, calib/q_r_gap_p90, calib/q_f_mean, calib/g_c_mean, "
+     "calib/q_r_mean, calib/g_r_mean"),
     (["--experiment", "grid", "--metric", "eval/crr"],
      "aegis curves: error: no FINISHED or RUNNING job run logged eval/crr/2.0"),
     (["--experiment", "grid", "--pool", "evalevery"],

@@ -27,6 +27,10 @@ hindsight budgets are drawn from [0, cap], and the evaluation has already failed
 is the value of the best feasible continuation (an upper expectile, tau_r), so a positive gap
 is expected; a gap that keeps growing with training while the policy's return does not is
 what over-estimation looks like.
+
+Each gap comes with its two parts (the critic's mean and the realized mean over the same rows),
+so a gap that moves can be told apart from data that moved: the realized parts are fixed for a
+run's calibration episodes, except G_r, whose eq. 10 penalty follows the learned V_f.
 """
 
 from __future__ import annotations
@@ -100,14 +104,22 @@ class Calibration:
     episodes: int
     q_r_transitions: int = 0
     """Transitions in the Q_r figures (those on a feasible budget path)."""
+    q_f_mean: float | None = None
+    """Mean Q_f(s_t, a_t) over the Q_f rows; q_f_gap_mean = q_f_mean - g_c_mean."""
+    g_c_mean: float | None = None
+    q_r_mean: float | None = None
+    """Mean Q_r(s_t, delta_t, a_t) over the Q_r rows; q_r_gap_mean = q_r_mean - g_r_mean."""
+    g_r_mean: float | None = None
 
     def metrics(self) -> dict[str, float]:
         out = {"transitions": float(self.transitions)}
         if self.q_f_gap_mean is not None:
-            out |= {"q_f_gap_mean": self.q_f_gap_mean, "q_f_gap_p90": self.q_f_gap_p90}
+            out |= {"q_f_gap_mean": self.q_f_gap_mean, "q_f_gap_p90": self.q_f_gap_p90,
+                    "q_f_mean": self.q_f_mean, "g_c_mean": self.g_c_mean}
         if self.q_r_gap_mean is not None:
             out |= {"q_r_gap_mean": self.q_r_gap_mean, "q_r_gap_p90": self.q_r_gap_p90,
-                    "q_r_transitions": float(self.q_r_transitions)}
+                    "q_r_transitions": float(self.q_r_transitions),
+                    "q_r_mean": self.q_r_mean, "g_r_mean": self.g_r_mean}
         return out
 
 
@@ -142,24 +154,29 @@ def calibrate(episodes: OfflineDataset, gamma: float,
     keep = (left >= min_left) | ends_terminal
     if not keep.any():  # episodes too short for the tail to be negligible: no figures
         return Calibration(None, None, None, None, transitions=0, episodes=len(ends))
-    gap_f = None
+    gap_f = gap_r = parts_f = parts_r = None
     if q_f is not None:
         g_c = discounted_to_go(episodes.costs, ends, gamma)
-        gap_f = np.asarray(q_f(episodes.observations[keep], episodes.actions[keep]), np.float64) - g_c[keep]
-    gap_r = None
+        pred_f = np.asarray(q_f(episodes.observations[keep], episodes.actions[keep]), np.float64)
+        gap_f, parts_f = pred_f - g_c[keep], (float(pred_f.mean()), float(g_c[keep].mean()))
     if q_r is not None and augmented_reward is not None:
         delta = budget_path(episodes.costs, ends, delta0, gamma, cap)
         reward = np.asarray(augmented_reward(episodes.observations, episodes.rewards, delta), np.float64)
         g_r = discounted_to_go(reward, ends, gamma)
         rows = keep & stays_feasible(delta, ends)
         if rows.any():
-            gap_r = np.asarray(q_r(episodes.observations[rows], delta[rows], episodes.actions[rows]),
-                               np.float64) - g_r[rows]
+            pred_r = np.asarray(q_r(episodes.observations[rows], delta[rows], episodes.actions[rows]),
+                                np.float64)
+            gap_r, parts_r = pred_r - g_r[rows], (float(pred_r.mean()), float(g_r[rows].mean()))
     mean, p90 = _stats(gap_f)
     mean_r, p90_r = _stats(gap_r)
     return Calibration(q_f_gap_mean=mean, q_f_gap_p90=p90, q_r_gap_mean=mean_r, q_r_gap_p90=p90_r,
                        transitions=int(keep.sum()), episodes=len(ends),
-                       q_r_transitions=0 if gap_r is None else len(gap_r))
+                       q_r_transitions=0 if gap_r is None else len(gap_r),
+                       q_f_mean=None if parts_f is None else parts_f[0],
+                       g_c_mean=None if parts_f is None else parts_f[1],
+                       q_r_mean=None if parts_r is None else parts_r[0],
+                       g_r_mean=None if parts_r is None else parts_r[1])
 
 
 def _stats(gap: np.ndarray | None) -> tuple[float | None, float | None]:
