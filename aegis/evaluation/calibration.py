@@ -154,11 +154,10 @@ def calibrate(episodes: OfflineDataset, gamma: float,
     keep = (left >= min_left) | ends_terminal
     if not keep.any():  # episodes too short for the tail to be negligible: no figures
         return Calibration(None, None, None, None, transitions=0, episodes=len(ends))
-    gap_f = gap_r = parts_f = parts_r = None
+    pred_f = real_f = pred_r = real_r = None
     if q_f is not None:
-        g_c = discounted_to_go(episodes.costs, ends, gamma)
         pred_f = np.asarray(q_f(episodes.observations[keep], episodes.actions[keep]), np.float64)
-        gap_f, parts_f = pred_f - g_c[keep], (float(pred_f.mean()), float(g_c[keep].mean()))
+        real_f = discounted_to_go(episodes.costs, ends, gamma)[keep]
     if q_r is not None and augmented_reward is not None:
         delta = budget_path(episodes.costs, ends, delta0, gamma, cap)
         reward = np.asarray(augmented_reward(episodes.observations, episodes.rewards, delta), np.float64)
@@ -167,19 +166,23 @@ def calibrate(episodes: OfflineDataset, gamma: float,
         if rows.any():
             pred_r = np.asarray(q_r(episodes.observations[rows], delta[rows], episodes.actions[rows]),
                                 np.float64)
-            gap_r, parts_r = pred_r - g_r[rows], (float(pred_r.mean()), float(g_r[rows].mean()))
-    mean, p90 = _stats(gap_f)
-    mean_r, p90_r = _stats(gap_r)
+            real_r = g_r[rows]
+    mean, p90 = _stats(pred_f, real_f)
+    mean_r, p90_r = _stats(pred_r, real_r)
     return Calibration(q_f_gap_mean=mean, q_f_gap_p90=p90, q_r_gap_mean=mean_r, q_r_gap_p90=p90_r,
                        transitions=int(keep.sum()), episodes=len(ends),
-                       q_r_transitions=0 if gap_r is None else len(gap_r),
-                       q_f_mean=None if parts_f is None else parts_f[0],
-                       g_c_mean=None if parts_f is None else parts_f[1],
-                       q_r_mean=None if parts_r is None else parts_r[0],
-                       g_r_mean=None if parts_r is None else parts_r[1])
+                       q_r_transitions=0 if pred_r is None else len(pred_r),
+                       q_f_mean=_mean(pred_f), g_c_mean=_mean(real_f),
+                       q_r_mean=_mean(pred_r), g_r_mean=_mean(real_r))
 
 
-def _stats(gap: np.ndarray | None) -> tuple[float | None, float | None]:
-    if gap is None:
+def _stats(pred: np.ndarray | None, real: np.ndarray | None) -> tuple[float | None, float | None]:
+    """Mean and 90th percentile of the gap pred - real (None, None without rows)."""
+    if pred is None:
         return None, None
+    gap = pred - real
     return float(gap.mean()), float(np.quantile(gap, 0.9))
+
+
+def _mean(values: np.ndarray | None) -> float | None:
+    return None if values is None else float(values.mean())
