@@ -15,6 +15,9 @@ the drawn seeds, hence the draws here. The random generator is seeded, so a tabl
 A seed known only by its mean (no per-episode data) is a sample of one episode, so over such
 seeds this is the plain bootstrap over seeds. Replicates with no defined estimate (every drawn
 seed without a feasible episode, for CRR) are left out of the quantiles.
+
+`difference_interval` draws two cells this way, independently of each other, and takes the
+interval of their difference: two runs, or two checkpoints of one run, share no episodes.
 """
 
 from __future__ import annotations
@@ -135,4 +138,25 @@ def interval(samples: Sequence[Sample], settings: Bootstrap = Bootstrap()) -> In
     sizes = [len(s.values) for s in samples]
     chunks = [min(CHUNK, settings.resamples - start) for start in range(0, settings.resamples, CHUNK)]
     replicates = [replicate_estimates(samples, draw(sizes, n, rng)) for n in chunks]
+    return percentile_interval(np.concatenate(replicates), settings.confidence)
+
+
+def difference_interval(before: Sequence[Sample], after: Sequence[Sample],
+                        settings: Bootstrap = Bootstrap()) -> Interval | None:
+    """The bootstrap interval of seed_mean(after) - seed_mean(before), each side drawn as in
+    `interval` and independently of the other. None when neither side has anything to resample
+    or either side has no seed."""
+    def fixed(samples):
+        return len(samples) == 1 and len(samples[0].values) == 1
+    if not before or not after or (fixed(before) and fixed(after)):
+        return None
+    rng = np.random.default_rng(settings.seed)
+    sizes_before = [len(s.values) for s in before]
+    sizes_after = [len(s.values) for s in after]
+    replicates = []
+    for start in range(0, settings.resamples, CHUNK):
+        n = min(CHUNK, settings.resamples - start)
+        low = replicate_estimates(before, draw(sizes_before, n, rng))
+        high = replicate_estimates(after, draw(sizes_after, n, rng))
+        replicates.append(high - low)
     return percentile_interval(np.concatenate(replicates), settings.confidence)

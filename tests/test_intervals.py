@@ -8,8 +8,8 @@ import math
 import numpy as np
 import pytest
 
-from aegis.intervals import (Bootstrap, Draws, Interval, Sample, interval, percentile_interval,
-                             replicate_estimates, seed_mean)
+from aegis.intervals import (Bootstrap, Draws, Interval, Sample, difference_interval, interval,
+                             percentile_interval, replicate_estimates, seed_mean)
 
 # Seed A: 2 episodes, seed B: 3. Replicate 0 draws A twice, replicate 1 draws B then A, replicate
 # 2 draws A twice again. `episodes[s][b, j]` are the episodes seed s gives in slot j of replicate
@@ -86,3 +86,28 @@ def test_bad_settings_and_samples_are_errors():
         Bootstrap(confidence=1.0)
     with pytest.raises(ValueError, match="non-empty 1-d values and weights"):
         Sample.of([], [])
+
+
+def test_difference_interval_matches_the_exact_distribution_of_tiny_cases():
+    # BEFORE: FR episodes (1, 0), a replicate's FR 0, 1/2, 1 with chances 1/4, 1/2, 1/4; AFTER:
+    # (1, 1), always 1. The change is 1, 1/2, 0 with those chances: 95% [0, 1], 40% [1/2, 1/2].
+    before, after = [Sample.of([1, 0])], [Sample.of([1, 1])]
+    assert difference_interval(before, after) == Interval(0.0, 1.0)
+    assert difference_interval(before, after, Bootstrap(confidence=0.4)) == Interval(0.5, 0.5)
+    # Swapped, the change and its interval change sign.
+    assert difference_interval(after, before, Bootstrap(confidence=0.4)) == Interval(-0.5, -0.5)
+
+
+def test_difference_interval_of_constant_sides_is_their_difference():
+    # CRR: only feasible episodes count, so the 0.9 under weight 0 never enters.
+    before = [Sample.of([0.2, 0.2, 0.9], [1, 1, 0])]
+    after = [Sample.of([0.3, 0.3])]
+    got = difference_interval(before, after)
+    assert (got.low, got.high) == pytest.approx((0.1, 0.1))
+    assert difference_interval([Sample.of([0.2])], [Sample.of([0.3])]) is None
+    assert difference_interval([], after) is None
+    # Two independent sides: wider than either side's own interval.
+    a = [Sample.of(np.linspace(0, 1, 20))]
+    one, both = interval(a), difference_interval(a, a)
+    assert both.high - both.low > one.high - one.low
+    assert both.low < 0 < both.high

@@ -14,7 +14,7 @@ import sys
 from aegis.errors import AegisError, NonFiniteLossError
 
 # Module names under aegis.cli, in the order `aegis --help` lists them.
-COMMANDS: tuple[str, ...] = ("train", "evaluate", "data", "oracle", "sweep", "study", "table",
+COMMANDS: tuple[str, ...] = ("train", "evaluate", "compare", "data", "oracle", "sweep", "study", "table",
                              "curves", "report", "runs", "ui")
 
 
