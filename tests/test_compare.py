@@ -33,7 +33,8 @@ def _rows(out: str) -> dict[str, list[str]]:
     return rows
 
 
-def test_compare_reports_changes_and_verdicts(tmp_path, capsys):
+def test_compare_reports_changes_and_verdicts(tmp_path, capsys, monkeypatch):
+    monkeypatch.setenv("COLUMNS", "240")  # a narrower console would cut the cells to an ellipsis
     # Budget 2: BEFORE CRR 0.2 over its feasible episodes (the infeasible 0.9 does not count),
     # FR 2/3; AFTER CRR 0.3, FR 1. Budget 4: 0.5 both sides. Budget 8 is in BEFORE only.
     before = _write(tmp_path / "a" / "eval.csv",

@@ -1,5 +1,5 @@
 """The layers import only downward: cli -> sweep / study (and the readers: tables, report,
-curves) -> jobs / tracking -> run -> learner / oracle / data / envs / evaluation / behavior ->
+curves, comparison) -> jobs / tracking -> run -> learner / oracle / data / envs / evaluation / behavior ->
 the shared helpers. Read from the source (every import, at any depth in a module), so a lazy
 import inside a function counts too."""
 
@@ -16,7 +16,7 @@ AEGIS = Path(__file__).resolve().parent.parent / "aegis"
 
 LAYERS = {
     "cli": 5, "__main__": 5,
-    "sweep": 4, "study": 4, "tables": 4, "report": 4, "curves": 4,
+    "sweep": 4, "study": 4, "tables": 4, "report": 4, "curves": 4, "comparison": 4,
     "jobs": 3, "tracking": 3,
     "run": 2,
     "learner": 1, "oracle": 1, "data": 1, "envs": 1, "evaluation": 1, "behavior": 1,
