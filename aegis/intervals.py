@@ -132,12 +132,12 @@ def seed_mean(samples: Sequence[Sample]) -> float:
 def interval(samples: Sequence[Sample], settings: Bootstrap = Bootstrap()) -> Interval | None:
     """The bootstrap interval of `seed_mean(samples)` (module docstring). None when there is
     nothing to resample: no seed, or one seed with a single value."""
-    if not samples or (len(samples) == 1 and len(samples[0].values) == 1):
+    if not samples or _single_value(samples):
         return None
     rng = np.random.default_rng(settings.seed)
     sizes = [len(s.values) for s in samples]
-    chunks = [min(CHUNK, settings.resamples - start) for start in range(0, settings.resamples, CHUNK)]
-    replicates = [replicate_estimates(samples, draw(sizes, n, rng)) for n in chunks]
+    replicates = [replicate_estimates(samples, draw(sizes, n, rng))
+                  for n in _chunk_sizes(settings.resamples)]
     return percentile_interval(np.concatenate(replicates), settings.confidence)
 
 
@@ -146,17 +146,24 @@ def difference_interval(before: Sequence[Sample], after: Sequence[Sample],
     """The bootstrap interval of seed_mean(after) - seed_mean(before), each side drawn as in
     `interval` and independently of the other. None when neither side has anything to resample
     or either side has no seed."""
-    def fixed(samples):
-        return len(samples) == 1 and len(samples[0].values) == 1
-    if not before or not after or (fixed(before) and fixed(after)):
+    if not before or not after or (_single_value(before) and _single_value(after)):
         return None
     rng = np.random.default_rng(settings.seed)
     sizes_before = [len(s.values) for s in before]
     sizes_after = [len(s.values) for s in after]
     replicates = []
-    for start in range(0, settings.resamples, CHUNK):
-        n = min(CHUNK, settings.resamples - start)
+    for n in _chunk_sizes(settings.resamples):
         low = replicate_estimates(before, draw(sizes_before, n, rng))
         high = replicate_estimates(after, draw(sizes_after, n, rng))
         replicates.append(high - low)
     return percentile_interval(np.concatenate(replicates), settings.confidence)
+
+
+def _single_value(samples: Sequence[Sample]) -> bool:
+    """One seed with one value: every replicate is that value, so there is nothing to resample."""
+    return len(samples) == 1 and len(samples[0].values) == 1
+
+
+def _chunk_sizes(resamples: int) -> list[int]:
+    """`resamples` split into draws of at most CHUNK replicates."""
+    return [min(CHUNK, resamples - start) for start in range(0, resamples, CHUNK)]
