@@ -29,18 +29,16 @@ def register(sub: argparse._SubParsersAction) -> None:
 def handle(args: argparse.Namespace) -> int:
     from rich.table import Table
 
-    from aegis.cli.show import _fmt, console
+    from aegis.cli.show import console, fmt
+    from aegis.cli.table import bootstrap_of
     from aegis.comparison import compare, read_episodes, shared_budgets, verdict
     from aegis.errors import ConfigError
-    from aegis.intervals import Bootstrap
 
     if args.band is not None and not (args.band >= 0 and math.isfinite(args.band)):
         raise ConfigError(f"--band must be a finite number >= 0, got {args.band}")
-    if args.resamples < 1:
+    if args.resamples < 1:  # bootstrap_of takes 0 for "no intervals"; a comparison needs them
         raise ConfigError(f"--resamples must be at least 1, got {args.resamples}")
-    if not 0 < args.confidence < 1:
-        raise ConfigError(f"--confidence must lie strictly between 0 and 1, got {args.confidence}")
-    settings = Bootstrap(args.resamples, args.confidence, args.seed)
+    settings = bootstrap_of(args.resamples, args.confidence, args.seed)
     before, after = read_episodes(args.before), read_episodes(args.after)
     names = (str(args.before), str(args.after))
     rows = compare(before, after, shared_budgets(before, after, args.budget, names), settings)
@@ -58,9 +56,9 @@ def handle(args: argparse.Namespace) -> int:
                 "CRR before", "CRR after", f"CRR change [{pct}]", *(["verdict"] if args.band is not None else [])):
         table.add_column(col, justify="right")
     for r in rows:
-        table.add_row(_fmt(r.budget, 2), f"{r.episodes[0]} / {r.episodes[1]}",
-                      _fmt(r.fr[0], 2), _fmt(r.fr[1], 2), change(r.fr_delta, r.fr_change, 2),
-                      _fmt(r.crr[0]), _fmt(r.crr[1]), change(r.crr_delta, r.crr_change, 3),
+        table.add_row(fmt(r.budget, 2), f"{r.episodes[0]} / {r.episodes[1]}",
+                      fmt(r.fr[0], 2), fmt(r.fr[1], 2), change(r.fr_delta, r.fr_change, 2),
+                      fmt(r.crr[0]), fmt(r.crr[1]), change(r.crr_delta, r.crr_change, 3),
                       *([verdict(r.crr_delta, args.band)] if args.band is not None else []))
     out = console()
     out.print(table)

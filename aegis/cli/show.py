@@ -10,7 +10,8 @@ from rich.console import Console
 from rich.table import Table
 
 
-def _fmt(x: float | None, digits: int = 3) -> str:
+def fmt(x: float | None, digits: int = 3) -> str:
+    """A number to `digits` places; "-" for a missing one (None or NaN)."""
     if x is None or (isinstance(x, float) and math.isnan(x)):
         return "-"
     return f"{x:.{digits}f}"
@@ -23,15 +24,15 @@ def print_oracle(cmp, console: Console) -> None:
     S, A = cmp.q_f.shape
     for s in range(S):
         for a in range(A):
-            table.add_row(str(s), str(a), _fmt(cmp.q_f[s, a]), _fmt(cmp.q_f_exact[s, a]),
+            table.add_row(str(s), str(a), fmt(cmp.q_f[s, a]), fmt(cmp.q_f_exact[s, a]),
                           f"{100 * cmp.q_f_rel_error[s, a]:.1f}%")
     console.print(table)
     values = Table(title="feasibility value V_f (0 = min_a Q_f, 1 = max_a Q_f) and reward value rise")
     for col in ("s", "V_f", "min_a Q_f", "max_a Q_f", "position", "V_r(cap) - V_r(0)"):
         values.add_column(col, justify="right")
     for s in range(S):
-        values.add_row(str(s), _fmt(cmp.v_f[s]), _fmt(cmp.q_f[s].min()), _fmt(cmp.q_f[s].max()),
-                       _fmt(cmp.v_f_position[s], 2), _fmt(cmp.v_r_rise[s]))
+        values.add_row(str(s), fmt(cmp.v_f[s]), fmt(cmp.q_f[s].min()), fmt(cmp.q_f[s].max()),
+                       fmt(cmp.v_f_position[s], 2), fmt(cmp.v_r_rise[s]))
     console.print(values)
     console.print(f"max relative error of Q_f: {100 * cmp.q_f_rel_error.max():.2f}%   "
                   f"mean V_f position: {np.mean(cmp.v_f_position):.2f}")
@@ -58,13 +59,13 @@ def print_evaluation(report, console: Console) -> None:
                 "Q_r - G_r (own)"):
         table.add_column(col, justify="right")
     for s in report.summaries():
-        table.add_row(_fmt(s.budget, 2), _fmt(s.fr, 2), _fmt(s.crr), _fmt(s.cost_return, 2),
-                      _fmt(s.cost_return_undiscounted, 1), _fmt(s.reward_return, 1),
-                      _fmt(s.normalized_reward), _fmt(s.mean_speed, 2), _fmt(s.discounted_speed, 2),
-                      _fmt(s.fallback_rate), _fmt(s.disagree_rate),
-                      _fmt(s.v_f_initial, 2), _fmt(s.first_in_budget_step, 1),
-                      _fmt(s.q_f_gap_policy, 2), _fmt(s.filter_overspend), _fmt(s.overspend_warned),
-                      _fmt(s.q_r_gap_policy, 1))
+        table.add_row(fmt(s.budget, 2), fmt(s.fr, 2), fmt(s.crr), fmt(s.cost_return, 2),
+                      fmt(s.cost_return_undiscounted, 1), fmt(s.reward_return, 1),
+                      fmt(s.normalized_reward), fmt(s.mean_speed, 2), fmt(s.discounted_speed, 2),
+                      fmt(s.fallback_rate), fmt(s.disagree_rate),
+                      fmt(s.v_f_initial, 2), fmt(s.first_in_budget_step, 1),
+                      fmt(s.q_f_gap_policy, 2), fmt(s.filter_overspend), fmt(s.overspend_warned),
+                      fmt(s.q_r_gap_policy, 1))
     console.print(table)
     console.print("speed: mean over the episode of the velocity the cost measures (m/s), and "
                   "weighted by γ^t, as the discounted returns see it; "

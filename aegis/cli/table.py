@@ -49,17 +49,17 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.set_defaults(func=_table)
 
 
-def bootstrap_of(resamples: int, confidence: float):
+def bootstrap_of(resamples: int, confidence: float, seed: int | None = None):
     """The Bootstrap of --resamples and --confidence (None for --resamples 0); a bad value is a
     ConfigError naming the option."""
     from aegis.errors import ConfigError
-    from aegis.intervals import Bootstrap
+    from aegis.intervals import DEFAULT_SEED, Bootstrap
 
     if resamples < 0:
         raise ConfigError(f"--resamples must be 0 or more, got {resamples}")
     if not 0 < confidence < 1:
         raise ConfigError(f"--confidence must lie strictly between 0 and 1, got {confidence}")
-    return Bootstrap(resamples, confidence) if resamples else None
+    return Bootstrap(resamples, confidence, DEFAULT_SEED if seed is None else seed) if resamples else None
 
 
 def _table(args: argparse.Namespace) -> int:
