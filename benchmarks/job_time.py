@@ -5,8 +5,9 @@ actor) and evaluations. This measures each on this machine, in one run, at 1 thr
 runs two jobs side by side) and at 2 threads (one job alone), interleaved so that machine noise
 hits every setting alike, and prints medians, the 2-thread speedup and what they make of a job:
 
-  S job    `sweeps/issue8-critics-long-cpu.toml`: 80k critic steps, 10k full, 8 evaluations
-  3S job   `sweeps/issue8-critics-long-3s-cpu.toml` from scratch: 80k, 30k full, 24 evaluations
+  S job    the preset's own: its critic warmup, then S full steps, evaluated every 1,250 (as
+           `sweeps/issue8-critics-long-cpu.toml` does)
+  3S job   `sweeps/issue8-critics-long-3s-cpu.toml` from scratch: the warmup, then 3S full steps
 
 Each is measured alone. Two jobs side by side share the memory bus and run slower than that,
 and a real job also computes calibration figures every 2,500 steps: on a 2-core AMD EPYC (AVX2),
@@ -29,7 +30,7 @@ import time
 import gymnasium as gym
 import torch
 
-from aegis.config import make_config
+from aegis.config import PRESETS, make_config
 from aegis.envs.tasks import get_task, make_env
 from aegis.evaluation import evaluate
 from aegis.learner.trainer import Trainer, make_spec
@@ -38,8 +39,16 @@ from machine import load_average
 from train_step import synthetic_dataset
 
 TASK = "OfflineHalfCheetahVelocityGymnasium-v1"
-JOBS = {"S job (90k: 80k critic, 10k full, 8 evaluations)": (80_000, 10_000, 8),
-        "3S job (110k: 80k critic, 30k full, 24 evaluations)": (80_000, 30_000, 24)}
+EVAL_EVERY = 1_250  # the acceptance sweep's, issue 8
+
+
+def jobs(preset: str = "cpu") -> dict[str, tuple[int, int, int]]:
+    """(critic-only steps, full steps, evaluations) of the preset's S job and its 3S check."""
+    warmup = PRESETS[preset]["critic_warmup"]
+    s = PRESETS[preset]["steps"] - warmup
+    return {f"{name} job ({(warmup + k * s) // 1000}k: {warmup // 1000}k critic, {k * s // 1000}k full, "
+            f"{k * s // EVAL_EVERY} evaluations)": (warmup, k * s, k * s // EVAL_EVERY)
+            for name, k in (("S", 1), ("3S", 3))}
 
 
 def steps_per_second(trainer: Trainer, full: bool, steps: int) -> float:
@@ -100,7 +109,7 @@ def main() -> None:
         spread = " ".join(f"{x:.2f}" for x in found[(kind, 1)])
         print(f"{kind:22} {one:10.2f} {two:10.2f} {ratio:6.2f}x   {spread}")
     print("\nprojected hours, each job alone (two side by side took 1.27x this on one machine):")
-    for name, (critic, full, evals) in JOBS.items():
+    for name, (critic, full, evals) in jobs().items():
         hours = {t: (critic / med[("critic-only steps/s", t)] + full / med[("full steps/s", t)]
                      + evals * med[("evaluation s", t)]) / 3600 for t in (1, 2)}
         print(f"  {name}: {hours[1]:.2f} h at 1 thread, {hours[2]:.2f} h at 2 threads")
