@@ -34,7 +34,11 @@ def test_the_three_tables_are_48_jobs_sharing_the_alpha_09_n8_ones():
     for c in every.values():
         assert c.task in TASKS and c.seed in (0, 1, 2)
         assert (c.steps, c.critic_warmup, c.candidate_pick) == (cpu.steps, cpu.critic_warmup, "weighted")
-        assert (c.eval_every, c.eval_episodes) == (5000, 10)  # S/2 and S, 10 episodes
+        # the policy is read at the actor's S/2 and S alone (before the warmup ends: calibration only)
+        policy_reads = {k * c.eval_every for k in range(1, c.steps // c.eval_every)
+                        if k * c.eval_every > c.critic_warmup} | {c.steps}
+        s = c.steps - c.critic_warmup
+        assert policy_reads == {c.critic_warmup + s // 2, c.steps} and c.eval_episodes == 10
 
 
 def test_each_table_varies_what_the_paper_varies():
