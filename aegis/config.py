@@ -321,6 +321,9 @@ _CPU_SHAPES = dict(actor_batch_size=512, critic_batch_size=256, num_candidates=3
 _ISSUE8_CHOICES = dict(tau_f=0.99, critic_ensemble=5, reward_normalization="dsrl",
                        v_r_infeasible="drop", candidate_pick="weighted", compile="on")
 
+# The long warmup (docs/curves/issue8.md, section 17): the critics alone for 80k steps first.
+_LONG_WARMUP = dict(_CPU_SHAPES, **_ISSUE8_CHOICES, critic_warmup=80_000)
+
 PRESETS: dict[str, dict[str, Any]] = {
     # Exactly Table 2 (../shared/reference/hyperparameters.csv).
     "paper": {},
@@ -336,11 +339,11 @@ PRESETS: dict[str, dict[str, Any]] = {
     # 10k and, on HopperVel alpha = 0.9 whose 10-episode curve never settles, 20k (sections
     # 24-27). The paper's 1e6 steps, too, train the actor mostly on critics past their
     # convergence. About 1.6-2 h a job on one AVX2 core, ~55 minutes of it the critics' 80k steps.
-    "cpu": dict(_CPU_SHAPES, **_ISSUE8_CHOICES, steps=100_000, critic_warmup=80_000),
+    "cpu": dict(_LONG_WARMUP, steps=100_000),
     # The `cpu` preset of the fourteenth to twenty-fourth sessions: the same warmup, then S = 10k.
     # Its 3S checks rose past the plateau band on three cells (sections 24-27). Kept so that
     # tasks-cpu and the S = 10k record (make demo's figures before S moved) rebuild.
-    "cpu-90k": dict(_CPU_SHAPES, **_ISSUE8_CHOICES, steps=90_000, critic_warmup=80_000),
+    "cpu-90k": dict(_LONG_WARMUP, steps=90_000),
     # The `cpu` preset of the ninth to thirteenth sessions: the critics alone for 20k steps, then
     # S = 10k of everything. Its CRR falls past S on HalfCheetahVel (docs/curves/issue8.md,
     # section 14). Kept so that curves-cpu, curves-cpu-long and issue8-freeze rebuild the record.
