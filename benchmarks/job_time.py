@@ -5,8 +5,8 @@ actor) and evaluations. This measures each on this machine, in one run, at 1 thr
 runs two jobs side by side) and at 2 threads (one job alone), interleaved so that machine noise
 hits every setting alike, and prints medians, the 2-thread speedup and what they make of a job:
 
-  S job    the preset's own: its critic warmup, then S full steps, evaluated every 1,250 (as
-           `sweeps/issue8-critics-long-cpu.toml` does)
+  S job    the preset's own: its critic warmup, then S full steps, evaluated as often as
+           `sweeps/issue8-critics-long-cpu.toml` does (its `eval_every`, read from the file)
   3S job   `sweeps/issue8-critics-long-3s-cpu.toml` from scratch: the warmup, then 3S full steps
 
 Each is measured alone. Two jobs side by side share the memory bus and run slower than that,
@@ -26,6 +26,8 @@ import argparse
 import os
 import statistics
 import time
+import tomllib
+from pathlib import Path
 
 import gymnasium as gym
 import torch
@@ -39,15 +41,23 @@ from machine import load_average
 from train_step import synthetic_dataset
 
 TASK = "OfflineHalfCheetahVelocityGymnasium-v1"
-EVAL_EVERY = 1_250  # the acceptance sweep's, issue 8
+ACCEPTANCE_SWEEP = Path(__file__).resolve().parents[1] / "sweeps" / "issue8-critics-long-cpu.toml"
 
 
-def jobs(preset: str = "cpu") -> dict[str, tuple[int, int, int]]:
-    """(critic-only steps, full steps, evaluations) of the preset's S job and its 3S check."""
+def acceptance_eval_every() -> int:
+    """The evaluation interval of issue 8's acceptance sweep, read from its file."""
+    with ACCEPTANCE_SWEEP.open("rb") as f:
+        return tomllib.load(f)["base"]["eval_every"]
+
+
+def jobs(preset: str = "cpu", eval_every: int | None = None) -> dict[str, tuple[int, int, int]]:
+    """(critic-only steps, full steps, evaluations) of the preset's S job and its 3S check,
+    evaluated every `eval_every` steps (the acceptance sweep's where None)."""
+    every = eval_every or acceptance_eval_every()
     warmup = PRESETS[preset]["critic_warmup"]
     s = PRESETS[preset]["steps"] - warmup
     return {f"{name} job ({(warmup + k * s) // 1000}k: {warmup // 1000}k critic, {k * s // 1000}k full, "
-            f"{k * s // EVAL_EVERY} evaluations)": (warmup, k * s, k * s // EVAL_EVERY)
+            f"{k * s // every} evaluations)": (warmup, k * s, k * s // every)
             for name, k in (("S", 1), ("3S", 3))}
 
 
