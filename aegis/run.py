@@ -122,6 +122,12 @@ class JobResult:
     """The final OracleComparison (toy tasks)."""
 
 
+def policy_reads(cfg: AegisConfig) -> list[int]:
+    """The steps at which a run of `cfg` reads its policy (FR, CRR): its evaluations after the
+    critic warmup; the ones before it measure the critics alone."""
+    return [s for s in PeriodicHook.schedule(cfg.eval_every, cfg.steps) if s > cfg.critic_warmup]
+
+
 class _Evaluation:
     """Evaluates the agent the way the task allows; keeps the last report for artifacts."""
 

@@ -6,6 +6,7 @@ from __future__ import annotations
 from pathlib import Path
 
 from aegis.config import make_config
+from aegis.run import policy_reads
 from aegis.sweep.sweepfile import load_sweep
 
 SWEEPS = Path(__file__).resolve().parent.parent / "sweeps"
@@ -35,10 +36,8 @@ def test_the_three_tables_are_48_jobs_sharing_the_alpha_09_n8_ones():
         assert c.task in TASKS and c.seed in (0, 1, 2)
         assert (c.steps, c.critic_warmup, c.candidate_pick) == (cpu.steps, cpu.critic_warmup, "weighted")
         # the policy is read at the actor's S/2 and S alone (before the warmup ends: calibration only)
-        policy_reads = {k * c.eval_every for k in range(1, c.steps // c.eval_every)
-                        if k * c.eval_every > c.critic_warmup} | {c.steps}
         s = c.steps - c.critic_warmup
-        assert policy_reads == {c.critic_warmup + s // 2, c.steps} and c.eval_episodes == 10
+        assert policy_reads(c) == [c.critic_warmup + s // 2, c.steps] and c.eval_episodes == 10
 
 
 def test_each_table_varies_what_the_paper_varies():

@@ -9,7 +9,7 @@ import torch
 from aegis.config import make_config
 from aegis.data.dataset import OfflineDataset
 from aegis.errors import ConfigError, NonFiniteLossError
-from aegis.learner.hooks import Hook
+from aegis.learner.hooks import Hook, PeriodicHook
 from aegis.learner.trainer import Trainer, make_spec
 from conftest import synthetic_arrays
 
@@ -99,6 +99,25 @@ def test_hooks_see_start_metrics_and_end():
     assert {"loss/q_f", "loss/v_f", "loss/q_r", "loss/v_r", "loss/actor", "actor/ess_frac"} <= set(rec.rows[0][1])
     assert 0 < rec.rows[-2][1]["actor/ess_frac"] <= 1
     assert result.step == 12 and result.metrics["loss/actor"] == rec.rows[-2][1]["loss/actor"]
+
+
+@pytest.mark.parametrize("every, steps, expected", [(4, 12, [4, 8, 12]), (5, 12, [5, 10, 12]),
+                                                    (0, 7, [7]), (20, 12, [12])])
+def test_a_periodic_hook_calls_at_its_schedule_and_once_at_the_end(every, steps, expected):
+    data = _data()
+    cfg = _cfg(steps=steps)
+    called = []
+    hook = PeriodicHook(every, lambda trainer: called.append(trainer.step))
+    Trainer(cfg, data, make_spec(cfg, data, -1.0, 1.0), [hook]).run()
+    assert called == expected == PeriodicHook.schedule(every, steps)
+
+
+def test_the_policy_is_read_after_the_critic_warmup_alone():
+    from aegis.run import policy_reads
+
+    # evaluations at 1.25k, ..., 10k; the policy exists from step 6k on
+    assert policy_reads(_cfg(steps=10_000, critic_warmup=6_000, eval_every=1_250)) == \
+        [6_250, 7_500, 8_750, 10_000]
 
 
 def test_print_hook_writes_a_line_per_log_step_and_none_for_the_wall_time_alone():

@@ -68,6 +68,11 @@ class PeriodicHook(Hook):
         self.every, self.fn = every, fn
         self._last = -1
 
+    @staticmethod
+    def schedule(every: int, steps: int) -> list[int]:
+        """The steps at which a run of `steps` steps calls `fn`, from scratch."""
+        return [k * every for k in range(1, (steps - 1) // every + 1)] + [steps] if every else [steps]
+
     def after_step(self, trainer: Trainer, step: int) -> None:
         if self.every and step % self.every == 0 and step < trainer.cfg.steps:
             self._call(trainer, step)
