@@ -35,7 +35,7 @@ from aegis.errors import ConfigError, DataError
 from aegis.tables.build import GAP, JobRun, canonical_number, number_or_text
 from aegis.tables.read import job_run, quoted, search_job_runs
 from aegis.tables.render import markdown_table, number_text
-from aegis.tracking.names import Kind, metric_key, tag_is
+from aegis.tracking.names import CONTINUED_FROM, DIGEST, Kind, metric_key, tag_is
 from aegis.tracking.runs import search as search_all_runs
 from aegis.tracking.store import read_store, require_experiment
 from aegis.tracking.runs import FAILED, FINISHED, KILLED, KIND, PARENT, RUNNING, SWEEP
@@ -135,10 +135,15 @@ def group_runs(runs: Iterable[CurveRun], pool: Sequence[str] = ()) -> tuple[list
     ones are a warning).
     A KILLED or FAILED run is an earlier attempt of its seed's job: the launcher gives a resumed
     job a new run, which logs only the steps after its checkpoint, so the chosen run's curve is
-    stitched onto the earlier attempts' (`stitch`). Alone, such runs make no curve."""
+    stitched onto the earlier attempts' (`stitch`). Alone, such runs make no curve. A job that
+    trained on from a shorter config's checkpoint has that run's curve up to there before its own
+    (`source_curve`)."""
+    runs = list(runs)
     by_seed: dict[tuple, dict[str, list[CurveRun]]] = defaultdict(lambda: defaultdict(list))
+    by_digest: dict[str, list[CurveRun]] = defaultdict(list)
     for r in runs:
         by_seed[_config(r, pool)][r.seed].append(r)
+        by_digest[r.tags.get(DIGEST, "")].append(r)
     warnings, grouped = [], {}
     for config, seeds in by_seed.items():
         chosen = []
@@ -153,8 +158,10 @@ def group_runs(runs: Iterable[CurveRun], pool: Sequence[str] = ()) -> tuple[list
                 warnings.append(f"{len(done)} FINISHED runs of {what} ({pick.task}, seed {seed}): "
                                 + ", ".join(r.run_id for r in done)
                                 + f"; counted once (latest, {pick.run_id})")
-            chosen.append(stitch(pick, [r for r in same if r.status not in (FINISHED, RUNNING)
-                                        and r.start_time < pick.start_time]))
+            earlier = [r for r in same if r.status not in (FINISHED, RUNNING)
+                       and r.start_time < pick.start_time]
+            source = source_curve([pick, *earlier], by_digest)
+            chosen.append(stitch(pick, earlier + ([source] if source else [])))
         if chosen:
             grouped[config] = sorted(chosen, key=lambda r: number_or_text(r.seed))
     varying = _varying(list(grouped))
@@ -175,6 +182,23 @@ def stitch(run: CurveRun, earlier: Sequence[CurveRun]) -> CurveRun:
     keys = dict.fromkeys(k for r in attempts for k in r.history)
     history = {k: tuple(point for r in attempts for point in r.history.get(k, ())) for k in keys}
     return dataclasses.replace(run, history=history)
+
+
+def source_curve(attempts: Sequence[CurveRun], by_digest: Mapping[str, Sequence[CurveRun]],
+                 depth: int = 0) -> CurveRun | None:
+    """The curve of the run a job's `attempts` trained on from (CONTINUED_FROM, `<digest>@<step>`),
+    stitched over that run's own attempts and sources, up to the step it left off; None where the
+    job trained from scratch or its source is not in `by_digest`. Its start time is the source's
+    first, so that `stitch` puts it before the job's own attempts."""
+    tag = next((r.tags[CONTINUED_FROM] for r in attempts if r.tags.get(CONTINUED_FROM)), None)
+    digest, _, step = (tag or "").rpartition("@")
+    source = sorted(by_digest.get(digest, ()), key=lambda r: r.start_time) if digest else []
+    if not source or not step.isdigit() or depth > len(by_digest):
+        return None
+    before = source_curve(source, by_digest, depth + 1)
+    curve = stitch(source[-1], source[:-1] + ([before] if before else []))
+    history = {k: tuple(p for p in points if p[0] <= int(step)) for k, points in curve.history.items()}
+    return dataclasses.replace(curve, history=history, start_time=source[0].start_time)
 
 
 def _config(run: CurveRun, pool: Sequence[str] = ()) -> tuple[tuple[str, str], ...]:

@@ -206,6 +206,29 @@ def test_a_resumed_job_s_curve_is_stitched_onto_its_killed_attempts():
         build_curves(runs[:2], ["eval/crr"])
 
 
+def test_a_job_trained_on_from_a_shorter_config_has_that_run_s_curve_up_to_where_it_left_off():
+    # a: 20 steps, killed after 10 and resumed; b (30 steps) trained on from a's step 20; c (40
+    # steps) from b's step 30, killed after 35 and resumed. a's and b's later points are not c's.
+    def tagged(r, digest, source=None):
+        tags = {**r.tags, "aegis.config_digest": digest}
+        return dataclasses.replace(r, tags={**tags, **({"aegis.continued_from": source} if source else {})})
+
+    runs = [tagged(run(0, {CRR: [(5, 0.05), (10, 0.1)]}, steps=20, status="KILLED", start=1), "a"),
+            tagged(run(0, {CRR: [(10, 0.11), (15, 0.15), (20, 0.2)]}, steps=20, start=2), "a"),
+            tagged(run(0, {CRR: [(25, 0.25), (30, 0.3)]}, steps=30, start=3), "b", "a@20"),
+            tagged(run(0, {CRR: [(35, 0.35)]}, steps=40, status="KILLED", start=4), "c", "b@30"),
+            tagged(run(0, {CRR: [(35, 0.36), (40, 0.4)]}, steps=40, start=5), "c"),
+            # seed 1 names a source that is not in the store: its own points alone
+            tagged(run(1, {CRR: [(35, 0.5), (40, 0.6)]}, steps=40, start=6), "d", "gone@30")]
+    groups, _ = group_runs(runs)
+    curve = {g.params: {r.seed: dict(r.history[CRR]) for r in g.runs} for g in groups}
+    [c] = [v for k, v in curve.items() if ("steps", "40") in k]
+    assert c == {"0": {5: 0.05, 10: 0.11, 15: 0.15, 20: 0.2, 25: 0.25, 30: 0.3, 35: 0.36, 40: 0.4},
+                 "1": {35: 0.5, 40: 0.6}}
+    [b] = [v for k, v in curve.items() if ("steps", "30") in k]
+    assert b == {"0": {5: 0.05, 10: 0.11, 15: 0.15, 20: 0.2, 25: 0.25, 30: 0.3}}
+
+
 def test_missing_metrics_are_absent_and_nan_is_left_out_of_n():
     old = run(0, {FR: [(10, 1.0)], CRR: [(10, math.nan)]})  # an older run: no calib metrics
     new = run(1, {FR: [(10, 0.5)], CRR: [(10, 0.4)], GAP: [(10, 0.3), (10, 0.2)]})

@@ -38,6 +38,8 @@ class Kind(enum.StrEnum):
 KIND = "aegis.kind"
 SWEEP, SWEEP_FILE, JOB_KEY = "aegis.sweep", "aegis.sweep_file", "aegis.job_key"
 DIGEST = "aegis.config_digest"
+CONTINUED_FROM = "aegis.continued_from"
+"""On a job run that trained on from a shorter config's checkpoint: `<its digest>@<step>`."""
 TASK, METHOD, ATTEMPT, ERROR = "aegis.task", "aegis.method", "aegis.attempt", "aegis.error"
 GIT_COMMIT, GIT_DIRTY, HOST = "aegis.git_commit", "aegis.git_dirty", "aegis.host"
 LAUNCHER_HOST, LAUNCHER_PID, LAUNCHER_STARTED = ("aegis.launcher_host", "aegis.launcher_pid",
