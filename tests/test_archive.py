@@ -236,6 +236,42 @@ def test_a_resumed_job_s_killed_attempt_travels_with_it_and_its_curve_is_whole(t
     assert curve == {25: 0.1, 50: 0.25, 75: 0.3, 100: 0.4}
 
 
+def test_the_runs_a_job_trained_on_from_travel_with_it_and_its_curve_is_whole(tmp_path):
+    # c (100 steps) trained on from b's step 50, and b from a's step 25; a was killed, b too,
+    # and only c FINISHED. d was killed and nothing trained on from it.
+    from mlflow.entities import Metric
+
+    from aegis.curves import group_runs, read_curve_runs
+    from aegis.tracking.store import open_store
+
+    source = f"sqlite:///{tmp_path / 'a.db'}"
+    client = _client(source)
+    eid = client.create_experiment("long", artifact_location=(tmp_path / "art").as_uri())
+    crr = "eval/crr/2.0"
+    for start, digest, steps, status, came_from, points in [
+            (1, "a", 30, "KILLED", None, [(25, 0.1)]),
+            (2, "b", 60, "KILLED", "a@25", [(50, 0.2), (55, 9.0)]),
+            (3, "c", 100, "FINISHED", "b@50", [(75, 0.3), (100, 0.4)]),
+            (4, "d", 40, "KILLED", None, [(25, 0.9)])]:
+        tags = {"aegis.kind": "job", "aegis.config_digest": digest,
+                **({"aegis.continued_from": came_from} if came_from else {})}
+        rid = client.create_run(eid, run_name="HalfCheetahVel-a0.5-n8-s0", start_time=start, tags=tags).info.run_id
+        client.log_batch(rid, metrics=[Metric(crr, v, start, step) for step, v in points])
+        for k, v in {"task": "OfflineHalfCheetahVelocityGymnasium-v1", "alpha": "0.5", "seed": "0",
+                     "steps": str(steps)}.items():
+            client.log_param(rid, k, v)
+        client.set_terminated(rid, status)
+    folder = tmp_path / "archive"
+    out = A.export_runs(client, ["long"], folder, source)
+    names = sorted(json.loads((folder / "long" / d.rsplit("/", 1)[1] / "run.json").read_text())["tags"]["aegis.config_digest"]
+                   for d in out.done)
+    assert names == ["a", "b", "c"]
+    target = f"sqlite:///{tmp_path / 'b.db'}"
+    A.import_runs(open_store(target), folder)
+    [group], _ = group_runs(read_curve_runs("long", [crr], uri=target, finished_only=True))
+    assert dict(group.runs[0].history[crr]) == {25: 0.1, 50: 0.2, 75: 0.3, 100: 0.4}
+
+
 def test_exporting_an_imported_store_adds_only_its_new_runs(carried, tmp_path):
     # The session's workflow: import the committed folder, run more, export into that folder.
     from aegis.tracking.store import open_store

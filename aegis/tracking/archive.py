@@ -51,19 +51,36 @@ class Outcome:
 
 # ---- export -------------------------------------------------------------------------------------
 
+def _configs_to_keep(runs) -> set[str]:
+    """The digests of the configs with a FINISHED job run, and of those such a config trained on
+    from (its runs' CONTINUED_FROM, `<digest>@<step>`, followed back): the start of a trained-on
+    job's curve lies in its source's runs (`aegis.curves.source_curve`), FINISHED or not."""
+    keep = {r.data.tags.get(N.DIGEST) for r in runs if r.info.status == N.RunStatus.FINISHED} - {None}
+    sources = {}
+    for r in runs:
+        if r.data.tags.get(N.CONTINUED_FROM) and r.data.tags.get(N.DIGEST):
+            sources.setdefault(r.data.tags[N.DIGEST], set()).add(r.data.tags[N.CONTINUED_FROM].rpartition("@")[0])
+    frontier = set(keep)
+    while frontier:
+        frontier = set().union(*(sources.get(d, set()) for d in frontier)) - keep
+        keep |= frontier
+    return keep
+
+
 def export_runs(client, experiments: Sequence[str], folder: Path, uri: str,
                 max_artifact_bytes: int = MAX_ARTIFACT_BYTES,
                 on_run: Callable[[str], None] = lambda name: None) -> Outcome:
     """Export every FINISHED job run of `experiments`, the KILLED and FAILED earlier attempts
     of its config (a resumed job's run logs only the steps after its checkpoint, so its curve's
-    start is in those: `aegis.curves.stitch`), and the parent runs of their sweeps. A run
+    start is in those: `aegis.curves.stitch`) and of the configs it trained on from
+    (`_configs_to_keep`), and the parent runs of their sweeps. A run
     already in `folder` is left as it is (runs are exported once they have ended, and an ended
     run does not change)."""
     outcome = Outcome()
     for name in dict.fromkeys(experiments):
         experiment = require_experiment(client, name, uri)
         runs = search(client, experiment.experiment_id, N.tag_is(N.KIND, N.Kind.JOB))
-        done = {r.data.tags.get(N.DIGEST) for r in runs if r.info.status == N.RunStatus.FINISHED} - {None}
+        done = _configs_to_keep(runs)
         jobs = [r for r in runs if r.info.status == N.RunStatus.FINISHED
                 or (r.info.status in (N.RunStatus.KILLED, N.RunStatus.FAILED)
                     and r.data.tags.get(N.DIGEST) in done)]
