@@ -32,7 +32,6 @@ from aegis.errors import ConfigError, DataError
 from aegis.learner.hooks import Hook, NullTracker, PeriodicHook, Tracker, TrackingHook
 from aegis.oracle.toy import FiniteMDP, is_toy, make_toy, sample_dataset
 from aegis.learner.trainer import Trainer, make_spec
-from aegis.tracking.names import CONTINUED_FROM
 
 TOY_TRANSITIONS = 50_000
 
@@ -211,10 +210,10 @@ def run_job(cfg: AegisConfig, out_dir: str | Path, tracker: Tracker | None = Non
         print(f"aegis: training on from {start} (the same config, fewer steps) to step {cfg.steps}",
               file=sys.stderr, flush=True)
         atomic_write(out / "continued_from.txt", lambda tmp: tmp.write_text(f"{start}\n"))
-        set_tags = getattr(tracker, "set_tags", None)  # so curves can join the shorter run's steps
-        if set_tags is not None:
+        log_source = getattr(tracker, "log_source", None)  # optional, as log_dataset
+        if log_source is not None:  # the store then knows where this run's first steps are
             source = config_from_dict(json.loads((start.parent / "config.json").read_text()))
-            set_tags({CONTINUED_FROM: f"{source.digest()}@{found[1]}"})
+            log_source(source.digest(), found[1])
         trainer = Trainer.resume(start, data.dataset, all_hooks, device, progress, cfg=cfg)
         trainer.checkpoint_path = ckpt
     else:

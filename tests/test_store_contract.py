@@ -95,9 +95,10 @@ DATASET = {"name": "d", "digest": "0123456789abcdef", "source_type": "local",
 
 def _report(tracker, artifact: Path) -> None:
     """One job's reporting, as run_job makes it: params (a tuple, a bool and None among them),
-    metrics at two steps with a NaN, the dataset, an artifact."""
+    metrics at two steps with a NaN, the dataset, an artifact, and the run it trained on from."""
     tracker.log_params({"alpha": 0.9, "eval_budgets": (1.0, 2.0), "train_actor": True,
                         "cost_limit": None, "task": "T"})
+    tracker.log_source("fedcba9876543210", 7500)
     tracker.log_metrics({"loss/q_f": 0.5, "eval/crr/2.0": float("nan")}, 10)
     tracker.log_metrics({"loss/q_f": 0.25}, 20)
     tracker.log_dataset(DATASET)
@@ -114,6 +115,7 @@ def _logged(client, run_id: str) -> dict[str, Any]:
             "dataset": (d.dataset.name, d.dataset.digest, d.dataset.source_type,
                         json.loads(d.dataset.source), json.loads(d.dataset.profile)),
             "context": {t.key: t.value for t in d.tags},
+            "source": run.data.tags.get("aegis.continued_from"),
             "artifacts": sorted((a.path, a.file_size) for a in client.list_artifacts(run_id))}
 
 
@@ -148,6 +150,7 @@ def test_every_tracking_path_lands_the_same_run(tracking, tmp_path):
     assert logged["dataset"] == ("d", "0123456789abcdef", "local", {"uri": "/data/d.hdf5"},
                                  {"stats": {"transitions": 300}, "task": "T"})
     assert logged["context"] == {"mlflow.data.context": "training"}
+    assert logged["source"] == "fedcba9876543210@7500"
     assert logged["artifacts"] == [("metrics.json", artifact.stat().st_size)]
     got = client.download_artifacts(relayed, "metrics.json", str(tmp_path / "down"))
     assert Path(got).read_bytes() == artifact.read_bytes()

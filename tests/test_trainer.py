@@ -180,11 +180,11 @@ def test_a_longer_run_trains_on_from_the_shorter_one_without_touching_it(tmp_pat
         Trainer.resume(tmp_path / "long.pt", data, cfg=dataclasses.replace(cfg, steps=30))
 
 
-class TagRecorder:
-    """A tracker that keeps the tags it is given and drops the rest."""
+class SourceRecorder:
+    """A tracker that keeps the sources it is told of and drops the rest."""
 
     def __init__(self):
-        self.tags = {}
+        self.sources = []
 
     def log_params(self, params): ...
 
@@ -192,8 +192,8 @@ class TagRecorder:
 
     def log_artifact(self, path, artifact_path=None): ...
 
-    def set_tags(self, tags):
-        self.tags.update(tags)
+    def log_source(self, digest, step):
+        self.sources.append((digest, step))
 
 
 def test_run_job_finds_the_shorter_sibling_run(tmp_path):
@@ -210,13 +210,13 @@ def test_run_job_finds_the_shorter_sibling_run(tmp_path):
     (job / "d" / "config.json").write_text((job / "a" / "config.json").read_text().replace('"steps": 20', '"steps": 30'))
     (job / "d" / "checkpoint.pt").write_bytes(b"damaged")
     assert shorter_run(job / "c", cfg) == (job / "a" / "checkpoint.pt", 20)  # the damaged one is passed over
-    tagged = TagRecorder()
-    result = run_job(cfg, job / "c", tracker=tagged, progress=False)
+    told = SourceRecorder()
+    result = run_job(cfg, job / "c", tracker=told, progress=False)
     assert result.steps == 40 and (job / "c" / "continued_from.txt").read_text().strip() == str(job / "a" / "checkpoint.pt")
     # the store learns where the curve's first 20 steps are: the shorter config's run, to step 20
-    assert tagged.tags == {"aegis.continued_from": f"{dataclasses.replace(cfg, steps=20).digest()}@20"}
-    run_job(cfg, job / "c", tracker=(again := TagRecorder()), progress=False)  # its own checkpoint
-    assert again.tags == {}
+    assert told.sources == [(dataclasses.replace(cfg, steps=20).digest(), 20)]
+    run_job(cfg, job / "c", tracker=(again := SourceRecorder()), progress=False)  # its own checkpoint
+    assert again.sources == []
     assert torch.load(job / "a" / "checkpoint.pt", weights_only=True)["step"] == 20
 
 

@@ -41,6 +41,9 @@ class EventWriter:
         """The data the job learned from (`aegis.run.dataset_input`), for its run's inputs."""
         self._write({"kind": "dataset", "dataset": {k: _jsonable(v) for k, v in dataset.items()}})
 
+    def log_source(self, digest: str, step: int) -> None:
+        self._write({"kind": "source", "digest": str(digest), "step": int(step)})
+
     def write_event(self, kind: str, **fields: Any) -> None:
         """An event of another kind, for the parent (`fields` must be JSON values)."""
         self._write({"kind": kind, **fields})
@@ -109,6 +112,8 @@ def replay(event: dict[str, Any], tracker) -> tuple[str, str | None] | None:
         tracker.log_params(event["params"])
     elif kind == "dataset":
         tracker.log_dataset(event["dataset"])
+    elif kind == "source":
+        tracker.log_source(event["digest"], event["step"])
     elif kind == "artifact":
         return event["path"], event.get("artifact_path")
     return None

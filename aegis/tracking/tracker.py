@@ -68,6 +68,13 @@ class MlflowTracker:
         source, summary), with the context 'training'."""
         self._call(lambda: self.client.log_inputs(self.run_id, datasets=[dataset_entity(dataset)]))
 
+    def log_source(self, digest: str, step: int) -> None:
+        """Record that the run trains on from step `step` of a run of config `digest` (the
+        CONTINUED_FROM tag), where the start of its curve lies (`aegis.curves.source_curve`)."""
+        from aegis.tracking.names import CONTINUED_FROM
+
+        self.set_tags({CONTINUED_FROM: f"{digest}@{int(step)}"})
+
     def set_tags(self, tags: dict[str, str]) -> None:
         from mlflow.entities import RunTag
 
