@@ -35,7 +35,7 @@ from aegis.errors import ConfigError, DataError
 from aegis.tables.build import GAP, JobRun, canonical_number, number_or_text
 from aegis.tables.read import job_run, quoted, search_job_runs
 from aegis.tables.render import markdown_table, number_text
-from aegis.tracking.names import CONTINUED_FROM, DIGEST, Kind, metric_key, tag_is
+from aegis.tracking.names import CONTINUED_FROM, DIGEST, Kind, metric_key, source_of, tag_is
 from aegis.tracking.runs import search as search_all_runs
 from aegis.tracking.store import read_store, require_experiment
 from aegis.tracking.runs import FAILED, FINISHED, KILLED, KIND, PARENT, RUNNING, SWEEP
@@ -190,14 +190,16 @@ def source_curve(attempts: Sequence[CurveRun], by_digest: Mapping[str, Sequence[
     stitched over that run's own attempts and sources, up to the step it left off; None where the
     job trained from scratch or its source is not in `by_digest`. Its start time is the source's
     first, so that `stitch` puts it before the job's own attempts."""
-    tag = next((r.tags[CONTINUED_FROM] for r in attempts if r.tags.get(CONTINUED_FROM)), None)
-    digest, _, step = (tag or "").rpartition("@")
-    source = sorted(by_digest.get(digest, ()), key=lambda r: r.start_time) if digest else []
-    if not source or not step.isdigit() or depth > len(by_digest):
+    found = next(filter(None, (source_of(r.tags.get(CONTINUED_FROM)) for r in attempts)), None)
+    if found is None or depth > len(by_digest):
+        return None
+    digest, step = found
+    source = sorted(by_digest.get(digest, ()), key=lambda r: r.start_time)
+    if not source:
         return None
     before = source_curve(source, by_digest, depth + 1)
     curve = stitch(source[-1], source[:-1] + ([before] if before else []))
-    history = {k: tuple(p for p in points if p[0] <= int(step)) for k, points in curve.history.items()}
+    history = {k: tuple(p for p in points if p[0] <= step) for k, points in curve.history.items()}
     return dataclasses.replace(curve, history=history, start_time=source[0].start_time)
 
 

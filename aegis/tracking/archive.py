@@ -56,10 +56,11 @@ def _configs_to_keep(runs) -> set[str]:
     from (its runs' CONTINUED_FROM, `<digest>@<step>`, followed back): the start of a trained-on
     job's curve lies in its source's runs (`aegis.curves.source_curve`), FINISHED or not."""
     keep = {r.data.tags.get(N.DIGEST) for r in runs if r.info.status == N.RunStatus.FINISHED} - {None}
-    sources = {}
+    sources: dict[str, set[str]] = {}
     for r in runs:
-        if r.data.tags.get(N.CONTINUED_FROM) and r.data.tags.get(N.DIGEST):
-            sources.setdefault(r.data.tags[N.DIGEST], set()).add(r.data.tags[N.CONTINUED_FROM].rpartition("@")[0])
+        found = N.source_of(r.data.tags.get(N.CONTINUED_FROM))
+        if found and r.data.tags.get(N.DIGEST):
+            sources.setdefault(r.data.tags[N.DIGEST], set()).add(found[0])
     frontier = set(keep)
     while frontier:
         frontier = set().union(*(sources.get(d, set()) for d in frontier)) - keep

@@ -64,6 +64,17 @@ DATASET_CONTEXT = "training"
 STATUS_ATTR = "attributes.status"
 
 
+def continued_from(digest: str, step: int) -> str:
+    """The CONTINUED_FROM value of a run that trained on from step `step` of config `digest`."""
+    return f"{digest}@{int(step)}"
+
+
+def source_of(value: str | None) -> tuple[str, int] | None:
+    """(digest, step) of a CONTINUED_FROM value; None where there is none or it is malformed."""
+    digest, _, step = (value or "").rpartition("@")
+    return (digest, int(step)) if digest and step.isdigit() else None
+
+
 def tag_is(key: str, value: str) -> str:
     """The search filter `tags."key" = 'value'`; a value holding a single quote goes in double
     quotes instead. MLflow's filter grammar has no escapes (`'it\\'s'` matches nothing), so a value

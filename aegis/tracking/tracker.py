@@ -71,9 +71,9 @@ class MlflowTracker:
     def log_source(self, digest: str, step: int) -> None:
         """Record that the run trains on from step `step` of a run of config `digest` (the
         CONTINUED_FROM tag), where the start of its curve lies (`aegis.curves.source_curve`)."""
-        from aegis.tracking.names import CONTINUED_FROM
+        from aegis.tracking.names import CONTINUED_FROM, continued_from
 
-        self.set_tags({CONTINUED_FROM: f"{digest}@{int(step)}"})
+        self.set_tags({CONTINUED_FROM: continued_from(digest, step)})
 
     def set_tags(self, tags: dict[str, str]) -> None:
         from mlflow.entities import RunTag
