@@ -26,7 +26,6 @@ import argparse
 import os
 import statistics
 import time
-import tomllib
 from pathlib import Path
 
 import gymnasium as gym
@@ -36,6 +35,7 @@ from aegis.config import PRESETS, make_config
 from aegis.envs.tasks import get_task, make_env
 from aegis.evaluation import evaluate
 from aegis.learner.trainer import Trainer, make_spec
+from aegis.sweep.sweepfile import load_sweep
 
 from machine import load_average
 from train_step import synthetic_dataset
@@ -45,9 +45,8 @@ ACCEPTANCE_SWEEP = Path(__file__).resolve().parents[1] / "sweeps" / "issue8-crit
 
 
 def acceptance_eval_every() -> int:
-    """The evaluation interval of issue 8's acceptance sweep, read from its file."""
-    with ACCEPTANCE_SWEEP.open("rb") as f:
-        return tomllib.load(f)["base"]["eval_every"]
+    """The evaluation interval of issue 8's acceptance sweep, as its jobs have it."""
+    return load_sweep(ACCEPTANCE_SWEEP).jobs[0].config.eval_every
 
 
 def jobs(preset: str = "cpu", eval_every: int | None = None) -> dict[str, tuple[int, int, int]]:
