@@ -491,6 +491,23 @@ def test_local_backend_shares_gpus_round_robin_and_limits_threads(tmp_path):
     assert "gpu=[] omp=\n" in (tmp_path / "c" / "job.log").read_text() and "gpu" not in status.detail
 
 
+@pytest.mark.skipif(not Path("/proc/self/autogroup").exists(), reason="no autogroup scheduler here")
+@pytest.mark.parametrize("nice,expected", [(7, "nice 7"), (0, "nice 0")])
+def test_local_backend_gives_each_workers_session_the_launchers_niceness(tmp_path, nice, expected):
+    # A worker runs in its own session: under autogroup its nice value alone would not rank it
+    # against other sessions. The wait covers the moment between the worker's exec and the write.
+    python = fake_worker(tmp_path, f'for i in $(seq 50); do grep -q "{expected}$" /proc/self/autogroup '
+                                   '&& break; sleep 0.1; done; cat /proc/self/autogroup')
+    item = WorkItem("j", tmp_path / "j", "t")
+    run_items(LocalBackend(python=python, nice=nice), [item])
+    line = item.log_path.read_text().strip().splitlines()[-1]
+    assert line.endswith(expected) and line != Path("/proc/self/autogroup").read_text().strip()
+
+
+def test_the_launchers_niceness_is_the_backends_default():
+    assert LocalBackend().nice == os.getpriority(os.PRIO_PROCESS, 0)
+
+
 @pytest.mark.parametrize("body,error,code", [
     ("exit 0", "exited without writing its result", 0),
     ("echo 'ValueError: bad thing' >&2; exit 1", "exited with code 1: ValueError: bad thing", 1),

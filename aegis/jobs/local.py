@@ -6,6 +6,10 @@ with GPUs, one CUDA device: the least busy of `gpus`, round-robin among equals.
 
 The workers die with the launcher through PR_SET_PDEATHSIG, which fires when the *thread* that
 started them ends: submit from the launcher's main thread.
+
+Where the kernel shares the CPU between sessions first (Linux's autogroup), a nice value ranks a
+process only within its session, so a worker's new session gets the launcher's niceness
+(`share_niceness`): `nice aegis sweep` then yields to other work as it says.
 """
 
 from __future__ import annotations
@@ -38,8 +42,10 @@ class LocalHandle:
 
 class LocalBackend:
     def __init__(self, gpus: tuple[int, ...] = (), grace_seconds: float = 3.0,
-                 python: str = sys.executable):
+                 python: str = sys.executable, nice: int | None = None):
         self.gpus, self.grace, self.python = tuple(gpus), grace_seconds, python
+        self.nice = os.getpriority(os.PRIO_PROCESS, 0) if nice is None else nice
+        """The workers' sessions' niceness: the launcher's own unless given."""
         self._running: list[LocalHandle] = []
         self._next_gpu = 0
 
@@ -64,6 +70,7 @@ class LocalBackend:
                 [self.python, "-m", item.module, str(item.spec_path)],
                 stdin=subprocess.DEVNULL, stdout=log, stderr=subprocess.STDOUT, env=env,
                 start_new_session=True)
+        share_niceness(process.pid, self.nice)
         handle = LocalHandle(item, process, gpu, offset)
         self._running.append(handle)
         return handle
@@ -128,6 +135,20 @@ class LocalBackend:
         gpu = min(order, key=lambda g: busy[g])  # min keeps the first of equals: round-robin
         self._next_gpu = (self.gpus.index(gpu) + 1) % len(self.gpus)
         return gpu
+
+
+def share_niceness(pid: int, nice: int) -> bool:
+    """Set the autogroup niceness of process `pid`'s session to `nice` (module docstring); True
+    where it was set. Only a positive value is written: 0 is every session's default, and a
+    negative one needs privileges. Without autogroup (no /proc/PID/autogroup: another kernel, or
+    the process already gone) there is nothing to set."""
+    if nice <= 0:
+        return False
+    try:
+        Path(f"/proc/{pid}/autogroup").write_text(f"{nice}\n")
+    except OSError:
+        return False
+    return True
 
 
 def _signal_group(process: subprocess.Popen, sig: int) -> None:
