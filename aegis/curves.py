@@ -15,7 +15,8 @@ percentile bootstrap of their mean (fixed random_state, so a rerun gives the sam
 their min and max; with 1, none. A NaN value (CRR with no feasible episode) is left out and n
 counts the values that entered the mean. RUNNING runs count too, flagged, so a sweep can be watched
 while it runs. A job resumed after its launcher stopped has a new run per attempt; its curve joins
-the attempts (`stitch`).
+the attempts (`stitch`). A seed that a config lacks and a longer config of it has (a 3S check run
+only past S) counts at S from that run cut there (`stand_ins`), noted.
 """
 
 from __future__ import annotations
@@ -66,6 +67,9 @@ class CurveRun(JobRun):
     history: Mapping[str, Sequence[tuple[int, float]]] = field(default_factory=dict)
     """Metric key -> (step, value) in the order logged; a step logged twice (a resumed job
     re-evaluating its last step) keeps its later value."""
+    read_from: str = ""
+    """Set where this run is a longer config's run standing in for its seed up to this config's
+    `steps` (`stand_ins`): that config's `steps`. Empty for a config's own run."""
 
 
 @dataclass(frozen=True)
@@ -164,12 +168,50 @@ def group_runs(runs: Iterable[CurveRun], pool: Sequence[str] = ()) -> tuple[list
             chosen.append(stitch(pick, earlier + ([source] if source else [])))
         if chosen:
             grouped[config] = sorted(chosen, key=lambda r: number_or_text(r.seed))
+    for config, extra in stand_ins(grouped).items():
+        grouped[config] = sorted(grouped[config] + extra, key=lambda r: number_or_text(r.seed))
     varying = _varying(list(grouped))
     groups = [Group(_label(rs[0].task, dict(config), varying), rs[0].task, config, tuple(rs))
               for config, rs in grouped.items()]
     groups.sort(key=lambda g: (g.task, [number_or_text(dict(g.params).get(k, ""))
                                         for k in varying]))
     return groups, warnings
+
+
+def stand_ins(grouped: Mapping[tuple, Sequence[CurveRun]]) -> dict[tuple, list[CurveRun]]:
+    """Per config, the seeds it lacks that a longer config (the same but a larger `steps`) has:
+    that run cut at this config's `steps`, from the shortest such config. Nothing in a training
+    step depends on the total (`aegis.learner.trainer.continues`), so up to S a longer run is the
+    shorter run of its seed, and a 3S check's seed counts in the means at S. A cut run with no
+    point up to S is left out; one that has not reached S yet is RUNNING, so partial."""
+    by_rest: dict[tuple, list[tuple[int, tuple]]] = defaultdict(list)
+    for config in grouped:
+        params = dict(config)
+        try:
+            steps = int(float(params.pop("steps")))
+        except (KeyError, ValueError):
+            continue
+        by_rest[tuple(sorted(params.items()))].append((steps, config))
+    extra: dict[tuple, list[CurveRun]] = defaultdict(list)
+    for same in by_rest.values():
+        same.sort()
+        for i, (steps, config) in enumerate(same):
+            seeds = {r.seed for r in grouped[config]}
+            for longer_steps, longer in same[i + 1:]:
+                for r in grouped[longer]:
+                    if r.seed in seeds or r.read_from:
+                        continue
+                    history = {k: tuple(p for p in points if p[0] <= steps)
+                               for k, points in r.history.items()}
+                    history = {k: points for k, points in history.items() if points}
+                    if not history:
+                        continue
+                    reached = max(p[0] for points in history.values() for p in points) >= steps
+                    extra[config].append(dataclasses.replace(
+                        r, history=history, read_from=str(longer_steps),
+                        status=FINISHED if reached else RUNNING))
+                    seeds.add(r.seed)
+    return dict(extra)
 
 
 def stitch(run: CurveRun, earlier: Sequence[CurveRun]) -> CurveRun:
@@ -269,6 +311,11 @@ def build_curves(runs: Iterable[CurveRun], names: Sequence[str] = METRICS,
                      "one group, each step's mean over the seeds logged there (n)")
     if absent:
         notes.append(f"not logged by any run (left out): {', '.join(absent)}")
+    for g in groups:
+        for r in g.runs:
+            if r.read_from:
+                notes.append(f"seed {r.seed} of {g.label}: its run of steps = {r.read_from} up to "
+                             f"step {dict(g.params)['steps']}, the same training there")
     running = [r.name for g in groups for r in g.running]
     if running:
         notes.append(f"RUNNING, so partial: {', '.join(running)}")
@@ -356,8 +403,10 @@ def halfway_rows(curves: Curves) -> list[list[str]]:
 
 
 def job_hours(group: Group) -> str:
-    """The median wall hours of the group's FINISHED runs (`JobRun.hours`), with their count."""
-    hours = [h for r in group.runs if r.status == FINISHED and (h := r.hours) is not None]
+    """The median wall hours of the group's own FINISHED runs (`JobRun.hours`; a stand-in's
+    hours are its longer run's), with their count."""
+    hours = [h for r in group.runs if r.status == FINISHED and not r.read_from
+             and (h := r.hours) is not None]
     return f"{statistics.median(hours):.2f} ({len(hours)})" if hours else GAP
 
 

@@ -100,6 +100,45 @@ def test_plateau_table_reads_a_longer_run_at_the_shorter_groups_end_and_at_its_o
     assert "CRR at its end" not in render_md(build_curves(short, ["eval/crr"]))
 
 
+def test_a_longer_run_stands_in_for_its_seed_up_to_a_shorter_configs_steps():
+    hour = 3_600_000
+    # Seeds 0 and 1 ran to S (steps 40); seed 2 only as a 3S check (steps 80), which is the same
+    # training up to step 40, so it counts at S: three seeds there, its own group unchanged.
+    short = [dataclasses.replace(run(0, {CRR: [(30, 0.2), (40, 0.30)]}, steps=40, critic_warmup=20),
+                                 end_time=hour),
+             dataclasses.replace(run(1, {CRR: [(30, 0.1), (40, 0.24)]}, steps=40, critic_warmup=20),
+                                 end_time=3 * hour)]
+    long = [dataclasses.replace(run(2, {CRR: [(30, 0.3), (40, 0.36), (60, 0.5), (80, 0.7)],
+                                        FR: [(40, 0.9), (80, 1.0)]}, steps=80, critic_warmup=20),
+                                end_time=50 * hour),
+            # A seed the short group has keeps its own run there.
+            run(0, {CRR: [(40, 0.99), (80, 0.8)]}, steps=80, critic_warmup=20),
+            # Another alpha is another config: it stands in for nothing.
+            run(3, {CRR: [(40, 0.9)]}, alpha=0.9, steps=80, critic_warmup=20)]
+    curves = build_curves(short + long, ["eval/fr", "eval/crr"])
+    at_s = cells(curves, f"{HC} a=0.5 steps=40", CRR)
+    assert at_s[40][0] == pytest.approx(0.30) and at_s[40][3] == 3  # (0.30 + 0.24 + 0.36) / 3
+    assert at_s[30][0] == pytest.approx(0.2) and set(at_s) == {30, 40}  # nothing past S
+    assert cells(curves, f"{HC} a=0.5 steps=40", FR) == {40: (0.9, None, None, 1)}
+    assert cells(curves, f"{HC} a=0.5 steps=80", CRR)[80][3] == 2
+    assert f"seed 2 of {HC} a=0.5 steps=40: its run of steps = 80 up to step 40, the same training there" in curves.notes
+    (row,) = [r for r in halfway_rows(curves) if r[0] == f"{HC} a=0.5 steps=40"]
+    # S/2 = 30: (0.2 + 0.1 + 0.3) / 3. Hours are the group's own runs': the median of 1 and 3,
+    # not the 3S check's 50.
+    assert row[2].startswith("0.20 ") and row[3].startswith("0.30 ") and row[-1] == "2.00 (2)"
+    assert re.search(rf"\| {HC} a=0\.5 steps=40 +\| 3 +\|", render_md(curves))
+
+
+def test_a_longer_run_that_has_not_reached_s_stands_in_as_running():
+    short = [run(0, {CRR: [(30, 0.2), (40, 0.3)]}, steps=40, critic_warmup=20)]
+    long = [run(1, {CRR: [(30, 0.4)]}, steps=80, critic_warmup=20, status="RUNNING"),
+            # No point up to S: nothing to stand in with.
+            run(2, {CRR: [(60, 0.5)]}, steps=80, critic_warmup=20)]
+    curves = build_curves(short + long, ["eval/crr"])
+    (group,) = [g for g in curves.groups if g.label.endswith("steps=40")]
+    assert [(r.seed, r.status, r.read_from) for r in group.runs] == [("0", "FINISHED", ""), ("1", "RUNNING", "80")]
+
+
 def test_hours_a_job_take_the_runs_own_wall_seconds_else_mlflows_start_to_end():
     hour = 3_600_000
     runs = [run(0, {CRR: [(10, 0.1)], "train/wall_seconds": [(10, 1800.0)]}, steps=10),

@@ -24,7 +24,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                     "being the actor's steps (steps less critic_warmup) and the median hours a job, then each seed of a "
                     "config trained on past another's S (the same config but steps) at S and at "
                     "its end, and logs both files on the sweep's parent run "
-                    "(artifacts curves/). The store is $MLFLOW_TRACKING_URI, else ./mlflow.db.")
+                    "(artifacts curves/). A seed that a config lacks and a longer config (the "
+                    "same but steps) has is read from that run up to the config's steps, the same "
+                    "training there, and noted. The store is $MLFLOW_TRACKING_URI, else "
+                    "./mlflow.db.")
     parser.add_argument("--experiment", required=True, metavar="NAME",
                         help="MLflow experiment (a sweep's experiment is its name by default)")
     parser.add_argument("--metric", action="append", default=[], metavar="NAME",
