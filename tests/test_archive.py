@@ -290,3 +290,44 @@ def test_exporting_an_imported_store_adds_only_its_new_runs(carried, tmp_path):
     assert out.done == [str(folder / "repro" / new.info.run_id)]
     assert {why for _, why in out.skipped} == {"imported from here"}
     assert sorted(p.name for p in (folder / "repro").iterdir()) == sorted(before + [new.info.run_id])
+
+
+def test_a_parent_exported_while_its_launcher_ran_is_exported_again_and_never_imported_running(tmp_path):
+    # A session ends mid-sweep: the export takes the RUNNING parent with the finished jobs.
+    from mlflow.entities import Metric
+
+    from aegis.tracking.store import open_store
+
+    source = f"sqlite:///{tmp_path / 'a.db'}"
+    client = _client(source)
+    eid = client.create_experiment("long", artifact_location=(tmp_path / "art").as_uri())
+    parent = client.create_run(eid, run_name="sweep", start_time=1000, tags={"aegis.kind": "sweep"}).info.run_id
+    client.log_batch(parent, metrics=[Metric("sweep/done", 1.0, 5000, 0)])
+    job = client.create_run(eid, run_name="HalfCheetahVel-a0.5-n8-s0", tags={
+        "aegis.kind": "job", "aegis.config_digest": "d1", "mlflow.parentRunId": parent}).info.run_id
+    client.set_terminated(job, "FINISHED")
+    folder = tmp_path / "archive"
+    A.export_runs(client, ["long"], folder, source)
+    record = folder / "long" / parent / "run.json"
+    assert json.loads(record.read_text())["status"] == "RUNNING"
+
+    target = open_store(f"sqlite:///{tmp_path / 'b.db'}")
+    A.import_runs(target, folder)
+    A.import_runs(target, folder)  # a second import neither redoes nor duplicates it
+    [copy] = target.search_runs([target.get_experiment_by_name("long").experiment_id],
+                                "tags.`aegis.kind` = 'sweep'")
+    assert copy.info.status == "KILLED" and copy.data.tags[A.ARCHIVED_WHILE_RUNNING] == "true"
+    assert copy.info.end_time == 5000  # when it was last heard of, not when it was imported
+    [child] = target.search_runs([copy.info.experiment_id], "tags.`aegis.kind` = 'job'")
+    assert child.data.tags["mlflow.parentRunId"] == copy.info.run_id
+
+    # Still running at the next export: written again. Ended by the one after: written as it
+    # ended, and from then on left as it is.
+    again = A.export_runs(client, ["long"], folder, source)
+    assert str(folder / "long" / parent) in again.done
+    client.set_terminated(parent, "FINISHED")
+    A.export_runs(client, ["long"], folder, source)
+    assert json.loads(record.read_text())["status"] == "FINISHED"
+    last = A.export_runs(client, ["long"], folder, source)
+    assert not last.done and {why for _, why in last.skipped} == {"already exported"}
+    assert not [p for p in (folder / "long").iterdir() if p.name.startswith(".")]

@@ -14,6 +14,11 @@ times, their provenance tags and their parent (mapped to the parent's imported c
 `aegis.archived_from` = the run id they came from, so importing twice adds nothing; nor does
 importing a FINISHED job whose config already has a FINISHED run there, nor exporting an imported
 copy back into the folder that holds its original.
+
+A sweep's parent run is exported with its jobs while its launcher may still run (a session ends
+mid-sweep). Such a record is exported again by each later export until it has ended, and it is
+imported as KILLED (tag `aegis.archived_while_running`): the store it lands in has no launcher
+for it, so it is what a later launcher marks the runs of a gone one, never a RUNNING orphan.
 """
 
 from __future__ import annotations
@@ -36,6 +41,7 @@ from aegis.tracking.tracker import with_lock_retries
 FORMAT = 1
 RUN_FILE, METRICS_FILE, ARTIFACTS = "run.json", "metrics.csv", "artifacts"
 ARCHIVED_FROM = "aegis.archived_from"
+ARCHIVED_WHILE_RUNNING = "aegis.archived_while_running"
 MAX_ARTIFACT_BYTES = 1 << 20
 """Artifacts above 1 MiB (checkpoints) are left out: the tables, curves and reports read none."""
 _PARAMS_PER_BATCH, _TAGS_PER_BATCH, _METRICS_PER_BATCH = 100, 100, 1000
@@ -75,8 +81,8 @@ def export_runs(client, experiments: Sequence[str], folder: Path, uri: str,
     of its config (a resumed job's run logs only the steps after its checkpoint, so its curve's
     start is in those: `aegis.curves.stitch`) and of the configs it trained on from
     (`_configs_to_keep`), and the parent runs of their sweeps. A run
-    already in `folder` is left as it is (runs are exported once they have ended, and an ended
-    run does not change)."""
+    already in `folder` is left as it is (an ended run does not change), unless it was exported
+    while RUNNING: then it is exported again, in its present state."""
     outcome = Outcome()
     for name in dict.fromkeys(experiments):
         experiment = require_experiment(client, name, uri)
@@ -90,7 +96,7 @@ def export_runs(client, experiments: Sequence[str], folder: Path, uri: str,
                    if r.info.run_id in parent_ids]
         for run in [*parents, *jobs]:
             target = folder / name / run.info.run_id
-            if (target / RUN_FILE).is_file():
+            if (target / RUN_FILE).is_file() and not _exported_running(target):
                 outcome.skipped.append((str(target), "already exported"))
                 continue
             origin = run.data.tags.get(ARCHIVED_FROM)
@@ -122,12 +128,26 @@ def _export_run(client, run, experiment: str, target: Path, max_artifact_bytes: 
                   "inputs": [_input_record(d) for d in (run.inputs.dataset_inputs if run.inputs else [])],
                   "left_out": left_out}
         (staging / RUN_FILE).write_text(json.dumps(record, indent=1, sort_keys=True) + "\n")
-        if target.exists():  # an export that stopped before its run.json
-            shutil.rmtree(target)
-        os.replace(staging, target)
+        if target.exists():  # an export that stopped before its run.json, or one of a live run
+            # Moved aside, not deleted, until the new one is in place: a stop between the two
+            # leaves both in dot folders, and the next export writes the run again.
+            old = Path(tempfile.mkdtemp(prefix=f".{target.name}.old.", dir=target.parent))
+            os.replace(target, old / target.name)
+            os.replace(staging, target)
+            shutil.rmtree(old, ignore_errors=True)
+        else:
+            os.replace(staging, target)
     except BaseException:
         shutil.rmtree(staging, ignore_errors=True)
         raise
+
+
+def _exported_running(target: Path) -> bool:
+    """Whether the record in `target` is of a run that was RUNNING when it was exported."""
+    try:
+        return json.loads((target / RUN_FILE).read_text()).get("status") == N.RunStatus.RUNNING
+    except (OSError, ValueError, AttributeError):
+        return False
 
 
 def _download_artifacts(client, run_id: str, into: Path, max_bytes: int, path: str = "") -> list[str]:
@@ -233,6 +253,11 @@ def _import_run(client, experiment_id: str, archived: ArchivedRun, new_ids: dict
     if parent in new_ids:
         tags[N.PARENT] = new_ids[parent]
     tags[ARCHIVED_FROM] = record["run_id"]
+    status, end_time = record["status"], record.get("end_time")
+    metrics = _read_metrics(archived.folder / METRICS_FILE, Metric)
+    if status == N.RunStatus.RUNNING:  # module docstring: its launcher is not in this store
+        status, tags[ARCHIVED_WHILE_RUNNING] = N.RunStatus.KILLED, "true"
+        end_time = max((m.timestamp for m in metrics), default=record.get("start_time"))
     run = with_lock_retries(lambda: client.create_run(experiment_id, start_time=record.get("start_time"),
                                                       run_name=record.get("run_name")))
     run_id = run.info.run_id
@@ -243,14 +268,14 @@ def _import_run(client, experiment_id: str, archived: ArchivedRun, new_ids: dict
             with_lock_retries(lambda b=batch: client.log_batch(run_id, params=b))
         for batch in _batches(tag_items, _TAGS_PER_BATCH):
             with_lock_retries(lambda b=batch: client.log_batch(run_id, tags=b))
-        for batch in _batches(_read_metrics(archived.folder / METRICS_FILE, Metric), _METRICS_PER_BATCH):
+        for batch in _batches(metrics, _METRICS_PER_BATCH):
             with_lock_retries(lambda b=batch: client.log_batch(run_id, metrics=b))
         if record.get("inputs"):
             with_lock_retries(lambda: client.log_inputs(run_id, datasets=[_input_entity(d) for d in record["inputs"]]))
         artifacts = archived.folder / ARTIFACTS
         if artifacts.is_dir():
             with_lock_retries(lambda: client.log_artifacts(run_id, str(artifacts)))
-        with_lock_retries(lambda: client.set_terminated(run_id, record["status"], record.get("end_time")))
+        with_lock_retries(lambda: client.set_terminated(run_id, status, end_time))
     except BaseException as err:
         client.delete_run(run_id)
         if isinstance(err, (KeyboardInterrupt, SystemExit)):
