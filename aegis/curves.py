@@ -186,12 +186,9 @@ def stand_ins(grouped: Mapping[tuple, Sequence[CurveRun]]) -> dict[tuple, list[C
     point up to S is left out; one that has not reached S yet is RUNNING, so partial."""
     by_rest: dict[tuple, list[tuple[int, tuple]]] = defaultdict(list)
     for config in grouped:
-        params = dict(config)
-        try:
-            steps = int(float(params.pop("steps")))
-        except (KeyError, ValueError):
-            continue
-        by_rest[tuple(sorted(params.items()))].append((steps, config))
+        steps, rest = _steps_and_rest(config)
+        if steps is not None:
+            by_rest[rest].append((steps, config))
     extra: dict[tuple, list[CurveRun]] = defaultdict(list)
     for same in by_rest.values():
         same.sort()
@@ -199,19 +196,34 @@ def stand_ins(grouped: Mapping[tuple, Sequence[CurveRun]]) -> dict[tuple, list[C
             seeds = {r.seed for r in grouped[config]}
             for longer_steps, longer in same[i + 1:]:
                 for r in grouped[longer]:
-                    if r.seed in seeds or r.read_from:
-                        continue
-                    history = {k: tuple(p for p in points if p[0] <= steps)
-                               for k, points in r.history.items()}
-                    history = {k: points for k, points in history.items() if points}
-                    if not history:
-                        continue
-                    reached = max(p[0] for points in history.values() for p in points) >= steps
-                    extra[config].append(dataclasses.replace(
-                        r, history=history, read_from=str(longer_steps),
-                        status=FINISHED if reached else RUNNING))
-                    seeds.add(r.seed)
+                    cut = None if r.seed in seeds or r.read_from else _cut(r, steps, longer_steps)
+                    if cut is not None:
+                        extra[config].append(cut)
+                        seeds.add(r.seed)
     return dict(extra)
+
+
+def _cut(run: CurveRun, steps: int, longer_steps: int) -> CurveRun | None:
+    """`run` (of `steps = longer_steps`) standing in up to `steps` (`stand_ins`); None where it
+    logged nothing up to there."""
+    history = {k: cut for k, points in run.history.items()
+               if (cut := tuple(p for p in points if p[0] <= steps))}
+    if not history:
+        return None
+    reached = max(p[0] for points in history.values() for p in points) >= steps
+    return dataclasses.replace(run, history=history, read_from=str(longer_steps),
+                               status=FINISHED if reached else RUNNING)
+
+
+def _steps_and_rest(params: tuple[tuple[str, str], ...]) -> tuple[int | None, tuple]:
+    """A config's `steps` (None where it is not a logged number) and its other params: two
+    configs with the same rest differ in `steps` alone."""
+    rest = dict(params)
+    try:
+        steps = int(float(rest.pop("steps")))
+    except (KeyError, ValueError):
+        steps = None
+    return steps, tuple(sorted(rest.items()))
 
 
 def stitch(run: CurveRun, earlier: Sequence[CurveRun]) -> CurveRun:
@@ -456,8 +468,8 @@ def _steps_apart(long: Group, short: Group) -> tuple[int, int, int] | None:
     a, b = _run_length(long), _run_length(short)
     if a is None or b is None or a[0] <= b[0]:
         return None
-    rest = [{k: v for k, v in g.params if k != "steps"} for g in (long, short)]
-    return (a[0], b[0], a[1]) if rest[0] == rest[1] else None
+    same_rest = _steps_and_rest(long.params)[1] == _steps_and_rest(short.params)[1]
+    return (a[0], b[0], a[1]) if same_rest else None
 
 
 def _value(v: float | None) -> str:
