@@ -34,6 +34,12 @@ def _aegis(*args, env):
                           env=env, timeout=600)
 
 
+def _eval(checkpoint, *args, env):
+    # One thread, as the train calls: beside a sweep (load 5-6 on 2 cores) the default two
+    # threads took this test past its 600 s limit.
+    return _aegis("eval", str(checkpoint), "--threads", "1", *args, env=env)
+
+
 def test_smoke_train_then_eval(tmp_path, data_dir):
     env = {**os.environ, "AEGIS_DATA_DIR": str(data_dir), "DSRL_DATASET_DIR": str(tmp_path / "none")}
     env.pop("COLUMNS", None)
@@ -65,7 +71,7 @@ def test_smoke_train_then_eval(tmp_path, data_dir):
     assert len(other.stderr.strip().splitlines()) == 1
 
     evald = tmp_path / "eval"
-    res = _aegis("eval", str(out / "checkpoint.pt"), "--budgets", "1", "4", "--episodes", "1",
+    res = _eval(out / "checkpoint.pt", "--budgets", "1", "4", "--episodes", "1",
                  "--out", str(evald), env=env)
     assert res.returncode == 0, res.stderr
     rows = list(csv.DictReader(open(evald / "eval.csv")))
@@ -73,21 +79,21 @@ def test_smoke_train_then_eval(tmp_path, data_dir):
     assert (evald / "budgets.png").read_bytes()[:4] == b"\x89PNG"
 
     # One candidate: the policy's own sample, which Q_r can never overrule.
-    res = _aegis("eval", str(out / "checkpoint.pt"), "--episodes", "1", "--candidates", "1",
+    res = _eval(out / "checkpoint.pt", "--episodes", "1", "--candidates", "1",
                  "--out", str(evald), env=env)
     assert res.returncode == 0, res.stderr
     mean_rows = list(csv.DictReader(open(evald / "eval.csv")))
     assert {r["disagree_decisions"] for r in mean_rows} == {"0"}
     # The most pessimistic Q_f member can only fail the filter more often; with one candidate
     # the action, and so the episode, is the same.
-    res = _aegis("eval", str(out / "checkpoint.pt"), "--episodes", "1", "--candidates", "1",
+    res = _eval(out / "checkpoint.pt", "--episodes", "1", "--candidates", "1",
                  "--q-f-select", "max", "--out", str(evald), env=env)
     assert res.returncode == 0, res.stderr
     max_rows = list(csv.DictReader(open(evald / "eval.csv")))
     for lo, hi in zip(mean_rows, max_rows):
         assert hi["reward_return"] == lo["reward_return"]
         assert int(hi["fallback_decisions"]) >= int(lo["fallback_decisions"])
-    res = _aegis("eval", str(out / "checkpoint.pt"), "--candidates", "0", env=env)
+    res = _eval(out / "checkpoint.pt", "--candidates", "0", env=env)
     assert res.returncode == 2 and res.stderr.strip() == "aegis eval: error: --candidates must be >= 1, got 0"
 
 
