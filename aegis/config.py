@@ -327,19 +327,23 @@ _LONG_WARMUP = dict(_CPU_SHAPES, **_ISSUE8_CHOICES, critic_warmup=80_000)
 PRESETS: dict[str, dict[str, Any]] = {
     # Exactly Table 2 (../shared/reference/hyperparameters.csv).
     "paper": {},
-    # Issue 8's CPU config (docs/curves/issue8.md, sections 17-18 and 27): the critics train alone
-    # for 80k steps, to near their fixed point (Q_r's gap to the data's reward-to-go rises under 3.5
-    # per 10k by then on HalfCheetahVel and HopperVel), then everything for S = 20k more, with
-    # eq. 20's V_r over feasible data actions only ("drop"), V_f the 0.01-expectile (tau_f 0.99),
-    # five critic members, DSRL's reward scale and eq. 24's weight drawing the acting candidate
-    # ("weighted"). On the critics of a 20k warmup (`cpu-30k`) CRR fell past S as they went on
-    # converging; on these, seed 0 of HalfCheetahVel and HopperVel at alpha in {0.5, 0.9} holds
-    # or rises from S/2 to S at S = 10k. At 3S three of the four cells rose past +0.05, so by
-    # section 19's rule, fixed before the readings, S is the largest of their picks: 15k, 15k,
-    # 10k and, on HopperVel alpha = 0.9 whose 10-episode curve never settles, 20k (sections
-    # 24-27). The paper's 1e6 steps, too, train the actor mostly on critics past their
-    # convergence. About 1.6-2 h a job on one AVX2 core, ~55 minutes of it the critics' 80k steps.
-    "cpu": dict(_LONG_WARMUP, steps=100_000),
+    # Issue 8's CPU config (docs/curves/issue8.md, sections 17-18, 27 and 30): the critics train
+    # alone for 80k steps, to near their fixed point (Q_r's gap to the data's reward-to-go rises
+    # under 3.5 per 10k by then on HalfCheetahVel and HopperVel), then everything for S = 40k more,
+    # with eq. 20's V_r over feasible data actions only ("drop"), V_f the 0.01-expectile (tau_f
+    # 0.99), five critic members, DSRL's reward scale and eq. 24's weight drawing the acting
+    # candidate ("weighted"). On the critics of a 20k warmup (`cpu-30k`) CRR fell past S as they
+    # went on converging; on these it holds or rises. S is the largest pick of the four 3S checks
+    # (one seed of each cell trained on to 3S, judged by a rule fixed before the readings): at
+    # S = 10k three cells rose past +0.05 (sections 24-27), and at S = 20k HopperVel alpha = 0.5
+    # did, flat to the actor's 45k and climbing after (sections 29-30). The paper's 1e6 steps,
+    # too, train the actor mostly on critics past their convergence. About 3-3.5 h a job on one
+    # AVX2 core, ~55 minutes of it the critics' 80k steps.
+    "cpu": dict(_LONG_WARMUP, steps=120_000),
+    # The `cpu` preset of the twenty-fourth to twenty-seventh sessions: the same warmup, then
+    # S = 20k. Its 3S check rose past the plateau band on HopperVel alpha = 0.5 (section 29).
+    # Kept so that the S = 20k record rebuilds.
+    "cpu-100k": dict(_LONG_WARMUP, steps=100_000),
     # The `cpu` preset of the fourteenth to twenty-fourth sessions: the same warmup, then S = 10k.
     # Its 3S checks rose past the plateau band on three cells (sections 24-27). Kept so that
     # tasks-cpu and the S = 10k record (make demo's figures before S moved) rebuild.

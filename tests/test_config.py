@@ -137,8 +137,10 @@ def test_the_cpu_presets_are_the_configs_issue_8s_curves_measured():
     assert make_config("cpu-30k", steps=90_000, critic_warmup=80_000, **long).digest() \
         == "77d702fb0b7e4ada"
     assert make_config("cpu-90k", **long).digest() == "77d702fb0b7e4ada"
-    # issue 8 moved S to 20k (docs/curves/issue8.md, section 27): the same learner, 10k more steps
-    assert make_config("cpu", **long).to_dict() == make_config("cpu-90k", steps=100_000, **long).to_dict()
+    # issue 8 moved S to 20k (docs/curves/issue8.md, section 27), then to 40k (section 30): the
+    # same learner, more steps
+    assert make_config("cpu-100k", **long).to_dict() == make_config("cpu-90k", steps=100_000, **long).to_dict()
+    assert make_config("cpu", **long).to_dict() == make_config("cpu-90k", steps=120_000, **long).to_dict()
     # docs/curves/curves-cpu/ was recorded under this digest (HalfCheetahVel, alpha 0.9, seed 0),
     # with the fields the sweep file then spelled out; `cpu-30k` (then `cpu`) must still give it.
     measured = dict(steps=30_000, critic_warmup=20_000, tau_f=0.99, critic_ensemble=5,

@@ -224,8 +224,8 @@ def test_smoke_and_demo():
     assert {j.config.eval_every for j in long} == {1250}
     # the plateau check trains on from the acceptance sweep's seed-1 jobs: `steps` is all
     plateau = load_sweep(SWEEPS / "issue8-critics-long-3s-cpu.toml").jobs
-    assert {j.config.steps for j in plateau} == {140_000}  # 3S of S = 20k
-    assert {j.config.replace(steps=100_000).digest() for j in plateau} == {
+    assert {j.config.steps for j in plateau} == {200_000}  # 3S of S = 40k
+    assert {j.config.replace(steps=120_000).digest() for j in plateau} == {
         j.config.digest() for j in long if j.config.seed == 1}
 
 
@@ -248,7 +248,7 @@ BASE = '[base]\npreset = "toy"\ntask = "toy-two-state"\n'
     ('name = 3\n' + BASE, "'name' must be a string of letters"),
     ('name = "t"\n', "missing table [base]"),
     ('name = "t"\nbase = 3\n', "'base' must be a table ([base]), got 3"),
-    ('name = "t"\n[base]\npreset = "fast"\n', "'base.preset' must be one of paper, cpu, cpu-90k, cpu-30k, cpu-5k, smoke, toy"),
+    ('name = "t"\n[base]\npreset = "fast"\n', "'base.preset' must be one of paper, cpu, cpu-100k, cpu-90k, cpu-30k, cpu-5k, smoke, toy"),
     ('name = "t"\n' + BASE + '[axes]\nalpha = 0.5\n', "'axes.alpha' must be a list of values, got 0.5"),
     ('name = "t"\n' + BASE + '[axes]\nalpha = []\n', "'axes.alpha' is an empty list"),
     ('name = "t"\n' + BASE + '[axes]\nseed = [1, 2, 1]\n', "'axes.seed' lists 1 twice"),
@@ -334,7 +334,7 @@ def test_uniform_weight_control_pairs_the_same_job_with_and_without_weights():
         a, b = sorted((c for c in configs if c.seed == seed), key=lambda c: c.uniform_weights)
         assert (a.uniform_weights, b.uniform_weights) == (False, True)
         assert a.to_dict() | {"uniform_weights": True} == b.to_dict()
-        assert a.steps == 100_000 and a.seed == seed  # the cpu preset
+        assert a.steps == 120_000 and a.seed == seed  # the cpu preset
 
 
 # ---- overrides on the command line --------------------------------------------------------------
