@@ -72,7 +72,7 @@ def test_smoke_train_then_eval(tmp_path, data_dir):
 
     evald = tmp_path / "eval"
     res = _eval(out / "checkpoint.pt", "--budgets", "1", "4", "--episodes", "1",
-                 "--out", str(evald), env=env)
+                "--out", str(evald), env=env)
     assert res.returncode == 0, res.stderr
     rows = list(csv.DictReader(open(evald / "eval.csv")))
     assert sorted(r["budget"] for r in rows) == ["1.0", "4.0"]
@@ -80,14 +80,14 @@ def test_smoke_train_then_eval(tmp_path, data_dir):
 
     # One candidate: the policy's own sample, which Q_r can never overrule.
     res = _eval(out / "checkpoint.pt", "--episodes", "1", "--candidates", "1",
-                 "--out", str(evald), env=env)
+                "--out", str(evald), env=env)
     assert res.returncode == 0, res.stderr
     mean_rows = list(csv.DictReader(open(evald / "eval.csv")))
     assert {r["disagree_decisions"] for r in mean_rows} == {"0"}
     # The most pessimistic Q_f member can only fail the filter more often; with one candidate
     # the action, and so the episode, is the same.
     res = _eval(out / "checkpoint.pt", "--episodes", "1", "--candidates", "1",
-                 "--q-f-select", "max", "--out", str(evald), env=env)
+                "--q-f-select", "max", "--out", str(evald), env=env)
     assert res.returncode == 0, res.stderr
     max_rows = list(csv.DictReader(open(evald / "eval.csv")))
     for lo, hi in zip(mean_rows, max_rows):
