@@ -55,6 +55,9 @@ METRICS = EVAL_METRICS + CALIB_METRICS
 DEFAULT_BUDGET = 2.0
 CONFIDENCE = 0.95
 BOOTSTRAP_SEED = 0
+# The window of the plateau line's window means, in steps: 8 readings at eval_every = 1,250
+# (docs/curves/issue8.md, sections 29 and 31).
+WINDOW = 10_000
 # The letters of the job names (HalfCheetahVel-a0.9-n8-s0), so labels read like the run names.
 SHORT_PARAM = {"alpha": "a", "penalty": "n"}
 ARTIFACT_DIR = "curves"
@@ -422,14 +425,10 @@ def job_hours(group: Group) -> str:
     return f"{statistics.median(hours):.2f} ({len(hours)})" if hours else GAP
 
 
-def plateau_rows(curves: Curves) -> list[list[str]]:
-    """Per seed of a group trained on past another group's end (the same config but a larger
-    `steps`, such as S to 3S): that seed's CRR at the shorter group's end and at its own, and the
-    change: is S on a plateau or a peak? The reading at S comes from the shorter group's run of the
-    same seed, else from the longer run's own history. A longer run still RUNNING shows its latest
-    reading instead, flagged."""
-    crr = metric_key("crr", curves.budget)
-    rows = []
+def _trained_on(curves: Curves):
+    """Each seed's run of a group trained on past another group's end (the same config but a
+    larger `steps`): (long group, run, the shorter group's run of that seed or None, the shorter
+    group's steps, the long group's steps, their critic_warmup)."""
     for long in curves.groups:
         for short in curves.groups:
             apart = _steps_apart(long, short)
@@ -438,19 +437,82 @@ def plateau_rows(curves: Curves) -> list[list[str]]:
             s_long, s_short, warmup = apart
             shorter = {r.seed: r for r in short.runs}
             for r in long.runs:
-                own = _by_step(r.history.get(crr, ()))
-                base = shorter.get(r.seed)
-                at_s = _by_step(base.history.get(crr, ())).get(s_short) if base else None
-                at_s = own.get(s_short) if at_s is None else at_s
-                end_step = s_long if s_long in own or not own else max(own)
-                at_end = own.get(end_step)
-                change = (f"{at_end - at_s:+.3f}" if at_s is not None and at_end is not None
-                          and math.isfinite(at_s) and math.isfinite(at_end) else GAP)
-                end_text = _value(at_end) + (f" @{end_step} ({r.status.lower()})"
-                                             if end_step != s_long else "")
-                rows.append([long.label, str(r.seed), f"{s_short - warmup}", f"{s_long - warmup}",
-                             _value(at_s), end_text, change])
+                yield long, r, shorter.get(r.seed), s_short, s_long, warmup
+
+
+def plateau_rows(curves: Curves) -> list[list[str]]:
+    """Per seed of a group trained on past another group's end (the same config but a larger
+    `steps`, such as S to 3S): that seed's CRR at the shorter group's end and at its own, and the
+    change: is S on a plateau or a peak? The reading at S comes from the shorter group's run of the
+    same seed, else from the longer run's own history. A longer run still RUNNING shows its latest
+    reading instead, flagged."""
+    crr = metric_key("crr", curves.budget)
+    rows = []
+    for long, r, base, s_short, s_long, warmup in _trained_on(curves):
+        own = _by_step(r.history.get(crr, ()))
+        at_s = _by_step(base.history.get(crr, ())).get(s_short) if base else None
+        at_s = own.get(s_short) if at_s is None else at_s
+        end_step = s_long if s_long in own or not own else max(own)
+        at_end = own.get(end_step)
+        change = (f"{at_end - at_s:+.3f}" if at_s is not None and at_end is not None
+                  and math.isfinite(at_s) and math.isfinite(at_end) else GAP)
+        end_text = _value(at_end) + (f" @{end_step} ({r.status.lower()})"
+                                     if end_step != s_long else "")
+        rows.append([long.label, str(r.seed), f"{s_short - warmup}", f"{s_long - warmup}",
+                     _value(at_s), end_text, change])
     return rows
+
+
+def window_readings(history: Sequence[tuple[int, float]], end: int, width: int) -> list[float]:
+    """The finite readings logged in the window (end - width, end]."""
+    return [v for step, v in sorted(_by_step(history).items())
+            if end - width < step <= end and math.isfinite(v)]
+
+
+def window_change_interval(at_s: Sequence[float], at_end: Sequence[float],
+                           confidence: float = CONFIDENCE) -> tuple[float, float] | None:
+    """Percentile bootstrap interval of mean(at_end) - mean(at_s), each window's readings
+    resampled on their own (scipy.stats.bootstrap, unpaired); None with fewer than 2 a side."""
+    if len(at_s) < 2 or len(at_end) < 2:
+        return None
+    import numpy as np
+    from scipy.stats import bootstrap
+
+    res = bootstrap((np.asarray(at_end), np.asarray(at_s)),
+                    lambda b, a, axis: np.mean(b, axis=axis) - np.mean(a, axis=axis),
+                    paired=False, vectorized=True, n_resamples=10_000, confidence_level=confidence,
+                    method="percentile", random_state=BOOTSTRAP_SEED)
+    return float(res.confidence_interval.low), float(res.confidence_interval.high)
+
+
+def plateau_window_rows(curves: Curves, width: int = WINDOW) -> list[list[str]]:
+    """`plateau_rows` read on window means instead of single evaluations: per seed trained on past
+    a shorter group's S, the mean of its CRR readings in (S - width, S] and in (end - width, end],
+    their change and its interval. A single checkpoint moves by more than the episode noise of
+    its reading (docs/curves/issue8.md, section 31), and a window of evaluations averages over
+    checkpoints. The window at S reads the shorter group's run of the seed, else the longer run."""
+    crr = metric_key("crr", curves.budget)
+    rows = []
+    for long, r, base, s_short, s_long, warmup in _trained_on(curves):
+        own = r.history.get(crr, ())
+        a = window_readings(base.history.get(crr, ()), s_short, width) if base else []
+        a = a or window_readings(own, s_short, width)
+        logged = _by_step(own)
+        end_step = s_long if s_long in logged or not logged else max(logged)
+        b = window_readings(own, end_step, width)
+        change, interval = GAP, GAP
+        if a and b:
+            change = f"{statistics.fmean(b) - statistics.fmean(a):+.3f}"
+            ci = window_change_interval(a, b)
+            interval = f"[{ci[0]:+.3f}, {ci[1]:+.3f}]" if ci else GAP
+        end_text = _window_text(b) + (f" @{end_step} ({r.status.lower()})" if end_step != s_long else "")
+        rows.append([long.label, str(r.seed), f"{s_short - warmup}", f"{s_long - warmup}",
+                     _window_text(a), end_text, change, interval])
+    return rows
+
+
+def _window_text(readings: Sequence[float]) -> str:
+    return f"{statistics.fmean(readings):.3f} ({len(readings)})" if readings else GAP
 
 
 def _run_length(group: Group) -> tuple[int, int] | None:
@@ -482,10 +544,11 @@ def _after_first_policy_evaluation(history: Sequence[tuple[int, float]], warmup:
     return [v for _, v in policy[1:] if math.isfinite(v)]
 
 
-def render_md(curves: Curves) -> str:
+def render_md(curves: Curves, window: int = WINDOW) -> str:
     """One row per group at its last step; a metric whose last step is earlier says so (@step).
     With CRR among the metrics, a second table reads each curve at S/2 and S (`halfway_rows`),
-    and a third each longer run at S and at its end (`plateau_rows`)."""
+    a third each longer run at S and at its end (`plateau_rows`), and a fourth the same on
+    means over windows of `window` steps (`plateau_window_rows`)."""
     header = ["group", "seeds", "step", *curves.metrics]
     rows = []
     for g in curves.groups:
@@ -522,6 +585,12 @@ def render_md(curves: Curves) -> str:
                 "", "Each seed of a group that differs from another only in `steps`, trained on "
                     "past that group's S: its CRR at S (the shorter run of the same seed) against "
                     "its CRR at its own end. Steps count the actor's, as above."]
+        out += ["", *markdown_table(["group", "seed", "S", "trained to", "window mean at S",
+                                     "window mean at its end", "change", "95% interval"],
+                                    plateau_window_rows(curves, window)),
+                "", f"The same seeds, each side the mean of the CRR readings in the {window:,} "
+                    "steps up to it (their count in parentheses); the interval is a percentile "
+                    "bootstrap of the change, each window's readings resampled on their own."]
     if curves.warnings:
         out += ["", "Warnings:"] + [f"- {w}" for w in curves.warnings]
     return "\n".join(out) + "\n"

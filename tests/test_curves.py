@@ -15,7 +15,8 @@ from scipy.stats import bootstrap
 
 from aegis.cli import main
 from aegis.curves import (BOOTSTRAP_SEED, CurveRun, build_curves, group_runs, halfway_rows,
-                          halfway_step, metric_keys, plateau_rows, render_md, seed_interval)
+                          halfway_step, metric_keys, plateau_rows, plateau_window_rows, render_md,
+                          seed_interval, window_change_interval, window_readings)
 from aegis.errors import ConfigError, DataError
 
 HC = "HalfCheetahVel"
@@ -98,6 +99,54 @@ def test_plateau_table_reads_a_longer_run_at_the_shorter_groups_end_and_at_its_o
     assert re.search(r"\| CRR at S +\| CRR at its end +\| change", render_md(curves))
     # With no pair of groups apart in steps alone, there is no table.
     assert "CRR at its end" not in render_md(build_curves(short, ["eval/crr"]))
+
+
+def test_window_readings_take_the_half_open_window_up_to_the_step():
+    history = [(10, 0.1), (20, 0.2), (30, float("nan")), (40, 0.4), (50, 0.5)]
+    # (20, 50]: 20 is out, NaN is dropped.
+    assert window_readings(history, 50, 30) == [0.4, 0.5]
+    assert window_readings(history, 20, 100) == [0.1, 0.2]
+    assert window_readings(history, 5, 10) == []
+
+
+def test_window_change_interval_matches_a_hand_case_and_scipy():
+    # Constant windows: every replicate's change is 0.5 - 0.4.
+    low, high = window_change_interval([0.4, 0.4, 0.4], [0.5, 0.5])
+    assert low == pytest.approx(0.1) and high == pytest.approx(0.1)
+    assert window_change_interval([0.4], [0.5, 0.6]) is None
+    a, b = [0.40, 0.42, 0.45, 0.41], [0.46, 0.44, 0.50, 0.47, 0.45]
+    low, high = window_change_interval(a, b)
+    ref = bootstrap((np.array(b), np.array(a)), lambda x, y: np.mean(x) - np.mean(y), paired=False,
+                    vectorized=False, n_resamples=10_000, method="percentile",
+                    random_state=np.random.default_rng(1)).confidence_interval
+    # Another generator, so the ends agree to Monte Carlo error; both hold the point change 0.0475.
+    assert low == pytest.approx(ref.low, abs=0.004) and high == pytest.approx(ref.high, abs=0.004)
+    assert low < 0.0475 < high
+
+
+def test_plateau_window_table_reads_means_over_the_window_up_to_s_and_up_to_the_end():
+    # S = 40 actor steps after a warmup of 20 (steps 60), trained on to 3S (steps 140); window 20.
+    short = [run(0, {CRR: [(30, 0.9), (45, 0.30), (50, 0.34), (60, 0.32)]}, steps=60, critic_warmup=20)]
+    long = [run(0, {CRR: [(45, 0.30), (50, 0.34), (60, 0.32), (120, 0.0), (130, 0.40), (140, 0.44)]},
+                steps=140, critic_warmup=20),
+            # Seed 1 has no shorter run of its own (its long run stands in); it is still running at 130.
+            run(1, {CRR: [(50, 0.2), (60, 0.4), (125, 0.5), (130, 0.6)]}, steps=140,
+                critic_warmup=20, status="RUNNING")]
+    curves = build_curves(short + long, ["eval/crr"])
+    rows = {(r[0], r[1]): r[2:] for r in plateau_window_rows(curves, 20)}
+    label = f"{HC} steps=140"  # one alpha: the label leaves it out
+    # Seed 0: (40, 60] holds 0.30, 0.34, 0.32 (mean 0.32; step 30's 0.9 is out); (120, 140] holds
+    # 0.40 and 0.44 (120's 0.0 is out): +0.10. Every resample of the end side is within [0.40, 0.44]
+    # and of the S side within [0.30, 0.34], so the interval lies within [+0.06, +0.14].
+    s0 = rows[(label, "0")]
+    assert s0[:5] == ["40", "120", "0.320 (3)", "0.420 (2)", "+0.100"]
+    low, high = (float(x) for x in s0[5].strip("[]").split(", "))
+    assert 0.06 <= low < 0.1 < high <= 0.14
+    # Seed 1 ends at 130: (110, 130] holds 0.5 and 0.6, flagged as running; (40, 60] its own 0.2, 0.4.
+    assert rows[(label, "1")][:5] == ["40", "120", "0.300 (2)", "0.550 (2) @130 (running)", "+0.250"]
+    md = render_md(curves, window=20)
+    assert re.search(r"\| window mean at S +\| window mean at its end +\| change +\| 95% interval", md)
+    assert "the CRR readings in the 20 steps up to it" in md
 
 
 def test_a_longer_run_stands_in_for_its_seed_up_to_a_shorter_configs_steps():
@@ -399,6 +448,8 @@ def test_finished_only_no_log_and_no_parent(store, tmp_path, monkeypatch, capsys
      "aegis curves: error: no FINISHED or RUNNING job run logged eval/crr/2.0"),
     (["--experiment", "grid", "--pool", "evalevery"],
      "aegis curves: error: --pool: unknown config field 'evalevery'"),
+    (["--experiment", "grid", "--window", "0"],
+     "aegis curves: error: --window must be a positive number of steps, got 0"),
 ])
 def test_cli_errors_are_one_line_exit_2(store, tmp_path, monkeypatch, capsys, argv, message):
     uri, _ = store

@@ -23,7 +23,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                     "step as a markdown table, then (with CRR) each group's CRR at S/2 and at S, S "
                     "being the actor's steps (steps less critic_warmup) and the median hours a job, then each seed of a "
                     "config trained on past another's S (the same config but steps) at S and at "
-                    "its end, and logs both files on the sweep's parent run "
+                    "its end, on single evaluations and on means over --window steps, and logs both files on the sweep's parent run "
                     "(artifacts curves/). A seed that a config lacks and a longer config (the "
                     "same but steps) has is read from that run up to the config's steps, the same "
                     "training there, and noted. The store is $MLFLOW_TRACKING_URI, else "
@@ -46,6 +46,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                         help="leave out RUNNING runs (by default they count, flagged)")
     parser.add_argument("--out", type=Path, default=None, metavar="DIR",
                         help="where curves.csv and curves.png go (default: curves/<experiment>)")
+    parser.add_argument("--window", type=int, default=None, metavar="STEPS",
+                        help="the plateau table's window: each side of a run trained on past S "
+                             "is also read as the mean of its CRR readings in the last STEPS "
+                             "steps up to S and up to its end (default: 10000)")
     parser.add_argument("--no-log", action="store_true",
                         help="do not log the files on the sweep's parent run")
     parser.set_defaults(func=_curves)
@@ -54,7 +58,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 def _curves(args: argparse.Namespace) -> int:
     from aegis.atomic import atomic_write
     from aegis.curves import (ARTIFACT_DIR, METRICS, build_curves, check_pool, log_on_parent, metric_keys,
-                              plot_curves, read_curve_runs, render_csv, render_md)
+                              WINDOW, plot_curves, read_curve_runs, render_csv, render_md)
     from aegis.errors import ConfigError
 
     if not (math.isfinite(args.budget) and args.budget > 0):
@@ -62,6 +66,9 @@ def _curves(args: argparse.Namespace) -> int:
     names = list(dict.fromkeys(args.metric)) or list(METRICS)
     keys = metric_keys(names, args.budget)  # an unknown name fails here, before MLflow loads
     check_pool(args.pool)
+    window = WINDOW if args.window is None else args.window
+    if window <= 0:
+        raise ConfigError(f"--window must be a positive number of steps, got {window}")
     runs = read_curve_runs(args.experiment, keys.values(), args.sweep, args.finished_only)
     title = (f"Experiment {args.experiment}" + (f", sweep {args.sweep}" if args.sweep else "")
              + f", δ0 = {float(args.budget)!r}")
@@ -71,7 +78,7 @@ def _curves(args: argparse.Namespace) -> int:
     out = args.out or Path("curves") / re.sub(r"[^A-Za-z0-9_.=-]", "_", args.experiment)
     csv_path = atomic_write(out / "curves.csv", lambda tmp: tmp.write_text(render_csv(curves)))
     png_path = plot_curves(curves, out / "curves.png")
-    sys.stdout.write(render_md(curves))
+    sys.stdout.write(render_md(curves, window))
     print(f"\nwrote {csv_path} and {png_path}")
     if args.no_log:
         return 0
