@@ -15,19 +15,19 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser = subparsers.add_parser(
         "curves", help="learning curves of a sweep's runs: mean and 95%% interval over seeds",
         description="Read the FINISHED and RUNNING job runs (tag aegis.kind=job) of an MLflow "
-                    "experiment with each metric's full history (a resumed job's curve joined to its "
-                    "KILLED or FAILED earlier attempts'), group them by config with the seed removed, "
-                    "and at each evaluation step take the mean over seeds with a 95% interval "
-                    "(percentile bootstrap for 3 or more seeds, min-max for 2, none for 1). Writes "
-                    "curves.csv and curves.png to --out, prints each group's last step as a markdown "
-                    "table, then (with CRR) each group's CRR at S/2 and at S, S being the actor's steps"
-                    " (steps less critic_warmup) and the median hours a job, then each seed of a config"
-                    " trained on past another's S (the same config but steps) at S and at its end, on "
-                    "single evaluations and on means over --window steps, and logs both files on the "
-                    "sweep's parent run (artifacts curves/). A seed that a config lacks and a longer "
-                    "config (the same but steps) has is read from that run up to the config's steps, "
-                    "the same training there, and noted. The store is $MLFLOW_TRACKING_URI, else "
-                    "./mlflow.db.")
+                    "experiment with each metric's full history (a resumed job's curve joined to "
+                    "its KILLED or FAILED earlier attempts'), group them by config with the seed "
+                    "removed, and at each evaluation step take the mean over seeds with a 95% "
+                    "interval (percentile bootstrap for 3 or more seeds, min-max for 2, none for "
+                    "1). Writes curves.csv and curves.png to --out, prints each group's last step "
+                    "as a markdown table, then (with CRR) each group's CRR at S/2 and at S, S "
+                    "being the actor's steps (steps less critic_warmup) and the median hours a "
+                    "job, then each seed of a config trained on past another's S (the same config "
+                    "but steps) at S and at its end, on single evaluations and on means over "
+                    "--window steps, and logs both files on the sweep's parent run (artifacts "
+                    "curves/). A seed that a config lacks and a longer config (the same but "
+                    "steps) has is read from that run up to the config's steps, the same training "
+                    "there, and noted. The store is $MLFLOW_TRACKING_URI, else ./mlflow.db.")
     parser.add_argument("--experiment", required=True, metavar="NAME",
                         help="MLflow experiment (a sweep's experiment is its name by default)")
     parser.add_argument("--metric", action="append", default=[], metavar="NAME",
@@ -57,8 +57,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 def _curves(args: argparse.Namespace) -> int:
     from aegis.atomic import atomic_write
-    from aegis.curves import (ARTIFACT_DIR, METRICS, WINDOW, build_curves, check_pool, log_on_parent,
-                              metric_keys, plot_curves, read_curve_runs, render_csv, render_md)
+    from aegis.curves import (ARTIFACT_DIR, METRICS, WINDOW, build_curves, check_pool,
+                              log_on_parent, metric_keys, plot_curves, read_curve_runs, render_csv,
+                              render_md)
     from aegis.errors import ConfigError
 
     if not (math.isfinite(args.budget) and args.budget > 0):
