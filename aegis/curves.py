@@ -472,7 +472,8 @@ def window_readings(history: Sequence[tuple[int, float]], end: int, width: int) 
 def window_change_interval(at_s: Sequence[float], at_end: Sequence[float],
                            confidence: float = CONFIDENCE) -> tuple[float, float] | None:
     """Percentile bootstrap interval of mean(at_end) - mean(at_s), each window's readings
-    resampled on their own (scipy.stats.bootstrap, unpaired); None with fewer than 2 a side."""
+    resampled on their own (scipy.stats.bootstrap, unpaired); None with fewer than 2 a side.
+    Neighbouring checkpoints' readings are correlated, so this is narrower than the truth."""
     if len(at_s) < 2 or len(at_end) < 2:
         return None
     import numpy as np
