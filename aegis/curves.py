@@ -58,6 +58,8 @@ BOOTSTRAP_SEED = 0
 # The window of the plateau line's window means, in steps: 8 readings at eval_every = 1,250
 # (docs/curves/issue8.md, sections 29 and 31).
 WINDOW = 10_000
+# The plateau band of issue 8's acceptance: 3S within 0.05 of S.
+BAND = 0.05
 # The letters of the job names (HalfCheetahVel-a0.9-n8-s0), so labels read like the run names.
 SHORT_PARAM = {"alpha": "a", "penalty": "n"}
 ARTIFACT_DIR = "curves"
@@ -486,10 +488,12 @@ def window_change_interval(at_s: Sequence[float], at_end: Sequence[float],
     return float(res.confidence_interval.low), float(res.confidence_interval.high)
 
 
-def plateau_window_rows(curves: Curves, width: int = WINDOW) -> list[list[str]]:
+def plateau_window_rows(curves: Curves, width: int = WINDOW,
+                        band: float = BAND) -> list[list[str]]:
     """`plateau_rows` read on window means instead of single evaluations: per seed trained on past
     a shorter group's S, the mean of its CRR readings in (S - width, S] and in (end - width, end],
-    their change and its interval. A single checkpoint moves by more than the episode noise of
+    their change and its interval, and where its curve is flat from (`flat_from`, within `band`).
+    A single checkpoint moves by more than the episode noise of
     its reading (docs/curves/issue8.md, section 31), and a window of evaluations averages over
     checkpoints. The window at S reads the shorter group's run of the seed, else the longer run."""
     crr = metric_key("crr", curves.budget)
@@ -506,10 +510,32 @@ def plateau_window_rows(curves: Curves, width: int = WINDOW) -> list[list[str]]:
             change = f"{statistics.fmean(b) - statistics.fmean(a):+.3f}"
             ci = window_change_interval(a, b)
             interval = f"[{ci[0]:+.3f}, {ci[1]:+.3f}]" if ci else GAP
-        end_text = _window_text(b) + (f" @{end_step} ({r.status.lower()})" if end_step != s_long else "")
+        end_text = _window_text(b) + (f" @{end_step} ({r.status.lower()})"
+                                      if end_step != s_long else "")
+        flat = flat_from(own, warmup, end_step, width, band)
         rows.append([long.label, str(r.seed), f"{s_short - warmup}", f"{s_long - warmup}",
-                     _window_text(a), end_text, change, interval])
+                     _window_text(a), end_text, change, interval,
+                     GAP if flat is None else str(flat)])
     return rows
+
+
+def flat_from(history: Sequence[tuple[int, float]], warmup: int, end: int, width: int,
+              band: float = BAND) -> int | None:
+    """Where a curve flattens: the first window end e = warmup + k * width (k >= 1) from which
+    the mean of every later window up to `end` is within `band` of the mean of the window ending
+    at e (issue 8's rule for the next S, docs/curves/issue8.md, section 29), as an actor step
+    (e - warmup). None when no window end before the last qualifies, or a window is empty."""
+    ends = list(range(warmup + width, end + 1, width))
+    means = []
+    for e in ends:
+        readings = window_readings(history, e, width)
+        if not readings:
+            return None
+        means.append(statistics.fmean(readings))
+    for k, m in enumerate(means[:-1]):
+        if all(abs(later - m) <= band for later in means[k + 1:]):
+            return ends[k] - warmup
+    return None
 
 
 def _window_text(readings: Sequence[float]) -> str:
@@ -545,7 +571,7 @@ def _after_first_policy_evaluation(history: Sequence[tuple[int, float]], warmup:
     return [v for _, v in policy[1:] if math.isfinite(v)]
 
 
-def render_md(curves: Curves, window: int = WINDOW) -> str:
+def render_md(curves: Curves, window: int = WINDOW, band: float = BAND) -> str:
     """One row per group at its last step; a metric whose last step is earlier says so (@step).
     With CRR among the metrics, a second table reads each curve at S/2 and S (`halfway_rows`),
     a third each longer run at S and at its end (`plateau_rows`), and a fourth the same on
@@ -587,11 +613,15 @@ def render_md(curves: Curves, window: int = WINDOW) -> str:
                     "past that group's S: its CRR at S (the shorter run of the same seed) against "
                     "its CRR at its own end. Steps count the actor's, as above."]
         out += ["", *markdown_table(["group", "seed", "S", "trained to", "window mean at S",
-                                     "window mean at its end", "change", "95% interval"],
-                                    plateau_window_rows(curves, window)),
+                                     "window mean at its end", "change", "95% interval",
+                                     f"flat from (±{band:g})"],
+                                    plateau_window_rows(curves, window, band)),
                 "", f"The same seeds, each side the mean of the CRR readings in the {window:,} "
                     "steps up to it (their count in parentheses); the interval is a percentile "
-                    "bootstrap of the change, each window's readings resampled on their own."]
+                    "bootstrap of the change, each window's readings resampled on their own "
+                    "(neighbouring checkpoints are correlated, so it is narrow). Flat from: the "
+                    f"first window end (every {window:,} actor steps) from which every later "
+                    f"window's mean, up to the run's end, is within {band:g} of that window's."]
     if curves.warnings:
         out += ["", "Warnings:"] + [f"- {w}" for w in curves.warnings]
     return "\n".join(out) + "\n"

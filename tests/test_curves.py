@@ -15,7 +15,7 @@ from scipy.stats import bootstrap
 
 from aegis.cli import main
 from aegis.curves import (BOOTSTRAP_SEED, CurveRun, build_curves, group_runs, halfway_rows,
-                          halfway_step, metric_keys, plateau_rows, plateau_window_rows, render_md,
+                          flat_from, halfway_step, metric_keys, plateau_rows, plateau_window_rows, render_md,
                           seed_interval, window_change_interval, window_readings)
 from aegis.errors import ConfigError, DataError
 
@@ -124,6 +124,19 @@ def test_window_change_interval_matches_a_hand_case_and_scipy():
     assert low < 0.0475 < high
 
 
+def test_flat_from_is_the_first_window_from_which_every_later_mean_stays_in_the_band():
+    # Warmup 100, windows of 10 ending at 110, 120, 130, 140, 150: means 0.10, 0.30, 0.33, 0.36, 0.31.
+    history = [(105, 0.1), (110, 0.1), (115, 0.3), (120, 0.3), (130, 0.33), (140, 0.36), (150, 0.31)]
+    # From 120 (0.30) the 0.36 at 140 is 0.06 off; from 130 (0.33) every later one is within 0.03.
+    assert flat_from(history, 100, 150, 10, band=0.05) == 30
+    assert flat_from(history, 100, 150, 10, band=0.1) == 20
+    assert flat_from(history, 100, 150, 10, band=0.3) == 10
+    # From 140 (0.36) the last is 0.05 off: with a band of 0.02 only the last window is left.
+    assert flat_from(history, 100, 150, 10, band=0.02) is None
+    # An empty window leaves the curve unread.
+    assert flat_from([(110, 0.1), (130, 0.2)], 100, 130, 10) is None
+
+
 def test_plateau_window_table_reads_means_over_the_window_up_to_s_and_up_to_the_end():
     # S = 40 actor steps after a warmup of 20 (steps 60), trained on to 3S (steps 140); window 20.
     short = [run(0, {CRR: [(30, 0.9), (45, 0.30), (50, 0.34), (60, 0.32)]}, steps=60, critic_warmup=20)]
@@ -142,10 +155,12 @@ def test_plateau_window_table_reads_means_over_the_window_up_to_s_and_up_to_the_
     assert s0[:5] == ["40", "120", "0.320 (3)", "0.420 (2)", "+0.100"]
     low, high = (float(x) for x in s0[5].strip("[]").split(", "))
     assert 0.06 <= low < 0.1 < high <= 0.14
+    assert s0[6] == "—"  # its window (20, 40] holds no reading, so where it flattens is unread
     # Seed 1 ends at 130: (110, 130] holds 0.5 and 0.6, flagged as running; (40, 60] its own 0.2, 0.4.
     assert rows[(label, "1")][:5] == ["40", "120", "0.300 (2)", "0.550 (2) @130 (running)", "+0.250"]
     md = render_md(curves, window=20)
-    assert re.search(r"\| window mean at S +\| window mean at its end +\| change +\| 95% interval", md)
+    assert re.search(r"\| window mean at S +\| window mean at its end +\| change +\| 95% interval"
+                     r" +\| flat from \(±0.05\)", md)
     assert "the CRR readings in the 20 steps up to it" in md
 
 
@@ -450,6 +465,8 @@ def test_finished_only_no_log_and_no_parent(store, tmp_path, monkeypatch, capsys
      "aegis curves: error: --pool: unknown config field 'evalevery'"),
     (["--experiment", "grid", "--window", "0"],
      "aegis curves: error: --window must be a positive number of steps, got 0"),
+    (["--experiment", "grid", "--band", "nan"],
+     "aegis curves: error: --band must be a positive number, got nan"),
 ])
 def test_cli_errors_are_one_line_exit_2(store, tmp_path, monkeypatch, capsys, argv, message):
     uri, _ = store

@@ -50,6 +50,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                         help="the plateau table's window: each side of a run trained on past S "
                              "is also read as the mean of its CRR readings in the last STEPS "
                              "steps up to S and up to its end (default: 10000)")
+    parser.add_argument("--band", type=float, default=None, metavar="CRR",
+                        help="the plateau table's band: where each trained-on seed's window "
+                             "means stay within CRR of one another from (default: 0.05)")
     parser.add_argument("--no-log", action="store_true",
                         help="do not log the files on the sweep's parent run")
     parser.set_defaults(func=_curves)
@@ -57,7 +60,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 def _curves(args: argparse.Namespace) -> int:
     from aegis.atomic import atomic_write
-    from aegis.curves import (ARTIFACT_DIR, METRICS, WINDOW, build_curves, check_pool,
+    from aegis.curves import (ARTIFACT_DIR, BAND, METRICS, WINDOW, build_curves, check_pool,
                               log_on_parent, metric_keys, plot_curves, read_curve_runs, render_csv,
                               render_md)
     from aegis.errors import ConfigError
@@ -70,6 +73,9 @@ def _curves(args: argparse.Namespace) -> int:
     window = WINDOW if args.window is None else args.window
     if window <= 0:
         raise ConfigError(f"--window must be a positive number of steps, got {window}")
+    band = BAND if args.band is None else args.band
+    if not (math.isfinite(band) and band > 0):
+        raise ConfigError(f"--band must be a positive number, got {args.band}")
     runs = read_curve_runs(args.experiment, keys.values(), args.sweep, args.finished_only)
     title = (f"Experiment {args.experiment}" + (f", sweep {args.sweep}" if args.sweep else "")
              + f", δ0 = {float(args.budget)!r}")
@@ -79,7 +85,7 @@ def _curves(args: argparse.Namespace) -> int:
     out = args.out or Path("curves") / re.sub(r"[^A-Za-z0-9_.=-]", "_", args.experiment)
     csv_path = atomic_write(out / "curves.csv", lambda tmp: tmp.write_text(render_csv(curves)))
     png_path = plot_curves(curves, out / "curves.png")
-    sys.stdout.write(render_md(curves, window))
+    sys.stdout.write(render_md(curves, window, band))
     print(f"\nwrote {csv_path} and {png_path}")
     if args.no_log:
         return 0
