@@ -493,9 +493,9 @@ def plateau_window_rows(curves: Curves, width: int = WINDOW,
     """`plateau_rows` read on window means instead of single evaluations: per seed trained on past
     a shorter group's S, the mean of its CRR readings in (S - width, S] and in (end - width, end],
     their change and its interval, and where its curve is flat from (`flat_from`, within `band`).
-    A single checkpoint moves by more than the episode noise of
-    its reading (docs/curves/issue8.md, section 31), and a window of evaluations averages over
-    checkpoints. The window at S reads the shorter group's run of the seed, else the longer run."""
+    A single checkpoint moves by more than the episode noise of its reading (docs/curves/issue8.md,
+    section 31), and a window of evaluations averages over checkpoints. The window at S reads the
+    shorter group's run of the seed, else the longer run."""
     crr = metric_key("crr", curves.budget)
     rows = []
     for long, r, base, s_short, s_long, warmup in _trained_on(curves):
