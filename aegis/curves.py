@@ -442,6 +442,17 @@ def _trained_on(curves: Curves):
                 yield long, r, shorter.get(r.seed), s_short, s_long, warmup
 
 
+def _end_step(logged: Mapping[int, float], s_long: int) -> int:
+    """Where a trained-on run is read at its end: its `steps`, or, short of them (RUNNING), its
+    latest reading."""
+    return s_long if s_long in logged or not logged else max(logged)
+
+
+def _end_flag(run: CurveRun, end_step: int, s_long: int) -> str:
+    """` @step (running)` where a run is read short of its `steps`, else nothing."""
+    return f" @{end_step} ({run.status.lower()})" if end_step != s_long else ""
+
+
 def plateau_rows(curves: Curves) -> list[list[str]]:
     """Per seed of a group trained on past another group's end (the same config but a larger
     `steps`, such as S to 3S): that seed's CRR at the shorter group's end and at its own, and the
@@ -454,14 +465,12 @@ def plateau_rows(curves: Curves) -> list[list[str]]:
         own = _by_step(r.history.get(crr, ()))
         at_s = _by_step(base.history.get(crr, ())).get(s_short) if base else None
         at_s = own.get(s_short) if at_s is None else at_s
-        end_step = s_long if s_long in own or not own else max(own)
+        end_step = _end_step(own, s_long)
         at_end = own.get(end_step)
         change = (f"{at_end - at_s:+.3f}" if at_s is not None and at_end is not None
                   and math.isfinite(at_s) and math.isfinite(at_end) else GAP)
-        end_text = _value(at_end) + (f" @{end_step} ({r.status.lower()})"
-                                     if end_step != s_long else "")
         rows.append([long.label, str(r.seed), f"{s_short - warmup}", f"{s_long - warmup}",
-                     _value(at_s), end_text, change])
+                     _value(at_s), _value(at_end) + _end_flag(r, end_step, s_long), change])
     return rows
 
 
@@ -502,20 +511,17 @@ def plateau_window_rows(curves: Curves, width: int = WINDOW,
         own = r.history.get(crr, ())
         a = window_readings(base.history.get(crr, ()), s_short, width) if base else []
         a = a or window_readings(own, s_short, width)
-        logged = _by_step(own)
-        end_step = s_long if s_long in logged or not logged else max(logged)
+        end_step = _end_step(_by_step(own), s_long)
         b = window_readings(own, end_step, width)
         change, interval = GAP, GAP
         if a and b:
             change = f"{statistics.fmean(b) - statistics.fmean(a):+.3f}"
             ci = window_change_interval(a, b)
             interval = f"[{ci[0]:+.3f}, {ci[1]:+.3f}]" if ci else GAP
-        end_text = _window_text(b) + (f" @{end_step} ({r.status.lower()})"
-                                      if end_step != s_long else "")
         flat = flat_from(own, warmup, end_step, width, band)
         rows.append([long.label, str(r.seed), f"{s_short - warmup}", f"{s_long - warmup}",
-                     _window_text(a), end_text, change, interval,
-                     GAP if flat is None else str(flat)])
+                     _window_text(a), _window_text(b) + _end_flag(r, end_step, s_long), change,
+                     interval, GAP if flat is None else str(flat)])
     return rows
 
 

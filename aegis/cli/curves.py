@@ -10,7 +10,7 @@ from pathlib import Path
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
-    from aegis.curves import DEFAULT_BUDGET, METRICS
+    from aegis.curves import BAND, DEFAULT_BUDGET, METRICS, WINDOW
 
     parser = subparsers.add_parser(
         "curves", help="learning curves of a sweep's runs: mean and 95%% interval over seeds",
@@ -46,13 +46,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                         help="leave out RUNNING runs (by default they count, flagged)")
     parser.add_argument("--out", type=Path, default=None, metavar="DIR",
                         help="where curves.csv and curves.png go (default: curves/<experiment>)")
-    parser.add_argument("--window", type=int, default=None, metavar="STEPS",
+    parser.add_argument("--window", type=int, default=WINDOW, metavar="STEPS",
                         help="the plateau table's window: each side of a run trained on past S "
                              "is also read as the mean of its CRR readings in the last STEPS "
-                             "steps up to S and up to its end (default: 10000)")
-    parser.add_argument("--band", type=float, default=None, metavar="CRR",
+                             f"steps up to S and up to its end (default: {WINDOW})")
+    parser.add_argument("--band", type=float, default=BAND, metavar="CRR",
                         help="the plateau table's band: where each trained-on seed's window "
-                             "means stay within CRR of one another from (default: 0.05)")
+                             f"means stay within CRR of one another from (default: {BAND})")
     parser.add_argument("--no-log", action="store_true",
                         help="do not log the files on the sweep's parent run")
     parser.set_defaults(func=_curves)
@@ -60,9 +60,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 def _curves(args: argparse.Namespace) -> int:
     from aegis.atomic import atomic_write
-    from aegis.curves import (ARTIFACT_DIR, BAND, METRICS, WINDOW, build_curves, check_pool,
-                              log_on_parent, metric_keys, plot_curves, read_curve_runs, render_csv,
-                              render_md)
+    from aegis.curves import (ARTIFACT_DIR, METRICS, build_curves, check_pool, log_on_parent,
+                              metric_keys, plot_curves, read_curve_runs, render_csv, render_md)
     from aegis.errors import ConfigError
 
     if not (math.isfinite(args.budget) and args.budget > 0):
@@ -70,11 +69,9 @@ def _curves(args: argparse.Namespace) -> int:
     names = list(dict.fromkeys(args.metric)) or list(METRICS)
     keys = metric_keys(names, args.budget)  # an unknown name fails here, before MLflow loads
     check_pool(args.pool)
-    window = WINDOW if args.window is None else args.window
-    if window <= 0:
-        raise ConfigError(f"--window must be a positive number of steps, got {window}")
-    band = BAND if args.band is None else args.band
-    if not (math.isfinite(band) and band > 0):
+    if args.window <= 0:
+        raise ConfigError(f"--window must be a positive number of steps, got {args.window}")
+    if not (math.isfinite(args.band) and args.band > 0):
         raise ConfigError(f"--band must be a positive number, got {args.band}")
     runs = read_curve_runs(args.experiment, keys.values(), args.sweep, args.finished_only)
     title = (f"Experiment {args.experiment}" + (f", sweep {args.sweep}" if args.sweep else "")
@@ -85,7 +82,7 @@ def _curves(args: argparse.Namespace) -> int:
     out = args.out or Path("curves") / re.sub(r"[^A-Za-z0-9_.=-]", "_", args.experiment)
     csv_path = atomic_write(out / "curves.csv", lambda tmp: tmp.write_text(render_csv(curves)))
     png_path = plot_curves(curves, out / "curves.png")
-    sys.stdout.write(render_md(curves, window, band))
+    sys.stdout.write(render_md(curves, args.window, args.band))
     print(f"\nwrote {csv_path} and {png_path}")
     if args.no_log:
         return 0
