@@ -331,3 +331,40 @@ def test_a_parent_exported_while_its_launcher_ran_is_exported_again_and_never_im
     last = A.export_runs(client, ["long"], folder, source)
     assert not last.done and {why for _, why in last.skipped} == {"already exported"}
     assert not [p for p in (folder / "long").iterdir() if p.name.startswith(".")]
+
+
+def test_an_export_stopped_between_its_renames_leaves_no_dot_folder_once_redone(tmp_path, monkeypatch):
+    # A RUNNING parent is exported again by each export; this one stops after moving the old
+    # record aside and before putting the new one in place, and another was killed outright
+    # while it wrote its staging folder.
+    source = f"sqlite:///{tmp_path / 'a.db'}"
+    client = _client(source)
+    eid = client.create_experiment("long", artifact_location=(tmp_path / "art").as_uri())
+    parent = client.create_run(eid, run_name="sweep", tags={"aegis.kind": "sweep"}).info.run_id
+    job = client.create_run(eid, run_name="HalfCheetahVel-a0.5-n8-s0", tags={
+        "aegis.kind": "job", "aegis.config_digest": "d1", "mlflow.parentRunId": parent}).info.run_id
+    client.set_terminated(job, "FINISHED")
+    folder = tmp_path / "archive"
+    A.export_runs(client, ["long"], folder, source)
+
+    replace, calls = A.os.replace, []
+
+    def stop_at_the_second(src, dst):
+        calls.append(dst)
+        if len(calls) == 2:
+            raise KeyboardInterrupt
+        replace(src, dst)
+
+    monkeypatch.setattr(A.os, "replace", stop_at_the_second)
+    with pytest.raises(KeyboardInterrupt):
+        A.export_runs(client, ["long"], folder, source)
+    monkeypatch.setattr(A.os, "replace", replace)
+    runs = folder / "long"
+    [moved] = [p.name for p in runs.iterdir() if p.name.startswith(".")]
+    assert moved.startswith(f".{parent}.old.") and not (runs / parent).exists()
+    (runs / f".{parent}.killed").mkdir()
+    (runs / f".{job}x.other").mkdir()  # another run's name, one character longer: not this one's
+
+    A.export_runs(client, ["long"], folder, source)
+    assert json.loads((runs / parent / "run.json").read_text())["status"] == "RUNNING"
+    assert sorted(p.name for p in runs.iterdir() if p.name.startswith(".")) == [f".{job}x.other"]

@@ -130,16 +130,25 @@ def _export_run(client, run, experiment: str, target: Path, max_artifact_bytes: 
         (staging / RUN_FILE).write_text(json.dumps(record, indent=1, sort_keys=True) + "\n")
         if target.exists():  # an export that stopped before its run.json, or one of a live run
             # Moved aside, not deleted, until the new one is in place: a stop between the two
-            # leaves both in dot folders, and the next export writes the run again.
+            # leaves it in a dot folder, which the next export clears once it has the run again.
             old = Path(tempfile.mkdtemp(prefix=f".{target.name}.old.", dir=target.parent))
             os.replace(target, old / target.name)
             os.replace(staging, target)
-            shutil.rmtree(old, ignore_errors=True)
         else:
             os.replace(staging, target)
     except BaseException:
         shutil.rmtree(staging, ignore_errors=True)
         raise
+    _clear_stopped_exports(target)
+
+
+def _clear_stopped_exports(target: Path) -> None:
+    """Delete the dot folders that exports of this run left beside `target` (the copy one moved
+    aside, or the staging folder of one killed outright): the run is now in place, so they hold
+    nothing the folder needs. Two exports into one folder at once are not supported."""
+    for leftover in target.parent.glob(f".{target.name}.*"):
+        if leftover.is_dir():
+            shutil.rmtree(leftover, ignore_errors=True)
 
 
 def _exported_running(target: Path) -> bool:
