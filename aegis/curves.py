@@ -483,18 +483,16 @@ def window_readings(history: Sequence[tuple[int, float]], end: int, width: int) 
 def window_change_interval(at_s: Sequence[float], at_end: Sequence[float],
                            confidence: float = CONFIDENCE) -> tuple[float, float] | None:
     """Percentile bootstrap interval of mean(at_end) - mean(at_s), each window's readings
-    resampled on their own (scipy.stats.bootstrap, unpaired); None with fewer than 2 a side.
-    Neighbouring checkpoints' readings are correlated, so this is narrower than the truth."""
+    resampled on their own (`aegis.intervals.difference_interval`, as `aegis compare` reads two
+    checkpoints' episodes); None with fewer than 2 a side. Neighbouring checkpoints' readings are
+    correlated, so this is narrower than the truth."""
     if len(at_s) < 2 or len(at_end) < 2:
         return None
-    import numpy as np
-    from scipy.stats import bootstrap
+    from aegis.intervals import Bootstrap, Sample, difference_interval
 
-    res = bootstrap((np.asarray(at_end), np.asarray(at_s)),
-                    lambda b, a, axis: np.mean(b, axis=axis) - np.mean(a, axis=axis),
-                    paired=False, vectorized=True, n_resamples=10_000, confidence_level=confidence,
-                    method="percentile", random_state=BOOTSTRAP_SEED)
-    return float(res.confidence_interval.low), float(res.confidence_interval.high)
+    ci = difference_interval([Sample.of(at_s)], [Sample.of(at_end)],
+                             Bootstrap(confidence=confidence, seed=BOOTSTRAP_SEED))
+    return ci.low, ci.high
 
 
 def plateau_window_rows(curves: Curves, width: int = WINDOW,
