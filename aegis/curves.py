@@ -448,9 +448,10 @@ def _end_step(logged: Mapping[int, float], s_long: int) -> int:
     return s_long if s_long in logged or not logged else max(logged)
 
 
-def _end_flag(run: CurveRun, end_step: int, s_long: int) -> str:
-    """` @step (running)` where a run is read short of its `steps`, else nothing."""
-    return f" @{end_step} ({run.status.lower()})" if end_step != s_long else ""
+def _end_flag(run: CurveRun, end_step: int, s_long: int, warmup: int) -> str:
+    """` @step (running)` where a run is read short of its `steps`, else nothing; the step is the
+    actor's, as in the rest of the row."""
+    return f" @{end_step - warmup} ({run.status.lower()})" if end_step != s_long else ""
 
 
 def plateau_rows(curves: Curves) -> list[list[str]]:
@@ -470,7 +471,7 @@ def plateau_rows(curves: Curves) -> list[list[str]]:
         change = (f"{at_end - at_s:+.3f}" if at_s is not None and at_end is not None
                   and math.isfinite(at_s) and math.isfinite(at_end) else GAP)
         rows.append([long.label, str(r.seed), f"{s_short - warmup}", f"{s_long - warmup}",
-                     _value(at_s), _value(at_end) + _end_flag(r, end_step, s_long), change])
+                     _value(at_s), _value(at_end) + _end_flag(r, end_step, s_long, warmup), change])
     return rows
 
 
@@ -518,7 +519,7 @@ def plateau_window_rows(curves: Curves, width: int = WINDOW,
             interval = f"[{ci[0]:+.3f}, {ci[1]:+.3f}]" if ci else GAP
         flat = flat_from(own, warmup, end_step, width, band)
         rows.append([long.label, str(r.seed), f"{s_short - warmup}", f"{s_long - warmup}",
-                     _window_text(a), _window_text(b) + _end_flag(r, end_step, s_long), change,
+                     _window_text(a), _window_text(b) + _end_flag(r, end_step, s_long, warmup), change,
                      interval, GAP if flat is None else str(flat)])
     return rows
 

@@ -83,7 +83,8 @@ def test_plateau_table_reads_a_longer_run_at_the_shorter_groups_end_and_at_its_o
     short = [run(0, {CRR: [(30, 0.2), (40, 0.30)]}, steps=40, critic_warmup=20),
              run(1, {CRR: [(30, 0.1), (40, 0.25)]}, steps=40, critic_warmup=20)]
     long = [run(0, {CRR: [(50, 0.3), (80, 0.27)]}, steps=80, critic_warmup=20),
-            # Seed 1 is still running: its latest reading stands in for its end, flagged.
+            # Seed 1 is still running: its latest reading stands in for its end, flagged at the actor's
+            # step (60 less the warmup's 20), as the row's other steps are.
             run(1, {CRR: [(50, 0.2), (60, 0.40)]}, steps=80, critic_warmup=20, status="RUNNING"),
             # Seed 2 has no shorter run and no reading at S of its own.
             run(2, {CRR: [(80, 0.5)]}, steps=80, critic_warmup=20),
@@ -94,7 +95,7 @@ def test_plateau_table_reads_a_longer_run_at_the_shorter_groups_end_and_at_its_o
     label = f"{HC} a=0.5 steps=80"
     assert set(rows) == {(label, "0"), (label, "1"), (label, "2")}
     assert rows[(label, "0")] == ["20", "60", "0.300", "0.270", "-0.030"]
-    assert rows[(label, "1")] == ["20", "60", "0.250", "0.400 @60 (running)", "+0.150"]
+    assert rows[(label, "1")] == ["20", "60", "0.250", "0.400 @40 (running)", "+0.150"]
     assert rows[(label, "2")] == ["20", "60", "—", "0.500", "—"]
     assert re.search(r"\| CRR at S +\| CRR at its end +\| change", render_md(curves))
     # With no pair of groups apart in steps alone, there is no table.
@@ -156,8 +157,8 @@ def test_plateau_window_table_reads_means_over_the_window_up_to_s_and_up_to_the_
     low, high = (float(x) for x in s0[5].strip("[]").split(", "))
     assert 0.06 <= low < 0.1 < high <= 0.14
     assert s0[6] == "—"  # its window (20, 40] holds no reading, so where it flattens is unread
-    # Seed 1 ends at 130: (110, 130] holds 0.5 and 0.6, flagged as running; (40, 60] its own 0.2, 0.4.
-    assert rows[(label, "1")][:5] == ["40", "120", "0.300 (2)", "0.550 (2) @130 (running)", "+0.250"]
+    # Seed 1 ends at 130, the actor's 110: (110, 130] holds 0.5 and 0.6, flagged as running; (40, 60] its own 0.2, 0.4.
+    assert rows[(label, "1")][:5] == ["40", "120", "0.300 (2)", "0.550 (2) @110 (running)", "+0.250"]
     md = render_md(curves, window=20)
     assert re.search(r"\| window mean at S +\| window mean at its end +\| change +\| 95% interval"
                      r" +\| flat from \(±0.05\)", md)
