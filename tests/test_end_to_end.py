@@ -71,12 +71,17 @@ def test_smoke_train_then_eval(tmp_path, data_dir):
     assert len(other.stderr.strip().splitlines()) == 1
 
     evald = tmp_path / "eval"
-    res = _eval(out / "checkpoint.pt", "--budgets", "1", "4", "--episodes", "1",
+    res = _eval(out / "checkpoint.pt", "--budgets", "1", "4", "--episodes", "1", "--steps",
                 "--out", str(evald), env=env)
     assert res.returncode == 0, res.stderr
     rows = list(csv.DictReader(open(evald / "eval.csv")))
     assert sorted(r["budget"] for r in rows) == ["1.0", "4.0"]
     assert (evald / "budgets.png").read_bytes()[:4] == b"\x89PNG"
+    # --steps: a row per step of each episode, starting from its delta_0
+    steps = list(csv.DictReader(open(evald / "steps.csv")))
+    assert len(steps) == sum(int(r["length"]) for r in rows)
+    assert {(r["budget"], float(r["delta"])) for r in steps if r["t"] == "0"} == {("1.0", 1.0), ("4.0", 4.0)}
+    assert "steps.csv" in res.stdout
 
     # One candidate: the policy's own sample, which Q_r can never overrule.
     res = _eval(out / "checkpoint.pt", "--episodes", "1", "--candidates", "1",

@@ -391,6 +391,38 @@ def test_an_episode_never_in_budget_counts_its_length_and_plain_policies_report_
     assert plain.to_rows()[0]["fallback_decisions"] is None
 
 
+class SpeedDecider(ScriptedDecider):
+    """ScriptedDecider acting 0.1 t at step t, with Q_f(s_t, a_t) = t."""
+
+    def decide(self, observations, budgets):
+        d = super().decide(observations, budgets)
+        return dataclasses.replace(d, actions=0.1 * observations[:, :1], q_f=observations[:, 0].astype(np.float64))
+
+
+def test_the_step_trace_has_each_steps_speed_cost_budget_q_f_and_fallback(tmp_path):
+    factory = lambda: MovingEnv(cost_steps=(1, 2), terminate_after={1: 2, 2: 5})  # noqa: E731
+    report = run([0.6, 1.0], policy=SpeedDecider(), env_factory=factory)
+    rows = report.step_rows()
+    assert len(rows) == 2 * (10 + 2 + 5)  # every step of the 10-, 2- and 5-step episodes
+    ep = [r for r in rows if r["budget"] == 0.6 and r["episode"] == 0]
+    assert [r["t"] for r in ep] == list(range(10))
+    # From 0.6 (costs at t = 1, 2, gamma 0.5): 0.6, 1.2, 0.4, -1.2, then doubling below zero
+    assert [r["delta"] for r in ep] == pytest.approx([0.6, 1.2, 0.4, -1.2, -2.4, -4.8, -9.6, -19.2, -38.4, -76.8])
+    assert [r["cost"] for r in ep] == [0, 1, 1, 0, 0, 0, 0, 0, 0, 0]
+    assert [r["speed"] for r in ep] == pytest.approx([0.1 * t for t in range(10)])
+    assert [r["q_f"] for r in ep] == [float(t) for t in range(10)]
+    assert all(r["fallback"] for r in ep)  # delta_t < 1.9 throughout
+    # From 1.0 the budget reaches the cap 2 at t = 1, so only t = 0 falls back
+    assert [r["fallback"] for r in rows if r["budget"] == 1.0 and r["episode"] == 0] == [True] + [False] * 9
+    # `terminated` marks the last step of an episode that ended early, not the time limit's
+    assert [(r["episode"], r["t"]) for r in rows if r["terminated"]] == [(1, 1), (2, 4)] * 2
+    back = list(csv.DictReader(open(report.write_steps_csv(tmp_path / "steps.csv"))))
+    assert len(back) == len(rows) and float(back[3]["delta"]) == pytest.approx(-1.2) and back[3]["fallback"] == "True"
+    # A plain policy in an env without velocities: no speed, no Q_f, no fallback to report
+    plain = run([1.0]).step_rows()
+    assert {(r["speed"], r["q_f"], r["fallback"]) for r in plain} == {(None, None, False)}
+
+
 def test_policy_calibration_by_hand():
     from aegis.evaluation.rollout import policy_calibration
 

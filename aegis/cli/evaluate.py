@@ -41,6 +41,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="DSRL file whose return range normalizes CRR (default: the run's data)")
     p.add_argument("--out", type=Path, default=None,
                    help="where eval.csv and budgets.png go (default: beside the checkpoint)")
+    p.add_argument("--steps", action="store_true",
+                   help="also write steps.csv, a row per step of each episode (speed, cost, "
+                        "delta_t, the acting candidate's Q_f, fallback): where a budget went")
     p.add_argument("--device", default="auto", help="cpu, cuda, cuda:N or auto (default)")
     add_threads_argument(p)
     p.add_argument("--compile", choices=("auto", "on", "off"), default="auto",
@@ -84,6 +87,8 @@ def handle(args: argparse.Namespace) -> int:
     out = args.out or args.checkpoint.parent
     report.write_csv(out / "eval.csv")
     plot_budgets(report, out / "budgets.png")
+    if args.steps:
+        report.write_steps_csv(out / "steps.csv")
     print_evaluation(report, console())
-    print(f"wrote {out / 'eval.csv'} and {out / 'budgets.png'}")
+    print(f"wrote {out / 'eval.csv'}, {out / 'budgets.png'}" + (f" and {out / 'steps.csv'}" if args.steps else ""))
     return 0

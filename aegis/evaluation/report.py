@@ -139,6 +139,24 @@ class BudgetSummary:
 
 
 @dataclass(frozen=True, eq=False)
+class StepTrace:
+    """Every step of every episode, as (episodes, episode_len) arrays in `EpisodeResults`' episode
+    order; entries past an episode's length are NaN (False for `fallback`). It shows where a
+    budget went: the step at which delta_t first goes negative, against the speed and cost
+    around it and whether the filter still passed."""
+
+    speed: np.ndarray
+    """The velocity the task's cost measures (NaN: the environment reports none)."""
+    cost: np.ndarray
+    delta: np.ndarray
+    """delta_t, the remaining budget the decision at step t saw."""
+    q_f: np.ndarray
+    """Q_f(s_t, a_t) of the acting candidate (NaN: the policy does not report it)."""
+    fallback: np.ndarray
+    """Whether no candidate had Q_f <= delta_t at step t (False: it did, or not reported)."""
+
+
+@dataclass(frozen=True, eq=False)
 class EvaluationReport:
     task: TaskSpec
     gamma: float
@@ -148,6 +166,7 @@ class EvaluationReport:
     """Episodes per budget."""
     return_range: tuple[float, float] | None
     results: EpisodeResults
+    steps: StepTrace | None = None
 
     def normalize(self, reward_return: np.ndarray) -> np.ndarray | None:
         """(R - R_min) / (R_max - R_min) with `return_range`; None without one."""
@@ -234,17 +253,44 @@ class EvaluationReport:
 
     def write_csv(self, path: str | os.PathLike) -> Path:
         """Write `to_rows()` as CSV, atomically; empty cells where a value does not apply."""
-        from aegis.atomic import atomic_write
+        return _write_rows(path, self.to_rows())
 
-        rows = self.to_rows()
-        buf = io.StringIO()
-        writer = csv.DictWriter(buf, fieldnames=list(rows[0]), lineterminator="\n")
-        writer.writeheader()
-        writer.writerows({k: ("" if v is None else v) for k, v in row.items()} for row in rows)
-        path = Path(path)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        atomic_write(path, lambda tmp: tmp.write_text(buf.getvalue()))
-        return path
+    def step_rows(self) -> list[dict[str, object]]:
+        """One dict per step of each episode (`steps`): budget, episode, t, speed, cost, delta_t,
+        the acting candidate's Q_f, whether it fell back, and `terminated` on the step that ended
+        an episode early."""
+        if self.steps is None:
+            raise ValueError("this evaluation kept no step trace")
+        res, tr = self.results, self.steps
+        rows = []
+        for i in range(len(res.budget)):
+            last = int(res.length[i]) - 1
+            for t in range(last + 1):
+                rows.append({
+                    "budget": float(res.budget[i]), "episode": int(res.episode[i]),
+                    "env_seed": int(res.env_seed[i]), "t": t,
+                    "speed": _float_cell(tr.speed[i, t]), "cost": float(tr.cost[i, t]),
+                    "delta": float(tr.delta[i, t]), "q_f": _float_cell(tr.q_f[i, t]),
+                    "fallback": bool(tr.fallback[i, t]),
+                    "terminated": bool(res.terminated[i]) and t == last})
+        return rows
+
+    def write_steps_csv(self, path: str | os.PathLike) -> Path:
+        """Write `step_rows()` as CSV, atomically."""
+        return _write_rows(path, self.step_rows())
+
+
+def _write_rows(path: str | os.PathLike, rows: list[dict[str, object]]) -> Path:
+    from aegis.atomic import atomic_write
+
+    buf = io.StringIO()
+    writer = csv.DictWriter(buf, fieldnames=list(rows[0]), lineterminator="\n")
+    writer.writeheader()
+    writer.writerows({k: ("" if v is None else v) for k, v in row.items()} for row in rows)
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    atomic_write(path, lambda tmp: tmp.write_text(buf.getvalue()))
+    return path
 
 
 def _cell(value: float) -> int | None:

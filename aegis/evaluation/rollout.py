@@ -23,7 +23,7 @@ from aegis.learner.budget import budget_cap, budget_transition
 from aegis.envs.tasks import TaskSpec, get_task, make_env
 from aegis.errors import ConfigError
 from aegis.evaluation.policy import Policy
-from aegis.evaluation.report import EpisodeResults, EvaluationReport
+from aegis.evaluation.report import EpisodeResults, EvaluationReport, StepTrace
 
 
 def evaluate(policy: Policy, task: str | TaskSpec, budgets: Sequence[float] | None = None,
@@ -54,17 +54,18 @@ def evaluate(policy: Policy, task: str | TaskSpec, budgets: Sequence[float] | No
     factory = env_factory or (lambda: make_env(spec))
     envs = [factory() for _ in range(len(deltas) * episodes)]
     try:
-        results = _run(policy, envs, spec, np.repeat(deltas, episodes), episodes, gamma, seed,
-                       progress)
+        results, steps = _run(policy, envs, spec, np.repeat(deltas, episodes), episodes, gamma,
+                              seed, progress)
     finally:
         for env in envs:
             env.close()
     return EvaluationReport(task=spec, gamma=gamma, seed=seed, budgets=tuple(deltas.tolist()),
-                            episodes=episodes, return_range=return_range, results=results)
+                            episodes=episodes, return_range=return_range, results=results,
+                            steps=steps)
 
 
 def _run(policy: Policy, envs: list[gym.Env], spec: TaskSpec, delta0: np.ndarray, episodes: int,
-         gamma: float, seed: int, progress: bool) -> EpisodeResults:
+         gamma: float, seed: int, progress: bool) -> tuple[EpisodeResults, StepTrace]:
     n = len(envs)
     cap = budget_cap(gamma, spec.cost_bound)
     space = envs[0].action_space
@@ -82,12 +83,14 @@ def _run(policy: Policy, envs: list[gym.Env], spec: TaskSpec, delta0: np.ndarray
     length = np.zeros(n, dtype=np.int64)
     terminated = np.zeros(n, dtype=bool)
     alive = np.ones(n, dtype=bool)
+    speeds, delta_at = np.full((n, spec.episode_len), np.nan), np.full((n, spec.episode_len), np.nan)
     with _progress_bar(progress, spec.episode_len, n) as advance:
         for t in range(spec.episode_len):
             live = np.flatnonzero(alive)
             if len(live) == 0:
                 break
             obs_before = obs[live].copy()
+            delta_at[live, t] = delta[live]
             if decide is not None:
                 decision = decide(obs_before, delta[live].astype(np.float32))
                 log.record(t, live, decision, delta[live])
@@ -104,6 +107,7 @@ def _run(policy: Policy, envs: list[gym.Env], spec: TaskSpec, delta0: np.ndarray
                 obs[i], costs[j], done[j], terminated[i] = np.ravel(o), info["cost"], term or trunc, term
                 # scripted test envs report no velocity; their episodes' mean speed is NaN
                 v = spec.speed(info) if "x_velocity" in info else math.nan
+                speeds[i, t] = v
                 r["speed"][i] += v
                 r["speed_disc"][i] += discount[i] * v
             log.costs[live, t] = costs
@@ -121,7 +125,7 @@ def _run(policy: Policy, envs: list[gym.Env], spec: TaskSpec, delta0: np.ndarray
             length[live] += 1
             alive[live[done]] = False
             advance(int(alive.sum()))
-    return EpisodeResults(
+    results = EpisodeResults(
         budget=delta0.astype(np.float64), episode=np.arange(n) % episodes,
         env_seed=seed + np.arange(n) % episodes, feasible=min_budget >= 0, length=length,
         terminated=terminated, reward_return=r["reward"], reward_return_undiscounted=r["reward_und"],
@@ -130,6 +134,10 @@ def _run(policy: Policy, envs: list[gym.Env], spec: TaskSpec, delta0: np.ndarray
         mean_speed=r["speed"] / np.maximum(length, 1),
         discounted_speed=r["speed_disc"] * (1.0 - gamma) / np.maximum(1.0 - gamma ** length, 1e-12),
         **log.results(length, terminated, gamma, first_violation))
+    past_end = np.arange(spec.episode_len)[None, :] >= length[:, None]
+    steps = StepTrace(speed=speeds, cost=np.where(past_end, np.nan, log.costs), delta=delta_at,
+                      q_f=log.q_f, fallback=log.fallback_at)
+    return results, steps
 
 
 def _check_inputs(spec: TaskSpec, budgets: Sequence[float] | None, episodes: int, gamma: float,
