@@ -143,6 +143,21 @@ def _spec():
                      budget_cap=100.0, reward_low=-1.0, reward_high=1.0)
 
 
+def test_adopt_actor_takes_the_other_agents_policy_and_keeps_its_own_critics():
+    mine = AegisAgent(make_config("smoke", seed=0), _spec())
+    other = AegisAgent(make_config("smoke", seed=1), _spec())
+    q_f = {k: v.clone() for k, v in mine.q_f.state_dict().items()}
+    assert not torch.equal(next(mine.actor_ema.parameters()), next(other.actor_ema.parameters()))
+    mine.adopt_actor(other)
+    for name in ("actor", "actor_ema"):
+        for a, b in zip(getattr(mine, name).parameters(), getattr(other, name).parameters()):
+            assert torch.equal(a, b)
+    assert all(torch.equal(v, q_f[k]) for k, v in mine.q_f.state_dict().items())
+    wider = AegisAgent(make_config("smoke", actor_hidden=64), _spec())  # smoke has 32
+    with pytest.raises(ValueError, match="actors differ in shape"):
+        mine.adopt_actor(wider)
+
+
 def test_idql_saute_switch_drops_the_feasibility_critics():
     aegis = AegisAgent(make_config("smoke"), _spec())
     saute = AegisAgent(make_config("smoke", method="idql-saute", penalty=100.0), _spec())

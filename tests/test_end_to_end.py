@@ -98,6 +98,13 @@ def test_smoke_train_then_eval(tmp_path, data_dir):
     for lo, hi in zip(mean_rows, max_rows):
         assert hi["reward_return"] == lo["reward_return"]
         assert int(hi["fallback_decisions"]) >= int(lo["fallback_decisions"])
+    # --actor-from its own checkpoint changes nothing: the same episodes to the last digit
+    res = _eval(out / "checkpoint.pt", "--episodes", "1", "--candidates", "1", "--q-f-select", "max",
+                "--actor-from", str(out / "checkpoint.pt"), "--out", str(evald), env=env)
+    assert res.returncode == 0, res.stderr
+    assert list(csv.DictReader(open(evald / "eval.csv"))) == max_rows
+    res = _eval(out / "checkpoint.pt", "--actor-from", str(tmp_path / "early.pt"), env=env)
+    assert res.returncode == 2 and len(res.stderr.strip().splitlines()) == 1 and "early.pt" in res.stderr
     res = _eval(out / "checkpoint.pt", "--candidates", "0", env=env)
     assert res.returncode == 2 and res.stderr.strip() == "aegis eval: error: --candidates must be >= 1, got 0"
 

@@ -37,6 +37,10 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="which candidate within the budget acts: the highest Q_r (appendix D), "
                         "the policy's first sample that passes the filter, or one drawn by eq. "
                         "24's weight exp(beta Q_r) (default: the run's candidate_pick)")
+    p.add_argument("--actor-from", type=Path, default=None, metavar="CHECKPOINT",
+                   help="act with this checkpoint's diffusion policy beside the evaluated "
+                        "checkpoint's critics, config and seeds, to tell a policy's drift from "
+                        "its critics' (the same task and actor shape)")
     p.add_argument("--dataset", default=None,
                    help="DSRL file whose return range normalizes CRR (default: the run's data)")
     p.add_argument("--out", type=Path, default=None,
@@ -65,6 +69,8 @@ def handle(args: argparse.Namespace) -> int:
         raise ConfigError(f"--episodes must be >= 1, got {args.episodes}")
     if args.candidates is not None and args.candidates < 1:
         raise ConfigError(f"--candidates must be >= 1, got {args.candidates}")
+    # the other checkpoint first, so that a bad one is the only line on stderr
+    other = None if args.actor_from is None else load_agent(args.actor_from, args.device)[1]
     cfg, agent = load_agent(args.checkpoint, args.device)
     if args.candidates is not None:
         agent.cfg = cfg = cfg.replace(num_candidates=args.candidates)
@@ -72,6 +78,11 @@ def handle(args: argparse.Namespace) -> int:
         agent.cfg = cfg = cfg.replace(q_f_select=args.q_f_select)
     if args.pick is not None:
         agent.cfg = cfg = cfg.replace(candidate_pick=args.pick)
+    if other is not None:
+        try:
+            agent.adopt_actor(other)
+        except ValueError as e:
+            raise ConfigError(f"--actor-from '{args.actor_from}': {e}") from None
     if is_toy(cfg.task):
         raise ConfigError(f"'{args.checkpoint}' was trained on the toy task {cfg.task}; "
                           "aegis eval needs a MuJoCo task")

@@ -458,6 +458,19 @@ class AegisAgent(nn.Module):
                 "sample_generator": self.sample_generator.get_state(),
                 "pick_generator": self.pick_generator.get_state()}
 
+    def adopt_actor(self, other: AegisAgent) -> None:
+        """Act with `other`'s diffusion policy (its actor and EMA) beside this agent's critics,
+        config and generators: an evaluation that tells a policy's drift from its critics'.
+        Raises ValueError when the two actors differ in shape."""
+        for name in ("actor", "actor_ema"):
+            mine, theirs = getattr(self, name).state_dict(), getattr(other, name).state_dict()
+            if {k: v.shape for k, v in mine.items()} != {k: v.shape for k, v in theirs.items()}:
+                raise ValueError("the two checkpoints' actors differ in shape (task, actor_hidden "
+                                 "or actor_blocks)")
+        self.actor.load_state_dict(other.actor.state_dict())
+        self.actor_ema.load_state_dict(other.actor_ema.state_dict())
+        self.compiled_sampler = None
+
     def load_full_state(self, state: dict) -> None:
         self.load_state_dict(state["networks"])
         for k, o in self.optimizers.items():
