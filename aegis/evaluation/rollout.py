@@ -83,17 +83,17 @@ def _run(policy: Policy, envs: list[gym.Env], spec: TaskSpec, delta0: np.ndarray
     length = np.zeros(n, dtype=np.int64)
     terminated = np.zeros(n, dtype=bool)
     alive = np.ones(n, dtype=bool)
-    speeds, delta_at = np.full((n, spec.episode_len), np.nan), np.full((n, spec.episode_len), np.nan)
+    speeds = np.full((n, spec.episode_len), np.nan)
     with _progress_bar(progress, spec.episode_len, n) as advance:
         for t in range(spec.episode_len):
             live = np.flatnonzero(alive)
             if len(live) == 0:
                 break
             obs_before = obs[live].copy()
-            delta_at[live, t] = delta[live]
+            log.delta[live, t] = delta[live]
             if decide is not None:
                 decision = decide(obs_before, delta[live].astype(np.float32))
-                log.record(t, live, decision, delta[live])
+                log.record(t, live, decision)
                 actions = decision.actions
             else:
                 actions = policy.act(obs[live], delta[live].astype(np.float32))
@@ -135,7 +135,7 @@ def _run(policy: Policy, envs: list[gym.Env], spec: TaskSpec, delta0: np.ndarray
         discounted_speed=r["speed_disc"] * (1.0 - gamma) / np.maximum(1.0 - gamma ** length, 1e-12),
         **log.results(length, terminated, gamma, first_violation))
     past_end = np.arange(spec.episode_len)[None, :] >= length[:, None]
-    steps = StepTrace(speed=speeds, cost=np.where(past_end, np.nan, log.costs), delta=delta_at,
+    steps = StepTrace(speed=speeds, cost=np.where(past_end, np.nan, log.costs), delta=log.delta,
                       q_f=log.q_f, fallback=log.fallback_at)
     return results, steps
 
@@ -192,15 +192,15 @@ class _DecisionLog:
         self.first_in_budget = np.full(n, -1.0 if known else np.nan)
         self.v_f_initial = np.full(n, np.nan)
         self.q_f, self.delta = np.full((n, steps), np.nan), np.full((n, steps), np.nan)
+        """delta is delta_t at every live step, whatever the policy reports (the step trace's)."""
         self.q_r = np.full((n, steps), np.nan)
         self.costs, self.rewards = np.zeros((n, steps)), np.zeros((n, steps))
 
-    def record(self, t: int, live: np.ndarray, decision, delta: np.ndarray) -> None:
+    def record(self, t: int, live: np.ndarray, decision) -> None:
         if getattr(decision, "q_f", None) is not None:
             self.q_f[live, t] = decision.q_f
         if getattr(decision, "q_r", None) is not None:
             self.q_r[live, t] = decision.q_r
-        self.delta[live, t] = delta
         fallback = np.asarray(decision.fallback, dtype=bool)
         self.fallback_at[live, t] = fallback
         self.disagree[live] += np.asarray(decision.disagree, dtype=bool)
